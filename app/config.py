@@ -1,0 +1,224 @@
+"""One typed config tree. Defaults live in ``assets/default.yaml``; user YAML merges over it.
+
+The models carry types and cross-field rules only, never default values, so the defaults have
+one home. ``load_config(path)`` returns a validated :class:`FlockmapConfig`; ``dump_config``
+writes the resolved tree (atomically) into a results folder.
+"""
+
+from __future__ import annotations
+
+import copy
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, ValidationError, model_validator
+
+from app.errors import ConfigError
+from app.io_utils import atomic_write_text
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class DatasetConfig(_Strict):
+    format: Literal["auto", "flockmap-sim", "kitti", "generic"]
+    skip_bad_frames: bool
+    allow_imu_gaps: bool
+    imu_gap_factor: float
+    kitti_sequence: str | None
+    default_rate_hz: float
+
+
+class PreprocessConfig(_Strict):
+    min_range: float
+    max_range: float
+
+    @model_validator(mode="after")
+    def _ranges(self):
+        if not 0.0 <= self.min_range < self.max_range:
+            raise ValueError(f"need 0 <= min_range < max_range, got {self.min_range} and {self.max_range}")
+        return self
+
+
+class OdometryConfig(_Strict):
+    voxel_size: float
+    map_voxel_size: float
+    local_map_radius: float
+    normal_radius: float
+    normal_max_nn: int
+    icp_max_iterations: int
+    icp_relative_rmse: float
+    threshold_initial: float
+    threshold_min: float
+    threshold_max: float
+    threshold_sigma_scale: float
+    min_fitness: float
+
+    @model_validator(mode="after")
+    def _checks(self):
+        if min(self.voxel_size, self.map_voxel_size, self.normal_radius) <= 0:
+            raise ValueError("voxel_size, map_voxel_size and normal_radius must be > 0")
+        if not self.threshold_min <= self.threshold_initial <= self.threshold_max:
+            raise ValueError(
+                "need threshold_min <= threshold_initial <= threshold_max, got "
+                f"{self.threshold_min}, {self.threshold_initial}, {self.threshold_max}"
+            )
+        if self.normal_radius < self.map_voxel_size:
+            raise ValueError("normal_radius must be at least map_voxel_size, or map normals are noise")
+        if not 0.0 <= self.min_fitness <= 1.0:
+            raise ValueError("min_fitness is a fraction in [0, 1]")
+        return self
+
+
+class EkfConfig(_Strict):
+    use_imu: bool
+    accel_noise_density: float | None
+    gyro_noise_density: float | None
+    accel_bias_random_walk: float | None
+    gyro_bias_random_walk: float | None
+    cv_accel_sigma: float
+    cv_gyro_sigma: float
+    r_trans_floor: float
+    r_rot_floor_deg: float
+    r_rmse_scale: float
+    nis_gate_probability: float
+    max_consecutive_rejections: int
+
+    @model_validator(mode="after")
+    def _checks(self):
+        if not 0.5 < self.nis_gate_probability < 1.0:
+            raise ValueError("nis_gate_probability must be in (0.5, 1)")
+        if self.r_trans_floor <= 0 or self.r_rot_floor_deg <= 0:
+            raise ValueError("r_trans_floor and r_rot_floor_deg must be > 0")
+        return self
+
+
+class MapConfig(_Strict):
+    voxel_size: float
+
+
+class EvaluationConfig(_Strict):
+    max_time_diff: float
+    rpe_delta: int
+
+
+class SimLidarConfig(_Strict):
+    beams: int
+    columns: int
+    fov_up_deg: float
+    fov_down_deg: float
+    max_range: float
+    range_noise_sigma: float
+    mount_height: float
+
+    @model_validator(mode="after")
+    def _fov(self):
+        if self.fov_down_deg >= self.fov_up_deg:
+            raise ValueError("fov_down_deg must be below fov_up_deg")
+        if self.beams < 1 or self.columns < 8:
+            raise ValueError("need beams >= 1 and columns >= 8")
+        return self
+
+
+class SimImuConfig(_Strict):
+    rate_hz: float
+    accel_noise_density: float
+    gyro_noise_density: float
+    accel_bias_random_walk: float
+    gyro_bias_random_walk: float
+    accel_bias_initial_sigma: float
+    gyro_bias_initial_sigma: float
+
+
+class SimulatorConfig(_Strict):
+    size: Literal[50, 100, 150]
+    seed: int
+    rate_hz: float
+    stationary_s: float
+    speed_m_s: float | None
+    lidar: SimLidarConfig
+    imu: SimImuConfig
+
+    @model_validator(mode="after")
+    def _rates(self):
+        if self.imu.rate_hz < 2 * self.rate_hz:
+            raise ValueError("simulator.imu.rate_hz must be at least twice simulator.rate_hz")
+        if self.speed_m_s is not None and not 0.5 <= self.speed_m_s <= 15.0:
+            raise ValueError("simulator.speed_m_s must be within [0.5, 15] m/s")
+        return self
+
+
+class FlockmapConfig(_Strict):
+    dataset: DatasetConfig
+    preprocess: PreprocessConfig
+    odometry: OdometryConfig
+    ekf: EkfConfig
+    map: MapConfig
+    evaluation: EvaluationConfig
+    simulator: SimulatorConfig
+
+    @model_validator(mode="after")
+    def _cross(self):
+        if self.odometry.local_map_radius < self.odometry.threshold_max:
+            raise ValueError("odometry.local_map_radius must exceed odometry.threshold_max")
+        return self
+
+
+def default_config_dict() -> dict[str, Any]:
+    text = resources.files("assets").joinpath("default.yaml").read_text()
+    return yaml.safe_load(text)
+
+
+def _merge(base: dict, over: dict, where: str = "") -> dict:
+    out = copy.deepcopy(base)
+    for key, value in over.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value, f"{where}{key}.")
+        else:
+            out[key] = value
+    return out
+
+
+def build_config(overrides: dict[str, Any] | None = None, source: str = "<overrides>") -> FlockmapConfig:
+    """Merge ``overrides`` over the defaults and validate; errors name ``source`` and the key."""
+    merged = _merge(default_config_dict(), overrides or {})
+    try:
+        return FlockmapConfig.model_validate(merged)
+    except ValidationError as exc:
+        problems = []
+        for err in exc.errors():
+            loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
+            problems.append(f"{loc}: {err['msg']}")
+        raise ConfigError(f"{source}: invalid config: " + "; ".join(problems)) from None
+
+
+def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> FlockmapConfig:
+    """Defaults, then the YAML file at ``path`` (if any), then ``overrides`` (from CLI flags)."""
+    user: dict[str, Any] = {}
+    source = "defaults"
+    if path is not None:
+        path = Path(path)
+        source = str(path)
+        if not path.is_file():
+            raise ConfigError(f"{path}: config file not found")
+        try:
+            user = yaml.safe_load(path.read_text()) or {}
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+        if not isinstance(user, dict):
+            raise ConfigError(f"{path}: a config file must hold a mapping at the top level")
+    if overrides:
+        user = _merge(user, overrides)
+    return build_config(user, source)
+
+
+def config_to_dict(cfg: FlockmapConfig) -> dict[str, Any]:
+    return cfg.model_dump(mode="json")
+
+
+def dump_config(cfg: FlockmapConfig, path: str | Path) -> Path:
+    """Write the resolved config as YAML, atomically. It loads back to an equal config."""
+    return atomic_write_text(Path(path), yaml.safe_dump(config_to_dict(cfg), sort_keys=False))

@@ -1,0 +1,56 @@
+"""The dataset contract: a ``Frame`` per time step, streamed one at a time.
+
+Every loader (see ``app.datasets.registry``) returns an object satisfying :class:`Dataset`.
+Frames are produced lazily by ``__iter__``: a long sequence never sits in memory whole.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator, Protocol
+
+import numpy as np
+
+from fusion.imu import ImuNoise, ImuSamples
+
+
+@dataclass
+class Frame:
+    """One time step.
+
+    ``points`` is Nx3 float64 in the sensor frame (metres); ``intensity`` is N float32 or None.
+    ``imu`` holds the IMU samples with ``prev_timestamp < t <= timestamp`` (empty without an IMU).
+    ``T_world_sensor_gt`` is the ground-truth pose when the dataset has one, else None.
+    """
+
+    index: int
+    timestamp: float
+    points: np.ndarray
+    intensity: np.ndarray | None
+    imu: ImuSamples
+    T_world_sensor_gt: np.ndarray | None
+    source: Path
+
+
+@dataclass
+class DatasetInfo:
+    """What the pipeline needs to know about a sequence before its first frame."""
+
+    name: str
+    format: str
+    root: Path
+    timestamps: np.ndarray  # (K,) seconds, strictly increasing, one per frame
+    gt_poses: np.ndarray | None  # (K, 4, 4) T_world_sensor, or None
+    has_imu: bool
+    T_imu_sensor: np.ndarray = field(default_factory=lambda: np.eye(4))
+    imu_noise: ImuNoise | None = None  # densities from the dataset's metadata, if it has them
+    imu_gaps: list[tuple[float, float]] = field(default_factory=list)  # (start_s, length_s)
+
+
+class Dataset(Protocol):
+    info: DatasetInfo
+
+    def __len__(self) -> int: ...
+
+    def __iter__(self) -> Iterator[Frame]: ...

@@ -1,0 +1,71 @@
+# flockmap defaults: the single source of every default value. A user config is merged over
+# this file key by key, then validated by app.config.FlockmapConfig (unknown keys are errors).
+dataset:
+  format: auto              # auto | flockmap-sim | kitti | generic
+  skip_bad_frames: false    # true: skip unreadable/empty/non-finite scans with a warning each
+  allow_imu_gaps: false     # true: run through IMU gaps, predicting with constant velocity
+  imu_gap_factor: 10.0      # a gap is an IMU interval longer than this many nominal periods
+  kitti_sequence: null      # pick a sequence when a KITTI root holds several
+  default_rate_hz: 10.0     # generic folders with no timestamps at all
+
+preprocess:
+  min_range: 1.0            # m, drop returns closer than this (the vehicle itself)
+  max_range: 80.0           # m
+
+odometry:
+  voxel_size: 0.6           # m, downsampling of the scan that is registered
+  map_voxel_size: 0.3       # m, one point per voxel in the local map
+  local_map_radius: 80.0    # m, map points kept around the sensor
+  normal_radius: 1.0        # m, normals of map points come from the scan they were added with
+  normal_max_nn: 20
+  icp_max_iterations: 30
+  icp_relative_rmse: 1.0e-6
+  threshold_initial: 2.0    # m, correspondence distance before motion statistics exist
+  threshold_min: 0.3        # m
+  threshold_max: 5.0        # m
+  threshold_sigma_scale: 3.0  # threshold = scale * sigma of recent prediction errors
+  min_fitness: 0.3          # below this fraction of matched points a registration is a failure
+
+ekf:
+  use_imu: true             # false: constant-velocity model even when the data has an IMU
+  accel_noise_density: null  # null: from the dataset's metadata, else the MEMS defaults below
+  gyro_noise_density: null
+  accel_bias_random_walk: null
+  gyro_bias_random_walk: null
+  cv_accel_sigma: 3.0       # m/s^2/sqrt(Hz), process noise of the constant-velocity model
+  cv_gyro_sigma: 0.5        # rad/s/sqrt(Hz)
+  r_trans_floor: 0.02       # m, smallest standard deviation of an odometry position update
+  r_rot_floor_deg: 0.2      # deg, smallest standard deviation of an odometry rotation update
+  r_rmse_scale: 1.0         # R = floor^2 + scale * rmse^2 * inv(information)
+  nis_gate_probability: 0.999  # chi-square gate on the 6-dof innovation
+  max_consecutive_rejections: 3  # then the filter re-anchors on the odometry pose
+
+map:
+  voxel_size: 0.2           # m, exported voxel point map
+
+evaluation:
+  max_time_diff: 0.01       # s, TUM association (evo's default)
+  rpe_delta: 1              # frames
+
+simulator:
+  size: 50                  # m, world side: 50 | 100 | 150 (the paper's three map scales)
+  seed: 0
+  rate_hz: 10.0
+  stationary_s: 1.0         # the robot stands still first (IMU alignment), then accelerates
+  speed_m_s: null           # null: 5, 7 or 9 m/s for the 50, 100 and 150 m worlds
+  lidar:
+    beams: 32
+    columns: 1024
+    fov_up_deg: 15.0
+    fov_down_deg: -15.0
+    max_range: 80.0
+    range_noise_sigma: 0.02   # m, Gaussian
+    mount_height: 1.8         # m above the ground
+  imu:
+    rate_hz: 200.0
+    accel_noise_density: 2.0e-3     # m/s^2/sqrt(Hz)
+    gyro_noise_density: 2.4e-4      # rad/s/sqrt(Hz)
+    accel_bias_random_walk: 3.0e-4  # m/s^3/sqrt(Hz)
+    gyro_bias_random_walk: 2.0e-5   # rad/s^2/sqrt(Hz)
+    accel_bias_initial_sigma: 0.05  # m/s^2
+    gyro_bias_initial_sigma: 0.003  # rad/s

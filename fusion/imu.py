@@ -1,0 +1,49 @@
+"""IMU samples and the IMU noise model (continuous-time densities)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+GRAVITY_M_S2 = 9.80665
+
+
+@dataclass(frozen=True)
+class ImuNoise:
+    """Continuous-time noise densities, as in Kalibr / EuRoC ``sensor.yaml``.
+
+    White noise of a sample at rate ``f`` has standard deviation ``density * sqrt(f)``; a bias
+    random walk grows by ``random_walk * sqrt(dt)`` per step. Defaults are those of a consumer
+    MEMS IMU (Bosch BMI088 class datasheet values, rounded up).
+    """
+
+    accel_noise_density: float = 2.0e-3  # m/s^2/sqrt(Hz)
+    gyro_noise_density: float = 2.4e-4  # rad/s/sqrt(Hz)
+    accel_bias_random_walk: float = 3.0e-4  # m/s^3/sqrt(Hz)
+    gyro_bias_random_walk: float = 2.0e-5  # rad/s^2/sqrt(Hz)
+
+
+@dataclass(frozen=True)
+class ImuSamples:
+    """A batch of IMU samples, times in seconds, measured in the IMU frame.
+
+    ``gyro`` is angular velocity (rad/s), ``accel`` specific force (m/s^2, gravity included,
+    i.e. about +9.81 on the up axis when at rest).
+    """
+
+    t: np.ndarray  # (N,)
+    gyro: np.ndarray  # (N, 3)
+    accel: np.ndarray  # (N, 3)
+
+    def __len__(self) -> int:
+        return int(self.t.shape[0])
+
+    @staticmethod
+    def empty() -> "ImuSamples":
+        return ImuSamples(np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)))
+
+    def between(self, t0: float, t1: float) -> "ImuSamples":
+        """Samples with ``t0 < t <= t1`` (the samples belonging to the frame at ``t1``)."""
+        lo, hi = np.searchsorted(self.t, [t0, t1], side="right")
+        return ImuSamples(self.t[lo:hi], self.gyro[lo:hi], self.accel[lo:hi])

@@ -1,0 +1,128 @@
+"""The one SE(3)/SO(3) module of flockmap.
+
+Conventions, used everywhere in the code base:
+
+* ``T_a_b`` is a 4x4 float64 homogeneous matrix that maps points from frame ``b`` to frame
+  ``a``: ``p_a = T_a_b @ p_b``. Chains read right to left: ``T_a_c = T_a_b @ T_b_c``.
+* ``R_a_b`` is the 3x3 rotation block, ``t_a_b`` the translation (the origin of ``b`` in ``a``).
+* Rotation vectors (axis * angle, radians) are the tangent space of SO(3); perturbations are
+  applied on the right: ``R = R_nominal @ exp(dtheta)``.
+* Quaternions are ``(x, y, z, w)`` (scipy's and the TUM format's order).
+* Lengths in metres, angles in radians unless a name says ``_deg``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+_EPS = 1e-12
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """3x3 skew-symmetric matrix with ``skew(a) @ b == cross(a, b)``."""
+    x, y, z = np.asarray(v, dtype=np.float64)
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def so3_exp(rotvec: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a rotation vector (Rodrigues)."""
+    return Rotation.from_rotvec(np.asarray(rotvec, dtype=np.float64)).as_matrix()
+
+
+def so3_log(R: np.ndarray) -> np.ndarray:
+    """Rotation vector of a rotation matrix; the inverse of :func:`so3_exp` for angles < pi."""
+    return Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_rotvec()
+
+
+def rotation_angle(R: np.ndarray) -> float:
+    """Angle of a rotation matrix in radians, in [0, pi]."""
+    return float(np.linalg.norm(so3_log(R)))
+
+
+def right_jacobian(rotvec: np.ndarray) -> np.ndarray:
+    """Right Jacobian of SO(3): ``exp(phi + d) ~= exp(phi) exp(Jr(phi) d)``."""
+    phi = np.asarray(rotvec, dtype=np.float64)
+    theta = float(np.linalg.norm(phi))
+    K = skew(phi)
+    if theta < 1e-6:
+        return np.eye(3) - 0.5 * K
+    return (
+        np.eye(3)
+        - (1.0 - np.cos(theta)) / theta**2 * K
+        + (theta - np.sin(theta)) / theta**3 * (K @ K)
+    )
+
+
+def make_T(R: np.ndarray | None = None, t: np.ndarray | None = None) -> np.ndarray:
+    """4x4 transform from a rotation matrix and a translation (either may be omitted)."""
+    T = np.eye(4)
+    if R is not None:
+        T[:3, :3] = R
+    if t is not None:
+        T[:3, 3] = np.asarray(t, dtype=np.float64).reshape(3)
+    return T
+
+
+def inv(T: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid transform: ``inv(T_a_b) == T_b_a``."""
+    R = T[:3, :3]
+    Ti = np.eye(4)
+    Ti[:3, :3] = R.T
+    Ti[:3, 3] = -R.T @ T[:3, 3]
+    return Ti
+
+
+def relative(T_w_a: np.ndarray, T_w_b: np.ndarray) -> np.ndarray:
+    """``T_a_b`` from two poses in a common frame: ``T_w_a @ relative(T_w_a, T_w_b) == T_w_b``."""
+    return inv(T_w_a) @ T_w_b
+
+
+def transform_points(T_a_b: np.ndarray, points_b: np.ndarray) -> np.ndarray:
+    """Map an Nx3 array of points from frame b to frame a."""
+    return points_b @ T_a_b[:3, :3].T + T_a_b[:3, 3]
+
+
+def from_rotvec_translation(rotvec: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Transform from a rotation vector and a translation (the PSO/EKF parameterisation)."""
+    return make_T(so3_exp(rotvec), t)
+
+
+def from_quat_translation(quat_xyzw: np.ndarray, t: np.ndarray) -> np.ndarray:
+    return make_T(Rotation.from_quat(np.asarray(quat_xyzw, dtype=np.float64)).as_matrix(), t)
+
+
+def to_quat_xyzw(R: np.ndarray) -> np.ndarray:
+    return Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_quat()
+
+
+def from_yaw(yaw: float, t: np.ndarray | None = None) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return make_T(np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]), t)
+
+
+def is_rigid(T: np.ndarray, atol: float = 1e-6) -> bool:
+    """True for a finite 4x4 matrix whose rotation block is in SO(3) and last row is [0 0 0 1]."""
+    T = np.asarray(T)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        return False
+    R = T[:3, :3]
+    return (
+        np.allclose(R.T @ R, np.eye(3), atol=atol)
+        and abs(np.linalg.det(R) - 1.0) < atol * 10
+        and np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=atol)
+    )
+
+
+def pose_error(T_ref: np.ndarray, T_est: np.ndarray) -> tuple[float, float]:
+    """(translation error in metres, rotation error in degrees) between two poses."""
+    E = inv(T_ref) @ T_est
+    return float(np.linalg.norm(E[:3, 3])), float(np.degrees(rotation_angle(E[:3, :3])))
+
+
+def random_T(rng: np.random.Generator, max_angle: float = np.pi, max_trans: float = 1.0) -> np.ndarray:
+    """A random rigid transform: uniform random axis, angle in [0, max_angle], translation in a cube."""
+    axis = rng.normal(size=3)
+    axis /= max(np.linalg.norm(axis), _EPS)
+    angle = rng.uniform(0.0, max_angle)
+    return make_T(so3_exp(axis * angle), rng.uniform(-max_trans, max_trans, size=3))
