@@ -42,10 +42,14 @@ class DatasetInfo:
     root: Path
     timestamps: np.ndarray  # (K,) seconds, strictly increasing, one per frame
     gt_poses: np.ndarray | None  # (K, 4, 4) T_world_sensor, or None
-    has_imu: bool
+    imu: ImuSamples | None = None  # the whole IMU stream (small: 200 Hz x 7 floats), or None
     T_imu_sensor: np.ndarray = field(default_factory=lambda: np.eye(4))
     imu_noise: ImuNoise | None = None  # densities from the dataset's metadata, if it has them
     imu_gaps: list[tuple[float, float]] = field(default_factory=list)  # (start_s, length_s)
+
+    @property
+    def has_imu(self) -> bool:
+        return self.imu is not None and len(self.imu) > 0
 
 
 class Dataset(Protocol):
