@@ -79,6 +79,7 @@ class EkfConfig(_Strict):
     gyro_noise_density: float | None
     accel_bias_random_walk: float | None
     gyro_bias_random_walk: float | None
+    q_scale: float
     cv_accel_sigma: float
     cv_gyro_sigma: float
     r_trans_floor: float

@@ -1,0 +1,142 @@
+"""The LiDAR(-inertial) pipeline: frames -> EKF-predicted ICP odometry -> fused poses -> voxel map.
+
+``run_lidar(dataset, cfg)`` is the facade; it streams frames and returns a :class:`RunResult`.
+Timing counts the per-frame work only (registration, fusion, mapping), not file loading.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from tqdm import tqdm
+
+from app.config import FlockmapConfig
+from app.datasets.base import Dataset, DatasetInfo
+from app.trajectory_io import Trajectory
+from fusion.ekf import EkfParams, PoseEkf, static_alignment
+from fusion.imu import ImuNoise
+from fusion.measurement import pose_measurement_covariance
+from mapping.voxel_map import VoxelMap
+from registration import se3
+from registration.odometry import LidarOdometry, OdometryParams
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class FrameStats:
+    registered: int = 0
+    registration_failures: int = 0
+    nis_rejections: int = 0
+    reanchors: int = 0
+    constant_velocity_predictions: int = 0
+    nis: list[float] = field(default_factory=list)
+
+
+@dataclass
+class RunResult:
+    trajectory: Trajectory  # T_world_sensor per processed frame
+    gt: Trajectory | None  # ground truth of the same frames, when the dataset has it
+    runtime_s: float  # per-frame work only
+    voxel_map: VoxelMap
+    stats: FrameStats
+
+    @property
+    def frames(self) -> int:
+        return len(self.trajectory)
+
+    @property
+    def fps(self) -> float:
+        return self.frames / self.runtime_s if self.runtime_s > 0 else float("nan")
+
+
+def odometry_params(cfg: FlockmapConfig) -> OdometryParams:
+    o = cfg.odometry
+    return OdometryParams(
+        min_range=cfg.preprocess.min_range, max_range=cfg.preprocess.max_range,
+        **{k: getattr(o, k) for k in OdometryParams.__dataclass_fields__ if hasattr(o, k)},
+    )
+
+
+def ekf_params(cfg: FlockmapConfig, info: DatasetInfo) -> EkfParams:
+    e = cfg.ekf
+    base = info.imu_noise or ImuNoise()
+    noise = ImuNoise(
+        accel_noise_density=e.accel_noise_density or base.accel_noise_density,
+        gyro_noise_density=e.gyro_noise_density or base.gyro_noise_density,
+        accel_bias_random_walk=e.accel_bias_random_walk or base.accel_bias_random_walk,
+        gyro_bias_random_walk=e.gyro_bias_random_walk or base.gyro_bias_random_walk,
+    )
+    return EkfParams(noise, e.q_scale, e.cv_accel_sigma, e.cv_gyro_sigma, e.nis_gate_probability,
+                     e.max_consecutive_rejections)
+
+
+def _imu_period(info: DatasetInfo) -> float:
+    return float(np.median(np.diff(info.imu.t))) if info.has_imu and len(info.imu) > 1 else 0.005
+
+
+def _initialize(ekf: PoseEkf, info: DatasetInfo, t0: float, use_imu: bool) -> None:
+    """World frame: gravity-aligned at the first IMU pose (with an IMU), else the first sensor pose."""
+    if not use_imu:
+        ekf.initialize(t0, np.eye(4) @ se3.inv(info.T_imu_sensor), sigma_v=5.0)
+        return
+    window = info.imu.between(t0 - 0.5, t0 + 0.5)
+    aligned = static_alignment(window)
+    if aligned is None:
+        log.info("first IMU samples are not static: assuming a level start, unknown velocity")
+        ekf.initialize(t0, np.eye(4), sigma_v=5.0)
+    else:
+        R_world_imu, bg = aligned
+        ekf.initialize(t0, se3.make_T(R_world_imu), v_world=np.zeros(3), bg=bg, sigma_v=0.05, sigma_bg=0.002)
+
+
+def run_lidar(dataset: Dataset, cfg: FlockmapConfig, progress: bool = True, desc: str = "flockmap") -> RunResult:
+    info = dataset.info
+    use_imu = cfg.ekf.use_imu and info.has_imu
+    T_imu_sensor = info.T_imu_sensor if use_imu else np.eye(4)
+    T_sensor_imu = se3.inv(T_imu_sensor)
+    odom = LidarOdometry(odometry_params(cfg))
+    ekf = PoseEkf(ekf_params(cfg, info), use_imu=use_imu)
+    vmap = VoxelMap(cfg.map.voxel_size)
+    max_gap = cfg.dataset.imu_gap_factor * _imu_period(info)
+    rot_floor = np.radians(cfg.ekf.r_rot_floor_deg)
+    stats = FrameStats()
+    stamps, poses, gt = [], [], []
+    busy = 0.0
+    for frame in tqdm(dataset, total=len(dataset), desc=desc, unit="scan", disable=not progress, leave=False):
+        t_start = time.perf_counter()
+        scan = odom.prepare(frame.points)
+        if not poses:
+            _initialize(ekf, info, frame.timestamp, use_imu)
+        else:
+            pred = ekf.predict(frame.imu, frame.timestamp, max_imu_gap=max_gap)
+            stats.constant_velocity_predictions += int(pred.constant_velocity and use_imu)
+            result = odom.register(scan, pred.T_world_imu @ T_imu_sensor)
+            if result.converged:
+                stats.registered += 1
+                R_meas = pose_measurement_covariance(
+                    result.information, result.inlier_rmse, ekf.T_world_imu, T_imu_sensor,
+                    trans_floor=cfg.ekf.r_trans_floor, rot_floor_rad=rot_floor, rmse_scale=cfg.ekf.r_rmse_scale,
+                )
+                outcome = ekf.update(result.T_target_source @ T_sensor_imu, R_meas)
+                stats.nis.append(outcome.nis)
+                stats.nis_rejections += int(not outcome.accepted)
+                stats.reanchors += int(outcome.reanchored)
+            else:
+                stats.registration_failures += 1
+                log.warning("frame %d (%s): registration failed (%s); keeping the prediction",
+                            frame.index, frame.source, result.reason)
+        T_world_sensor = ekf.T_world_imu @ T_imu_sensor
+        odom.update_map(scan, T_world_sensor)
+        vmap.integrate(se3.transform_points(T_world_sensor, scan.points))
+        busy += time.perf_counter() - t_start
+        stamps.append(frame.timestamp)
+        poses.append(T_world_sensor)
+        if frame.T_world_sensor_gt is not None:
+            gt.append(frame.T_world_sensor_gt)
+    traj = Trajectory(np.array(poses).reshape(-1, 4, 4), np.array(stamps))
+    gt_traj = Trajectory(np.array(gt), np.array(stamps)) if gt and len(gt) == len(poses) else None
+    return RunResult(traj, gt_traj, busy, vmap, stats)

@@ -1,0 +1,279 @@
+"""Error-state EKF fusing IMU propagation with odometry pose updates.
+
+Nominal state: position ``p`` and velocity ``v`` of the IMU in the world frame, orientation
+``R_world_imu``, accelerometer bias ``ba`` and gyroscope bias ``bg``. The filter estimates the
+15-dim error state ``[dp, dv, dtheta, dba, dbg]`` with orientation errors on the right,
+``R = R_nominal @ exp(dtheta)``, so orientation is handled on the manifold.
+
+Covariance prediction and the Kalman update are filterpy's ``predict``/``update`` steps (Joseph
+form); the nominal-state integration, the error injection and the NIS gate are ours.
+
+Prediction uses, per frame interval:
+* the IMU samples, one propagation step per sample, when they cover the interval;
+* otherwise a constant-velocity model (angular rate held at its last estimate, zero acceleration)
+  with the larger ``cv_*`` process noise: this is the whole model without an IMU, and the
+  fallback through IMU gaps (each gap is logged).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+from filterpy.kalman import predict as kf_predict
+from filterpy.kalman import update as kf_update
+from scipy.stats import chi2
+
+from fusion.errors import FusionError
+from fusion.imu import GRAVITY_M_S2, ImuNoise, ImuSamples
+from registration import se3
+
+log = logging.getLogger(__name__)
+
+# Error-state slices.
+P_, V_, TH_, BA_, BG_ = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15)
+_H = np.zeros((6, 15))
+_H[0:3, P_] = np.eye(3)
+_H[3:6, TH_] = np.eye(3)
+
+
+@dataclass(frozen=True)
+class EkfParams:
+    imu_noise: ImuNoise
+    q_scale: float  # multiplies every IMU noise density (unmodelled effects)
+    cv_accel_sigma: float  # m/s^2/sqrt(Hz), constant-velocity process noise
+    cv_gyro_sigma: float  # rad/s/sqrt(Hz)
+    nis_gate_probability: float
+    max_consecutive_rejections: int
+    gravity_m_s2: float = GRAVITY_M_S2
+
+
+@dataclass(frozen=True)
+class Prediction:
+    T_world_imu: np.ndarray
+    covariance: np.ndarray  # 6x6 over [dp (world), dtheta (imu)]
+    constant_velocity: bool  # True when (part of) the interval had no IMU samples
+
+
+@dataclass(frozen=True)
+class UpdateOutcome:
+    accepted: bool
+    nis: float
+    gate: float
+    reanchored: bool
+    T_world_imu: np.ndarray
+
+
+class PoseEkf:
+    """Error-state EKF on ``T_world_imu``; see the module docstring."""
+
+    def __init__(self, params: EkfParams, use_imu: bool = True):
+        self.params = params
+        self.use_imu = use_imu
+        self.gate = float(chi2.ppf(params.nis_gate_probability, df=6))
+        self.g_world = np.array([0.0, 0.0, -params.gravity_m_s2])
+        self.t: float | None = None
+        self.p = np.zeros(3)
+        self.v = np.zeros(3)
+        self.R = np.eye(3)
+        self.ba = np.zeros(3)
+        self.bg = np.zeros(3)
+        self.P = np.eye(15)
+        self.omega = np.zeros(3)  # last angular-rate estimate (imu frame), for constant velocity
+        self._last_imu_t: float | None = None
+        self._rejections = 0
+        self._R_prev_update: np.ndarray | None = None
+        self._t_prev_update: float | None = None
+
+    # ------------------------------------------------------------------ state
+    @property
+    def T_world_imu(self) -> np.ndarray:
+        return se3.make_T(self.R, self.p)
+
+    def pose_covariance(self) -> np.ndarray:
+        idx = np.r_[0:3, 6:9]
+        return self.P[np.ix_(idx, idx)].copy()
+
+    def initialize(
+        self,
+        t: float,
+        T_world_imu: np.ndarray,
+        *,
+        v_world: np.ndarray | None = None,
+        bg: np.ndarray | None = None,
+        sigma_p: float = 1e-3,
+        sigma_v: float = 5.0,
+        sigma_rollpitch_rad: float = np.radians(2.0),
+        sigma_yaw_rad: float = 1e-4,
+        sigma_ba: float = 0.1,
+        sigma_bg: float = 0.01,
+    ) -> None:
+        self.t = float(t)
+        self.R = T_world_imu[:3, :3].copy()
+        self.p = T_world_imu[:3, 3].copy()
+        self.v = np.zeros(3) if v_world is None else np.asarray(v_world, float).copy()
+        self.ba = np.zeros(3)
+        self.bg = np.zeros(3) if bg is None else np.asarray(bg, float).copy()
+        self.omega = np.zeros(3)
+        sig = np.r_[
+            [sigma_p] * 3,
+            [sigma_v] * 3,
+            [sigma_rollpitch_rad] * 2 + [sigma_yaw_rad],
+            [sigma_ba] * 3,
+            [sigma_bg] * 3,
+        ]
+        self.P = np.diag(sig**2)
+        self._last_imu_t = float(t)
+        self._R_prev_update, self._t_prev_update = self.R.copy(), self.t
+
+    # ------------------------------------------------------------ prediction
+    def _imu_step(self, dt: float, gyro: np.ndarray, accel: np.ndarray) -> None:
+        n = self.params.imu_noise
+        q = self.params.q_scale
+        w = gyro - self.bg
+        a = accel - self.ba
+        R = self.R
+        a_world = R @ a + self.g_world
+        # Nominal state.
+        self.p = self.p + self.v * dt + 0.5 * a_world * dt * dt
+        self.v = self.v + a_world * dt
+        dR = se3.so3_exp(w * dt)
+        self.R = R @ dR
+        self.omega = w
+        # Error-state transition.
+        F = np.eye(15)
+        F[P_, V_] = np.eye(3) * dt
+        F[V_, TH_] = -R @ se3.skew(a) * dt
+        F[V_, BA_] = -R * dt
+        F[TH_, TH_] = dR.T
+        F[TH_, BG_] = -np.eye(3) * dt
+        Q = np.zeros(15)
+        Q[V_] = (q * n.accel_noise_density) ** 2 * dt
+        Q[TH_] = (q * n.gyro_noise_density) ** 2 * dt
+        Q[BA_] = (q * n.accel_bias_random_walk) ** 2 * dt
+        Q[BG_] = (q * n.gyro_bias_random_walk) ** 2 * dt
+        _, self.P = kf_predict(np.zeros(15), self.P, F, np.diag(Q))
+
+    def _cv_step(self, dt: float) -> None:
+        """Constant velocity: zero world acceleration, angular rate held."""
+        self.p = self.p + self.v * dt
+        dR = se3.so3_exp(self.omega * dt)
+        self.R = self.R @ dR
+        F = np.eye(15)
+        F[P_, V_] = np.eye(3) * dt
+        F[TH_, TH_] = dR.T
+        Q = np.zeros(15)
+        Q[V_] = self.params.cv_accel_sigma**2 * dt
+        Q[TH_] = self.params.cv_gyro_sigma**2 * dt
+        _, self.P = kf_predict(np.zeros(15), self.P, F, np.diag(Q))
+
+    def predict(self, imu: ImuSamples, t: float, max_imu_gap: float = 0.05) -> Prediction:
+        """Propagate to time ``t`` with the IMU samples of the interval (``self.t < t_i <= t``)."""
+        if self.t is None:
+            raise FusionError("PoseEkf.predict called before initialize")
+        if t <= self.t:
+            raise FusionError(f"predict to t={t:.6f} s is not after the filter time {self.t:.6f} s")
+        cv = False
+        if self.use_imu and len(imu):
+            t_prev = self.t
+            for ti, g, a in zip(imu.t, imu.gyro, imu.accel):
+                if ti <= t_prev:
+                    continue
+                dt = ti - t_prev
+                if dt > max_imu_gap:
+                    log.warning("IMU gap of %.3f s before t=%.3f s: constant-velocity prediction", dt, ti)
+                    self._cv_step(dt)
+                    cv = True
+                else:
+                    self._imu_step(dt, g, a)
+                t_prev = ti
+            if t > t_prev:
+                tail = t - t_prev
+                if tail > max_imu_gap:
+                    log.warning("IMU gap of %.3f s before t=%.3f s: constant-velocity prediction", tail, t)
+                    self._cv_step(tail)
+                    cv = True
+                else:  # hold the last sample over the short tail
+                    self._imu_step(tail, imu.gyro[-1], imu.accel[-1])
+        else:
+            if self.use_imu:
+                log.warning("no IMU samples in (%.3f, %.3f] s: constant-velocity prediction", self.t, t)
+            self._cv_step(t - self.t)
+            cv = True
+        self.t = float(t)
+        return Prediction(self.T_world_imu, self.pose_covariance(), cv)
+
+    # ---------------------------------------------------------------- update
+    def update(self, T_world_imu_meas: np.ndarray, R_meas: np.ndarray) -> UpdateOutcome:
+        """Fuse a pose measurement with covariance ``R_meas`` (6x6 over [dp world, dtheta imu])."""
+        if self.t is None:
+            raise FusionError("PoseEkf.update called before initialize")
+        if T_world_imu_meas.shape != (4, 4) or not np.all(np.isfinite(T_world_imu_meas)):
+            raise FusionError("pose measurement must be a finite 4x4 matrix")
+        z = np.r_[T_world_imu_meas[:3, 3] - self.p, se3.so3_log(self.R.T @ T_world_imu_meas[:3, :3])]
+        S = _H @ self.P @ _H.T + R_meas
+        nis = float(z @ np.linalg.solve(S, z))
+        if nis > self.gate:
+            self._rejections += 1
+            if self._rejections <= self.params.max_consecutive_rejections:
+                return UpdateOutcome(False, nis, self.gate, False, self.T_world_imu)
+            log.warning(
+                "%d consecutive odometry updates failed the NIS gate (last %.1f > %.1f): re-anchoring on odometry",
+                self._rejections, nis, self.gate,
+            )
+            self._reanchor(T_world_imu_meas, R_meas)
+            return UpdateOutcome(True, nis, self.gate, True, self.T_world_imu)
+        self._rejections = 0
+        dx, self.P = kf_update(np.zeros(15), self.P, z, R_meas, _H)
+        self._inject(dx)
+        self._track_rate()
+        return UpdateOutcome(True, nis, self.gate, False, self.T_world_imu)
+
+    def _inject(self, dx: np.ndarray) -> None:
+        self.p = self.p + dx[P_]
+        self.v = self.v + dx[V_]
+        self.R = self.R @ se3.so3_exp(dx[TH_])
+        self.ba = self.ba + dx[BA_]
+        self.bg = self.bg + dx[BG_]
+        # Reset Jacobian of the right-perturbation error is I - 0.5*skew(dtheta); negligible.
+
+    def _reanchor(self, T_world_imu: np.ndarray, R_meas: np.ndarray) -> None:
+        self.p = T_world_imu[:3, 3].copy()
+        self.R = T_world_imu[:3, :3].copy()
+        idx = np.r_[0:3, 6:9]
+        self.P[idx, :] = 0.0
+        self.P[:, idx] = 0.0
+        self.P[np.ix_(idx, idx)] = R_meas
+        self.P[V_, V_] += np.eye(3) * 1.0
+        self._rejections = 0
+        self._track_rate()
+
+    def _track_rate(self) -> None:
+        """Without IMU, the angular rate of the constant-velocity model comes from the poses."""
+        if not self.use_imu and self._t_prev_update is not None and self.t > self._t_prev_update:
+            dt = self.t - self._t_prev_update
+            self.omega = se3.so3_log(self._R_prev_update.T @ self.R) / dt
+        self._R_prev_update, self._t_prev_update = self.R.copy(), self.t
+
+
+def static_alignment(imu: ImuSamples, gravity_m_s2: float = GRAVITY_M_S2) -> tuple[np.ndarray, np.ndarray] | None:
+    """Roll/pitch (``R_world_imu`` with yaw 0) and gyro bias from a static IMU window.
+
+    Returns None when the window does not look static (mean specific force far from g, or the
+    gyro is turning), in which case the caller assumes a level start.
+    """
+    if len(imu) < 10:
+        return None
+    f = imu.accel.mean(axis=0)
+    if abs(np.linalg.norm(f) - gravity_m_s2) > 0.3 or np.linalg.norm(imu.gyro.mean(axis=0)) > 0.05:
+        return None
+    if np.max(np.std(imu.accel, axis=0)) > 0.5:
+        return None
+    up_imu = f / np.linalg.norm(f)  # at rest the specific force points up
+    # Smallest rotation taking up_imu to world +z.
+    z = np.array([0.0, 0.0, 1.0])
+    axis = np.cross(up_imu, z)
+    s, c = np.linalg.norm(axis), float(up_imu @ z)
+    rotvec = np.zeros(3) if s < 1e-12 else axis / s * np.arctan2(s, c)
+    return se3.so3_exp(rotvec), imu.gyro.mean(axis=0)
