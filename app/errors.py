@@ -13,3 +13,11 @@ class DatasetError(FlockmapError):
 
 class TrajectoryFileError(FlockmapError):
     """A trajectory file (TUM, KITTI, Redwood log) is missing or malformed."""
+
+
+class EvaluationError(FlockmapError):
+    """Two trajectories cannot be compared (too few associated poses, bad delta, degenerate alignment)."""
+
+
+class RenderError(FlockmapError):
+    """A snapshot could not be rendered (empty map, bad view, no off-screen backend)."""

@@ -1,0 +1,60 @@
+# flockmap: `make demo` and `make test` install whatever is missing, then run.
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed-stamp
+# Open3D needs libusb/libgomp/libgl/libegl; headless rendering (pyvista via EGL, Open3D's
+# OffscreenRenderer via Vulkan/lavapipe) needs Mesa's DRI and Vulkan drivers.
+SYSLIBS := libusb-1.0-0 libgomp1 libgl1 libegl1 libgl1-mesa-dri libvulkan1 mesa-vulkan-drivers
+
+.PHONY: all demo test bench install syslibs clean
+
+all: test
+
+syslibs:
+	@missing=""; \
+	if command -v dpkg-query >/dev/null 2>&1; then \
+	  for p in $(SYSLIBS); do \
+	    dpkg-query -W -f='$${Status}' $$p 2>/dev/null | grep -q "ok installed" || missing="$$missing $$p"; \
+	  done; \
+	  $(PYTHON) -c "import ensurepip" 2>/dev/null || missing="$$missing python3-venv"; \
+	else \
+	  echo "note: not a Debian system; make sure these are installed: $(SYSLIBS)"; \
+	fi; \
+	if [ -n "$$missing" ]; then \
+	  if [ "$$(id -u)" = "0" ]; then \
+	    echo "installing system libraries:$$missing"; \
+	    DEBIAN_FRONTEND=noninteractive apt-get update -qq && \
+	    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $$missing >/dev/null || exit 1; \
+	  else \
+	    echo "missing system libraries. Run:"; \
+	    echo "  sudo apt-get install -y$$missing"; \
+	    exit 1; \
+	  fi; \
+	fi
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[test]'
+	touch $(STAMP)
+
+install: syslibs $(STAMP)
+
+demo: install
+	$(VENV)/bin/flockmap demo --out results/demo
+
+test: install
+	$(PY) -m pytest -q
+
+# Heavy comparisons, not part of the test suite: the 100 m world and the real KITTI scans.
+DATA ?= ../shared/data
+bench: install
+	$(VENV)/bin/flockmap simulate --size 100 --seed 1 --out results/bench/sim100
+	$(VENV)/bin/flockmap compare results/bench/sim100 --out results/bench/compare100
+	@if [ -d $(DATA)/kitti_odometry_00_scans_1-10 ]; then \
+	  $(VENV)/bin/flockmap compare $(DATA)/kitti_odometry_00_scans_1-10 --format kitti --out results/bench/kitti; \
+	else echo "skipping KITTI: $(DATA)/kitti_odometry_00_scans_1-10 not found"; fi
+
+clean:
+	rm -rf $(VENV) results build *.egg-info

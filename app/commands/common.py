@@ -1,0 +1,41 @@
+"""Flags shared by every command that reads a dataset, and their mapping onto the config tree."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from app.config import FlockmapConfig, load_config
+from app.datasets.registry import FORMATS
+
+
+def add_dataset_args(p: argparse.ArgumentParser, data: bool = True) -> None:
+    if data:
+        p.add_argument("data", metavar="DATA", type=Path, help="dataset folder")
+    p.add_argument("--format", choices=["auto", *FORMATS], default=None, help="dataset format (default: auto)")
+    p.add_argument("--config", type=Path, default=None, metavar="C.yaml", help="config file merged over the defaults")
+    p.add_argument("--skip-bad-frames", action="store_true", help="skip unreadable scans with a warning each")
+    p.add_argument("--allow-imu-gaps", action="store_true",
+                   help="accept IMU gaps (predicted through with constant velocity)")
+
+
+def add_progress_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def dataset_overrides(args: argparse.Namespace) -> dict:
+    ds: dict = {}
+    if getattr(args, "format", None) is not None:
+        ds["format"] = args.format
+    if getattr(args, "skip_bad_frames", False):
+        ds["skip_bad_frames"] = True
+    if getattr(args, "allow_imu_gaps", False):
+        ds["allow_imu_gaps"] = True
+    return {"dataset": ds} if ds else {}
+
+
+def config_from_args(args: argparse.Namespace, extra: dict | None = None) -> FlockmapConfig:
+    overrides = dataset_overrides(args)
+    for key, value in (extra or {}).items():
+        overrides.setdefault(key, {}).update(value)
+    return load_config(getattr(args, "config", None), overrides)

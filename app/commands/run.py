@@ -1,0 +1,34 @@
+"""``flockmap run DATA --out DIR``: odometry + fusion + map on one dataset."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from app.commands.common import add_dataset_args, add_progress_arg, config_from_args
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("run", help="map a dataset: EKF-fused scan-to-map odometry, voxel map, report",
+                              description=__doc__.splitlines()[0])
+    add_dataset_args(p)
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="results folder")
+    p.add_argument("--no-snapshot", action="store_true", help="skip rendering snapshot.png")
+    add_progress_arg(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from app.datasets.registry import open_dataset
+    from app.outputs import write_run
+    from app.pipeline import run_lidar
+
+    cfg = config_from_args(args)
+    dataset = open_dataset(args.data, cfg.dataset)
+    result = run_lidar(dataset, cfg, progress=not args.no_progress)
+    report = write_run(args.out, result, cfg, dataset.info.name, snapshot=not args.no_snapshot)
+    line = f"{report['frames']} frames at {report['fps']:.1f} fps, map {report['map']['points']} points"
+    if "ate" in report:
+        line += f", ATE {report['ate']['rmse']:.3f} m, RPE {report['rpe']['trans_rmse']:.4f} m"
+    print(f"{line} -> {args.out}")
+    return 0

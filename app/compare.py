@@ -1,0 +1,118 @@
+"""flockmap and kiss-icp on the same frames, in one process, side by side."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from app.baseline_kiss import run_kiss_icp
+from app.config import FlockmapConfig
+from app.datasets.registry import open_dataset
+from app.evaluation import evaluate
+from app.io_utils import atomic_path, atomic_write_json, atomic_write_text
+from app.outputs import evaluate_against_gt, write_run
+from app.pipeline import run_lidar
+from app.trajectory_io import Trajectory, write_tum
+
+log = logging.getLogger(__name__)
+SYSTEMS = ("flockmap", "kiss-icp")
+
+
+def _system_entry(traj: Trajectory, busy_s: float, gt: Trajectory | None, cfg: FlockmapConfig) -> dict:
+    ev = evaluate_against_gt(gt, traj, cfg)
+    return {
+        "ate_rmse_m": ev.ate.rmse if ev else None,
+        "rpe_trans_rmse_m": ev.rpe_trans_rmse if ev else None,
+        "rpe_rot_rmse_deg": ev.rpe_rot_rmse_deg if ev else None,
+        "fps": len(traj) / busy_s if busy_s > 0 else None,
+        "frames": len(traj),
+        "runtime_s": busy_s,
+    }
+
+
+def compare(data: str | Path, cfg: FlockmapConfig, out_dir: str | Path, progress: bool = True) -> dict:
+    """Run both systems on ``data``; write flockmap's run files plus compare.{json,md} and trajectories.png."""
+    out_dir = Path(out_dir)
+    dataset = open_dataset(data, cfg.dataset)
+    result = run_lidar(dataset, cfg, progress=progress)
+    report = write_run(out_dir, result, cfg, dataset.info.name)
+    kiss_traj, kiss_busy = run_kiss_icp(open_dataset(data, cfg.dataset), progress=progress)
+    write_tum(out_dir / "kiss_icp_tum.txt", kiss_traj)
+    gt = result.gt
+    systems = {
+        "flockmap": _system_entry(result.trajectory, result.runtime_s, gt, cfg),
+        "kiss-icp": _system_entry(kiss_traj, kiss_busy, gt, cfg),
+    }
+    fps_f, fps_k = systems["flockmap"]["fps"], systems["kiss-icp"]["fps"]
+    summary = {
+        "dataset": dataset.info.name,
+        "format": dataset.info.format,
+        "has_ground_truth": gt is not None,
+        "systems": systems,
+        "fps_ratio_flockmap_over_kiss": fps_f / fps_k if fps_f and fps_k else None,
+        "flockmap_report": report,
+    }
+    atomic_write_json(out_dir / "compare.json", summary)
+    atomic_write_text(out_dir / "compare.md", compare_markdown(summary))
+    plot_trajectories(out_dir / "trajectories.png", {"flockmap": result.trajectory, "kiss-icp": kiss_traj}, gt,
+                      cfg.evaluation.max_time_diff)
+    return summary
+
+
+def _fmt(x, spec: str) -> str:
+    return "n/a" if x is None else format(x, spec)
+
+
+def compare_markdown(summary: dict) -> str:
+    rows = [
+        f"# flockmap vs kiss-icp on `{summary['dataset']}`",
+        "",
+        "| system | frames | ATE RMSE [m] | RPE trans RMSE [m] | RPE rot RMSE [deg] | fps |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name in SYSTEMS:
+        s = summary["systems"][name]
+        rows.append(
+            f"| {name} | {s['frames']} | {_fmt(s['ate_rmse_m'], '.3f')} | {_fmt(s['rpe_trans_rmse_m'], '.4f')} "
+            f"| {_fmt(s['rpe_rot_rmse_deg'], '.3f')} | {_fmt(s['fps'], '.1f')} |"
+        )
+    ratio = summary.get("fps_ratio_flockmap_over_kiss")
+    rows += ["", f"Throughput ratio flockmap / kiss-icp: {_fmt(ratio, '.2f')} (same process, loading excluded)."]
+    if not summary["has_ground_truth"]:
+        rows.append("No ground truth: accuracy columns are n/a.")
+    else:
+        rows.append("ATE after SE(3) Umeyama alignment; RPE at a delta of 1 frame (evo's definitions).")
+    return "\n".join(rows) + "\n"
+
+
+def plot_trajectories(path: Path, estimates: dict[str, Trajectory], gt: Trajectory | None, max_time_diff: float) -> Path:
+    """Top view of each estimate (SE(3)-aligned onto the ground truth, or onto the first estimate)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 7), dpi=120)
+    ref = gt if gt is not None else next(iter(estimates.values()))
+    if gt is not None:
+        ax.plot(gt.positions[:, 0], gt.positions[:, 1], "k-", lw=2.0, label="ground truth")
+    for (name, traj), color in zip(estimates.items(), ["tab:red", "tab:blue", "tab:green"]):
+        T = np.eye(4)
+        if traj is not ref:
+            T = evaluate(ref, traj, align="se3", max_time_diff=max_time_diff).T_ref_est
+        xy = traj.positions @ T[:3, :3].T + T[:3, 3]
+        ax.plot(xy[:, 0], xy[:, 1], "-", color=color, lw=1.2, label=name)
+    ax.plot(*ref.positions[0, :2], "go", ms=8, label="start")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best")
+    ax.set_title("Trajectories, top view" + (" (aligned to ground truth)" if gt is not None else ""))
+    fig.tight_layout()
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp)
+    plt.close(fig)
+    return path

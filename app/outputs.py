@@ -1,0 +1,59 @@
+"""Writing a run's results folder: trajectories, map, snapshot, report, resolved config."""
+
+from __future__ import annotations
+
+import logging
+import math
+from pathlib import Path
+
+from app.config import FlockmapConfig, dump_config
+from app.evaluation import EvalResult, evaluate
+from app.io_utils import atomic_write_json
+from app.pipeline import RunResult
+from app.render import render_map
+from app.trajectory_io import Trajectory, write_kitti, write_tum
+
+log = logging.getLogger(__name__)
+
+
+def evaluate_against_gt(gt: Trajectory | None, est: Trajectory, cfg: FlockmapConfig) -> EvalResult | None:
+    if gt is None or len(gt) < 3:
+        return None
+    return evaluate(gt, est, align="se3", delta=cfg.evaluation.rpe_delta, max_time_diff=cfg.evaluation.max_time_diff)
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def write_run(out_dir: Path, result: RunResult, cfg: FlockmapConfig, dataset_name: str,
+              snapshot: bool = True) -> dict:
+    """Write every file of a ``flockmap run`` into ``out_dir`` and return the report dict."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    dump_config(cfg, out_dir / "config.yaml")
+    write_tum(out_dir / "trajectory_tum.txt", result.trajectory)
+    write_kitti(out_dir / "trajectory_kitti.txt", result.trajectory)
+    map_path = result.voxel_map.write_ply(out_dir / "map.ply")
+    report: dict = {
+        "dataset": dataset_name,
+        "frames": result.frames,
+        "runtime_s": result.runtime_s,
+        "fps": _finite(result.fps),
+        "map": {"points": len(result.voxel_map), "path": str(map_path)},
+        "odometry": {
+            "registered": result.stats.registered,
+            "registration_failures": result.stats.registration_failures,
+            "nis_rejections": result.stats.nis_rejections,
+            "reanchors": result.stats.reanchors,
+            "constant_velocity_predictions": result.stats.constant_velocity_predictions,
+        },
+    }
+    ev = evaluate_against_gt(result.gt, result.trajectory, cfg)
+    if ev is not None:
+        j = ev.to_json()
+        report["ate"], report["rpe"], report["pairs"] = j["ate"], j["rpe"], j["pairs"]
+    if snapshot:
+        render_map(result.voxel_map.points, out_dir / "snapshot.png", result.trajectory.positions, view="top")
+        report["snapshot"] = str(out_dir / "snapshot.png")
+    atomic_write_json(out_dir / "report.json", report)
+    return report

@@ -1,0 +1,157 @@
+"""The error-state EKF against analytic motion: propagation, bias estimation, NIS gate, CV model."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+
+from fusion.ekf import EkfParams, PoseEkf, static_alignment
+from fusion.imu import GRAVITY_M_S2, ImuNoise, ImuSamples
+from registration import se3
+
+RADIUS, OMEGA, RATE = 10.0, 0.5, 200.0  # a 10 m circle at 0.5 rad/s: 5 m/s
+
+
+def circle_state(t: float):
+    """T_world_imu, v_world of a vehicle on a circle, heading along the tangent."""
+    c, s = np.cos(OMEGA * t), np.sin(OMEGA * t)
+    p = RADIUS * np.array([c, s, 0.0])
+    v = RADIUS * OMEGA * np.array([-s, c, 0.0])
+    return se3.from_yaw(OMEGA * t + np.pi / 2, p), v
+
+
+def circle_imu(t0: float, t1: float, ba=np.zeros(3), bg=np.zeros(3)) -> ImuSamples:
+    t = np.arange(np.ceil(t0 * RATE), np.floor(t1 * RATE) + 1) / RATE
+    t = t[t > t0]
+    gyro, accel = [], []
+    for ti in t:
+        T, _ = circle_state(ti)
+        a_world = -RADIUS * OMEGA**2 * np.array([np.cos(OMEGA * ti), np.sin(OMEGA * ti), 0.0])
+        accel.append(T[:3, :3].T @ (a_world - np.array([0, 0, -GRAVITY_M_S2])) + ba)
+        gyro.append(np.array([0.0, 0.0, OMEGA]) + bg)
+    return ImuSamples(t, np.array(gyro).reshape(-1, 3), np.array(accel).reshape(-1, 3))
+
+
+def make_ekf(use_imu=True) -> PoseEkf:
+    return PoseEkf(EkfParams(ImuNoise(), 1.0, 3.0, 0.5, 0.999, 3), use_imu=use_imu)
+
+
+R_MEAS = np.diag([0.01**2] * 3 + [np.radians(0.1) ** 2] * 3)
+
+
+def test_noiseless_imu_propagation_follows_the_circle():
+    ekf = make_ekf()
+    T0, v0 = circle_state(0.0)
+    ekf.initialize(0.0, T0, v_world=v0)
+    for k in range(10):
+        ekf.predict(circle_imu(k * 0.1, (k + 1) * 0.1), (k + 1) * 0.1)
+    trans, rot = se3.pose_error(circle_state(1.0)[0], ekf.T_world_imu)
+    assert trans < 2e-3 and rot < 0.01
+
+
+def test_biases_are_estimated_from_pose_updates():
+    ba, bg = np.array([0.08, -0.05, 0.1]), np.array([0.004, -0.003, 0.005])
+    ekf = make_ekf()
+    T0, v0 = circle_state(0.0)
+    ekf.initialize(0.0, T0, v_world=v0)
+    rng = np.random.default_rng(1)
+    for k in range(300):
+        t = (k + 1) * 0.1
+        ekf.predict(circle_imu(k * 0.1, t, ba, bg), t)
+        T_true, _ = circle_state(t)
+        noise = se3.from_rotvec_translation(rng.normal(0, np.radians(0.05), 3), rng.normal(0, 0.005, 3))
+        assert ekf.update(T_true @ noise, R_MEAS).accepted
+    assert np.linalg.norm(ekf.bg - bg) < 0.3 * np.linalg.norm(bg)
+    assert np.linalg.norm(ekf.ba[:2] - ba[:2]) < 0.5 * np.linalg.norm(ba[:2])
+    trans, _ = se3.pose_error(circle_state(30.0)[0], ekf.T_world_imu)
+    assert trans < 0.01
+
+
+def test_nis_gate_rejects_a_bad_registration_and_keeps_the_state():
+    ekf = make_ekf()
+    T0, v0 = circle_state(0.0)
+    ekf.initialize(0.0, T0, v_world=v0)
+    for k in range(20):
+        t = (k + 1) * 0.1
+        ekf.predict(circle_imu(k * 0.1, t), t)
+        ekf.update(circle_state(t)[0], R_MEAS)
+    t = 2.1
+    ekf.predict(circle_imu(2.0, t), t)
+    before = ekf.T_world_imu
+    bad = circle_state(t)[0] @ se3.make_T(t=[1.0, 0.0, 0.0])
+    outcome = ekf.update(bad, R_MEAS)
+    assert not outcome.accepted and outcome.nis > outcome.gate
+    np.testing.assert_allclose(ekf.T_world_imu, before)
+
+
+def test_repeated_rejections_reanchor_on_odometry():
+    ekf = make_ekf()
+    T0, v0 = circle_state(0.0)
+    ekf.initialize(0.0, T0, v_world=v0)
+    for k in range(10):  # settle on good updates first
+        t = (k + 1) * 0.1
+        ekf.predict(circle_imu(k * 0.1, t), t)
+        ekf.update(circle_state(t)[0], R_MEAS)
+    shift = se3.make_T(t=[2.0, 0.0, 0.0])
+    outcomes = []
+    for k in range(10, 14):
+        t = (k + 1) * 0.1
+        ekf.predict(circle_imu(k * 0.1, t), t)
+        outcomes.append(ekf.update(shift @ circle_state(t)[0], R_MEAS))
+    assert [o.accepted for o in outcomes] == [False, False, False, True] and outcomes[-1].reanchored
+    assert se3.pose_error(shift @ circle_state(1.4)[0], ekf.T_world_imu)[0] < 1e-6
+
+
+def test_constant_velocity_model_without_imu_tracks_straight_motion():
+    ekf = make_ekf(use_imu=False)
+    v = np.array([4.0, 1.0, 0.0])
+    ekf.initialize(0.0, np.eye(4))
+    errors = []
+    for k in range(1, 31):
+        t = k * 0.1
+        pred = ekf.predict(ImuSamples.empty(), t)
+        assert pred.constant_velocity
+        errors.append(np.linalg.norm(pred.T_world_imu[:3, 3] - v * t))
+        ekf.update(se3.make_T(t=v * t), R_MEAS)
+    assert errors[-1] < 0.02 and errors[0] > 0.3  # starts ignorant of v, learns it
+
+
+def test_imu_gap_is_bridged_with_constant_velocity_and_logged(caplog):
+    ekf = make_ekf()
+    T0, v0 = circle_state(0.0)
+    ekf.initialize(0.0, T0, v_world=v0)
+    imu = circle_imu(0.0, 0.3)
+    keep = (imu.t <= 0.1) | (imu.t > 0.25)  # a 150 ms hole
+    gappy = ImuSamples(imu.t[keep], imu.gyro[keep], imu.accel[keep])
+    with caplog.at_level(logging.WARNING):
+        pred = ekf.predict(gappy, 0.3, max_imu_gap=0.05)
+    assert pred.constant_velocity
+    assert any("IMU gap" in r.message for r in caplog.records)
+    assert se3.pose_error(circle_state(0.3)[0], pred.T_world_imu)[0] < 0.1
+
+
+def test_static_alignment_recovers_roll_pitch_and_gyro_bias():
+    R_true = se3.so3_exp([0.05, -0.03, 0.7])
+    n = 200
+    f = R_true.T @ np.array([0, 0, GRAVITY_M_S2])
+    bg = np.array([0.002, -0.001, 0.003])
+    rng = np.random.default_rng(0)
+    imu = ImuSamples(np.arange(n) / RATE, bg + rng.normal(0, 1e-3, (n, 3)), f + rng.normal(0, 0.02, (n, 3)))
+    R_est, bg_est = static_alignment(imu)
+    up_est, up_true = R_est.T @ [0, 0, 1], R_true.T @ [0, 0, 1]
+    assert np.degrees(np.arccos(np.clip(up_est @ up_true, -1, 1))) < 0.1
+    np.testing.assert_allclose(bg_est, bg, atol=3e-4)
+    moving = ImuSamples(imu.t, imu.gyro, imu.accel + [3.0, 0, 0])
+    assert static_alignment(moving) is None
+
+
+@pytest.mark.parametrize("bad", [np.full((4, 4), np.nan), np.eye(3)])
+def test_update_rejects_malformed_measurements(bad):
+    from fusion.errors import FusionError
+
+    ekf = make_ekf()
+    ekf.initialize(0.0, np.eye(4))
+    with pytest.raises(FusionError):
+        ekf.update(bad, R_MEAS)
