@@ -1,0 +1,56 @@
+"""Dataset formats by name (``--format`` / ``dataset.format``), detection, and the one opener.
+
+The registry is explicit: a new loader is one import and one line in :data:`FORMATS`. A loader is a
+class taking ``(path, DatasetConfig)`` whose instances satisfy :class:`app.datasets.base.Dataset`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from app.config import DatasetConfig, build_config
+from app.datasets.base import Dataset
+from app.datasets.generic import GenericDataset, require_folder, scan_folder
+from app.datasets.kitti import KittiDataset
+from app.datasets.sim import SimDataset, read_meta
+from app.errors import DatasetError
+from registration.cloud_io import CLOUD_EXTENSIONS
+
+FORMATS: dict[str, type] = {
+    "flockmap-sim": SimDataset,
+    "kitti": KittiDataset,
+    "generic": GenericDataset,
+}
+
+
+def detect_format(path: str | Path) -> str:
+    """The format of the dataset folder at ``path`` (for ``--format auto``)."""
+    path = require_folder(path)
+    meta = path / "meta.yaml"
+    if meta.is_file():
+        fmt = read_meta(meta).get("format")
+        if fmt == "flockmap-sim":
+            return "flockmap-sim"
+        if fmt in FORMATS:
+            return str(fmt)
+        raise DatasetError(f"{meta}: unknown dataset format {fmt!r} (known: {', '.join(FORMATS)})")
+    if (path / "velodyne").is_dir() or (path / "sequences").is_dir():
+        return "kitti"
+    if scan_folder(path) is not None:
+        return "generic"
+    raise DatasetError(
+        f"cannot detect the dataset format of {path}: no meta.yaml, no velodyne/ or sequences/ folder "
+        f"and no point-cloud files ({', '.join(CLOUD_EXTENSIONS)}) here or in scans/; pass --format"
+    )
+
+
+def open_dataset(path: str | Path, cfg: DatasetConfig | None = None) -> Dataset:
+    """Open the dataset at ``path`` with ``cfg`` (defaults when None); ``cfg.format`` may be ``auto``."""
+    cfg = cfg if cfg is not None else build_config().dataset
+    path = require_folder(path)
+    fmt = detect_format(path) if cfg.format == "auto" else cfg.format
+    try:
+        loader = FORMATS[fmt]
+    except KeyError:
+        raise DatasetError(f"unknown dataset format {fmt!r} (known: auto, {', '.join(FORMATS)})") from None
+    return loader(path, cfg)

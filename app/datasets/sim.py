@@ -1,0 +1,126 @@
+"""The ``flockmap-sim`` format, written by ``flockmap simulate``.
+
+Layout::
+
+    DATA/
+      meta.yaml          format: flockmap-sim; T_imu_lidar: 4x4 nested list;
+                         imu: {accel_noise_density, gyro_noise_density, accel_bias_random_walk,
+                               gyro_bias_random_walk, rate_hz}
+      scans/000000.bin   KITTI-style float32 x, y, z, intensity, in the LiDAR frame
+      times.txt          one scan time (s) a line; line k belongs to scans/<k>.bin
+      imu.csv            EuRoC layout, ns
+      groundtruth.txt    TUM "t tx ty tz qx qy qz qw" of T_world_lidar, one per scan, '#' header
+
+The sensor is the LiDAR: ``DatasetInfo.T_imu_sensor`` is ``T_imu_lidar``. Frame index = the
+integer file stem (so a missing scan leaves the others' times right).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from app.config import DatasetConfig
+from app.datasets.base import DatasetInfo
+from app.datasets.generic import ScanSequence, check_rigid, gt_for_scans, load_imu, read_times, read_tum, require_folder
+from app.errors import DatasetError
+from fusion.imu import ImuNoise
+
+log = logging.getLogger(__name__)
+
+FORMAT = "flockmap-sim"
+_NOISE_KEYS = ("accel_noise_density", "gyro_noise_density", "accel_bias_random_walk", "gyro_bias_random_walk")
+
+
+def read_meta(path: Path) -> dict:
+    if not path.is_file():
+        raise DatasetError(f"{path}: no such file (a flockmap-sim dataset starts with meta.yaml)")
+    try:
+        meta = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise DatasetError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DatasetError(f"{path}: cannot read ({exc})") from None
+    if not isinstance(meta, dict):
+        raise DatasetError(f"{path}: must hold a mapping")
+    return meta
+
+
+def _number(section: dict, key: str, path: Path, where: str) -> float:
+    if key not in section:
+        raise DatasetError(f"{path}: missing key {where}{key}")
+    try:
+        v = float(section[key])
+    except (TypeError, ValueError):
+        raise DatasetError(f"{path}: {where}{key} must be a number, got {section[key]!r}") from None
+    if not math.isfinite(v) or v < 0:
+        raise DatasetError(f"{path}: {where}{key} must be a finite number >= 0, got {v}")
+    return v
+
+
+class SimDataset(ScanSequence):
+    def __init__(self, root: str | Path, cfg: DatasetConfig):
+        root = require_folder(root)
+        meta_path = root / "meta.yaml"
+        meta = read_meta(meta_path)
+        if meta.get("format") != FORMAT:
+            raise DatasetError(f"{meta_path}: format is {meta.get('format')!r}, expected {FORMAT!r}")
+        if "T_imu_lidar" not in meta:
+            raise DatasetError(f"{meta_path}: missing key T_imu_lidar")
+        try:
+            T_imu_lidar = np.array(meta["T_imu_lidar"], dtype=np.float64)
+        except (TypeError, ValueError):
+            raise DatasetError(f"{meta_path}: T_imu_lidar must be a 4x4 nested list of numbers") from None
+        T_imu_lidar = check_rigid(T_imu_lidar, f"{meta_path}: T_imu_lidar")
+        imu_meta = meta.get("imu")
+        if not isinstance(imu_meta, dict):
+            raise DatasetError(f"{meta_path}: missing section imu")
+        noise = ImuNoise(**{k: _number(imu_meta, k, meta_path, "imu.") for k in _NOISE_KEYS})
+        rate_hz = _number(imu_meta, "rate_hz", meta_path, "imu.")
+
+        scan_dir = root / "scans"
+        if not scan_dir.is_dir():
+            raise DatasetError(f"{scan_dir}: no such folder")
+        scans = [p for p in scan_dir.iterdir() if p.suffix.lower() == ".bin" and not p.name.startswith(".")]
+        if not scans:
+            raise DatasetError(f"{scan_dir}: no .bin scans")
+        bad = [p.name for p in scans if not (p.stem.isascii() and p.stem.isdigit())]
+        if bad:
+            raise DatasetError(f"{scan_dir}: scan file {bad[0]} is not named by its index (000000.bin, ...)")
+        scans.sort(key=lambda p: int(p.stem))
+        stems = [int(p.stem) for p in scans]
+
+        times_path = root / "times.txt"
+        all_t = read_times(times_path)
+        if stems[-1] >= len(all_t):
+            raise DatasetError(
+                f"{times_path}: {len(all_t)} timestamps, but scans go up to {scans[-1].name} (needs {stems[-1] + 1})"
+            )
+        t = all_t[stems]
+
+        gt_poses = None
+        gt_path = root / "groundtruth.txt"
+        if gt_path.exists():
+            t_gt, T_gt = read_tum(gt_path)
+            gt_poses = gt_for_scans(t, t_gt, T_gt, gt_path)
+        else:
+            log.warning("%s: no groundtruth.txt", root)
+
+        imu, gaps = None, []
+        imu_path = root / "imu.csv"
+        if imu_path.exists():
+            imu, gaps = load_imu(imu_path, cfg, t)
+            if len(imu) > 1 and rate_hz > 0:
+                measured = 1.0 / float(np.median(np.diff(imu.t)))
+                if abs(measured - rate_hz) > 0.1 * rate_hz:
+                    log.warning("%s: IMU runs at %.1f Hz, meta.yaml says %.1f Hz", imu_path, measured, rate_hz)
+
+        info = DatasetInfo(
+            name=root.name, format=FORMAT, root=root, timestamps=t, gt_poses=gt_poses,
+            imu=imu, T_imu_sensor=T_imu_lidar, imu_noise=noise, imu_gaps=gaps,
+        )
+        super().__init__(info, scans, stems, cfg.skip_bad_frames)

@@ -1,0 +1,286 @@
+"""Bad input through the CLI: exit code 1, exactly one ``flockmap: error:`` line naming the file and
+the problem, no traceback. ``--skip-bad-frames`` / ``--allow-imu-gaps`` turn some into warnings."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+import app.cli as cli
+
+
+@pytest.fixture
+def run_cli(monkeypatch):
+    """``flockmap`` main with only the inspect command registered (others are built elsewhere)."""
+    monkeypatch.setattr(cli, "COMMANDS", ["inspect"])
+    return cli.main
+
+
+def _bin(path: Path, n: int = 100, seed: int = 0) -> np.ndarray:
+    arr = np.random.default_rng(seed).uniform(-10, 10, (n, 4)).astype(np.float32)
+    arr.tofile(path)
+    return arr
+
+
+def _imu_lines(t_ns) -> list[str]:
+    return ["#timestamp [ns],w_x,w_y,w_z,a_x,a_y,a_z"] + [f"{int(t)},0.0,0.0,0.01,0.0,0.0,9.81" for t in t_ns]
+
+
+def make_sim(root: Path, n: int = 4) -> Path:
+    """A minimal valid flockmap-sim folder: n scans at 10 Hz from t=0.05 s, 200 Hz IMU."""
+    (root / "scans").mkdir(parents=True)
+    t = 0.05 + 0.1 * np.arange(n)
+    for k in range(n):
+        _bin(root / "scans" / f"{k:06d}.bin", seed=k)
+    (root / "times.txt").write_text("".join(f"{x:.6f}\n" for x in t))
+    (root / "imu.csv").write_text("\n".join(_imu_lines(np.arange(0, int((t[-1] + 0.05) * 1e9), 5_000_000))) + "\n")
+    gt = ["# timestamp tx ty tz qx qy qz qw"] + [f"{x:.6f} {x:.3f} 0 0 0 0 0 1" for x in t]
+    (root / "groundtruth.txt").write_text("\n".join(gt) + "\n")
+    meta = {
+        "format": "flockmap-sim",
+        "T_imu_lidar": np.eye(4).tolist(),
+        "imu": {"accel_noise_density": 2e-3, "gyro_noise_density": 2.4e-4,
+                "accel_bias_random_walk": 3e-4, "gyro_bias_random_walk": 2e-5, "rate_hz": 200.0},
+    }
+    (root / "meta.yaml").write_text(yaml.safe_dump(meta))
+    return root
+
+
+def one_error_line(capsys, rc: int, *needles: str) -> str:
+    err = capsys.readouterr().err
+    assert rc == 1, err
+    assert "Traceback" not in err
+    lines = err.splitlines()
+    assert len(lines) == 1, err
+    line = lines[0]
+    assert line.startswith("flockmap: error: "), line
+    for needle in needles:
+        assert needle in line, f"{needle!r} not in {line!r}"
+    return line
+
+
+# --------------------------------------------------------------------------- scans
+
+
+def test_bin_not_multiple_of_16(tmp_path, run_cli, capsys):
+    root = make_sim(tmp_path / "sim")
+    bad = root / "scans" / "000002.bin"
+    bad.write_bytes(bad.read_bytes()[:-5])
+    rc = run_cli(["inspect", str(root)])
+    one_error_line(capsys, rc, str(bad), f"size {100 * 16 - 5} bytes is not a multiple of 16")
+
+
+def test_empty_bin(tmp_path, run_cli, capsys):
+    root = make_sim(tmp_path / "sim")
+    bad = root / "scans" / "000001.bin"
+    bad.write_bytes(b"")
+    one_error_line(capsys, run_cli(["inspect", str(root)]), str(bad), "empty")
+
+
+def test_empty_cloud_npy(tmp_path, run_cli, capsys):
+    root = tmp_path / "g"
+    root.mkdir()
+    np.save(root / "a.npy", np.ones((10, 3)))
+    np.save(root / "b.npy", np.zeros((0, 3)))
+    one_error_line(capsys, run_cli(["inspect", str(root)]), str(root / "b.npy"), "empty point cloud (0 points)")
+
+
+def test_nan_points(tmp_path, run_cli, capsys):
+    root = tmp_path / "g"
+    root.mkdir()
+    arr = np.ones((50, 3))
+    arr[[3, 7], 2] = np.nan
+    np.save(root / "a.npy", np.ones((10, 3)))
+    np.save(root / "b.npy", arr)
+    one_error_line(capsys, run_cli(["inspect", str(root)]), str(root / "b.npy"), "2 of 50 points have NaN or inf")
+
+
+def test_inf_points_in_bin(tmp_path, run_cli, capsys):
+    root = make_sim(tmp_path / "sim")
+    bad = root / "scans" / "000003.bin"
+    arr = _bin(bad)
+    arr[[1, 2, 3], 0] = np.inf
+    arr.tofile(bad)
+    one_error_line(capsys, run_cli(["inspect", str(root)]), str(bad), "3 of 100 points have NaN or inf")
+
+
+def test_bad_ply(tmp_path, run_cli, capfd):
+    root = tmp_path / "g"
+    root.mkdir()
+    (root / "a.ply").write_text("ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\n"
+                                "property float y\nproperty float z\nend_header\n")
+    rc = run_cli(["inspect", str(root)])
+    err = capfd.readouterr().err  # capfd: Open3D's own C++ warnings must be silenced too
+    assert rc == 1 and len(err.splitlines()) == 1 and str(root / "a.ply") in err and "no points" in err
+
+
+def test_skip_bad_frames_turns_bad_scans_into_warnings(tmp_path, run_cli, capsys, caplog):
+    root = make_sim(tmp_path / "sim", n=5)
+    (root / "scans" / "000001.bin").write_bytes(b"\0" * 33)
+    arr = _bin(root / "scans" / "000003.bin")
+    arr[0, 1] = np.nan
+    arr.tofile(root / "scans" / "000003.bin")
+    with caplog.at_level(logging.WARNING):
+        rc = run_cli(["inspect", str(root), "--skip-bad-frames"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert "frames        3 (2 of 5 scans skipped)" in out
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warnings) == 2
+    assert "000001.bin" in warnings[0] and "not a multiple of 16" in warnings[0]
+    assert "000003.bin" in warnings[1] and "NaN or inf" in warnings[1]
+
+
+def test_skip_bad_frames_from_config_file(tmp_path, run_cli, capsys):
+    root = make_sim(tmp_path / "sim")
+    (root / "scans" / "000000.bin").write_bytes(b"")
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("dataset:\n  skip_bad_frames: true\n")
+    assert run_cli(["inspect", str(root), "--config", str(cfg)]) == 0
+    assert "1 of 4 scans skipped" in capsys.readouterr().out
+
+
+# --------------------------------------------------------------------------- folders and formats
+
+
+def test_missing_folder(tmp_path, run_cli, capsys):
+    missing = tmp_path / "nope"
+    one_error_line(capsys, run_cli(["inspect", str(missing)]), f"{missing}: no such folder")
+
+
+def test_undetectable_format(tmp_path, run_cli, capsys):
+    root = tmp_path / "d"
+    root.mkdir()
+    (root / "notes.txt").write_text("hello")
+    one_error_line(capsys, run_cli(["inspect", str(root)]), f"cannot detect the dataset format of {root}")
+
+
+def test_unknown_meta_format(tmp_path, run_cli, capsys):
+    root = make_sim(tmp_path / "sim")
+    (root / "meta.yaml").write_text("format: rosbag\n")
+    one_error_line(capsys, run_cli(["inspect", str(root)]), "meta.yaml", "unknown dataset format 'rosbag'")
+
+
+def test_meta_missing_key(tmp_path, run_cli, capsys):
+    root = make_sim(tmp_path / "sim")
+    meta = yaml.safe_load((root / "meta.yaml").read_text())
+    del meta["imu"]["gyro_noise_density"]
+    (root / "meta.yaml").write_text(yaml.safe_dump(meta))
+    one_error_line(capsys, run_cli(["inspect", str(root)]), "meta.yaml", "missing key imu.gyro_noise_density")
+
+
+def test_kitti_several_sequences(tmp_path, run_cli, capsys):
+    for seq in ("00", "05"):
+        (tmp_path / "k" / "sequences" / seq / "velodyne").mkdir(parents=True)
+    one_error_line(capsys, run_cli(["inspect", str(tmp_path / "k")]), "00, 05", "dataset.kitti_sequence")
+
+
+# --------------------------------------------------------------------------- timestamps
+
+
+def test_unsorted_times_txt(tmp_path, run_cli, capsys):
+    root = make_sim(tmp_path / "sim")
+    (root / "times.txt").write_text("0.05\n0.15\n0.10\n0.35\n")
+    one_error_line(capsys, run_cli(["inspect", str(root)]), str(root / "times.txt"), "line 3", "strictly increasing")
+
+
+def test_duplicate_times_txt(tmp_path, run_cli, capsys):
+    root = make_sim(tmp_path / "sim")
+    (root / "times.txt").write_text("0.05\n0.15\n0.25\n0.25\n")
+    one_error_line(capsys, run_cli(["inspect", str(root)]), str(root / "times.txt"), "line 4", "duplicate")
+
+
+def test_times_txt_too_short(tmp_path, run_cli, capsys):
+    root = make_sim(tmp_path / "sim")
+    (root / "times.txt").write_text("0.05\n0.15\n")
+    one_error_line(capsys, run_cli(["inspect", str(root)]), str(root / "times.txt"), "2 timestamps", "000003.bin")
+
+
+def test_unsorted_groundtruth(tmp_path, run_cli, capsys):
+    root = tmp_path / "g"
+    root.mkdir()
+    for k in range(3):
+        np.save(root / f"{k}.npy", np.ones((5, 3)))
+    (root / "groundtruth.txt").write_text("# t x y z qx qy qz qw\n1 0 0 0 0 0 0 1\n0.5 0 0 0 0 0 0 1\n2 0 0 0 0 0 0 1\n")
+    one_error_line(capsys, run_cli(["inspect", str(root)]), str(root / "groundtruth.txt"), "line 3", "strictly increasing")
+
+
+def test_unsorted_imu_csv(tmp_path, run_cli, capsys):
+    root = make_sim(tmp_path / "sim")
+    lines = (root / "imu.csv").read_text().splitlines()
+    lines[10], lines[11] = lines[11], lines[10]
+    (root / "imu.csv").write_text("\n".join(lines) + "\n")
+    one_error_line(capsys, run_cli(["inspect", str(root)]), str(root / "imu.csv"), "line 12", "goes backwards")
+
+
+def test_duplicate_imu_timestamp(tmp_path, run_cli, capsys):
+    root = make_sim(tmp_path / "sim")
+    lines = (root / "imu.csv").read_text().splitlines()
+    lines[6] = lines[5]
+    (root / "imu.csv").write_text("\n".join(lines) + "\n")
+    one_error_line(capsys, run_cli(["inspect", str(root)]), str(root / "imu.csv"), "line 7", "duplicate timestamp")
+
+
+@pytest.mark.parametrize(
+    "row, needles",
+    [
+        ("5000000,0,0,0,0,0", ("line 2", "6 columns, expected 7")),
+        ("5000000,0,0,abc,0,0,9.81", ("line 2", "non-numeric value 'abc'")),
+        ("5000000,0,0,nan,0,0,9.81", ("line 2", "non-finite")),
+        ("5.0e6,0,0,0,0,0,9.81", ("line 2", "not an integer number of nanoseconds")),
+    ],
+)
+def test_malformed_imu_csv(tmp_path, run_cli, capsys, row, needles):
+    root = make_sim(tmp_path / "sim")
+    lines = (root / "imu.csv").read_text().splitlines()
+    lines[1] = row
+    (root / "imu.csv").write_text("\n".join(lines) + "\n")
+    one_error_line(capsys, run_cli(["inspect", str(root)]), str(root / "imu.csv"), *needles)
+
+
+def test_empty_imu_csv(tmp_path, run_cli, capsys):
+    root = make_sim(tmp_path / "sim")
+    (root / "imu.csv").write_text("#timestamp [ns],w_x,w_y,w_z,a_x,a_y,a_z\n")
+    one_error_line(capsys, run_cli(["inspect", str(root)]), str(root / "imu.csv"), "empty IMU file")
+
+
+def test_imu_clock_mismatch(tmp_path, run_cli, capsys):
+    root = make_sim(tmp_path / "sim")
+    t_ns = 1_700_000_000_000_000_000 + np.arange(0, 400_000_000, 5_000_000)
+    (root / "imu.csv").write_text("\n".join(_imu_lines(t_ns)) + "\n")
+    one_error_line(capsys, run_cli(["inspect", str(root)]), str(root / "imu.csv"), "clocks do not match")
+
+
+# --------------------------------------------------------------------------- IMU gaps
+
+
+def _with_gaps(root: Path) -> None:
+    t_ns = np.arange(0, 450_000_000, 5_000_000)
+    keep = ~(((t_ns > 100_000_000) & (t_ns < 200_000_000)) | ((t_ns > 300_000_000) & (t_ns < 360_000_000)))
+    (root / "imu.csv").write_text("\n".join(_imu_lines(t_ns[keep])) + "\n")
+
+
+def test_imu_gaps_are_an_error(tmp_path, run_cli, capsys):
+    root = make_sim(tmp_path / "sim")
+    _with_gaps(root)
+    line = one_error_line(
+        capsys, run_cli(["inspect", str(root)]), str(root / "imu.csv"),
+        "IMU gap of 0.100 s at t=0.100 s (nominal period 0.005 s, 2 gaps in all)", "--allow-imu-gaps",
+    )
+    assert line.endswith("pass --allow-imu-gaps to predict through gaps with constant velocity")
+
+
+def test_allow_imu_gaps(tmp_path, run_cli, capsys, caplog):
+    root = make_sim(tmp_path / "sim")
+    _with_gaps(root)
+    with caplog.at_level(logging.WARNING):
+        rc = run_cli(["inspect", str(root), "--allow-imu-gaps"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert "2 gaps" in out and "0.100 s at t=0.100 s" in out and "0.060 s at t=0.300 s" in out
+    gap_warnings = [r for r in caplog.records if "IMU gap" in r.getMessage()]
+    assert len(gap_warnings) == 2
