@@ -1,0 +1,424 @@
+"""ATE/RPE: parity with evo (the reference implementation, a test-only GPL dependency), the
+checks at the door, and ``flockmap evaluate`` end to end.
+
+Parity cases are seeded synthetic pairs the code was never tuned on, plus the real EuRoC and
+KITTI pairs when the shared data is present. Files are written with our writers and read by
+both sides, so the I/O is part of what is compared.
+"""
+
+from __future__ import annotations
+
+import copy
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app import cli
+from app.errors import EvaluationError
+from app.evaluation import apply_alignment, associate, evaluate, umeyama_alignment
+from app.trajectory_io import Trajectory, read_trajectory, write_kitti, write_tum
+from conftest import require
+from registration import se3
+
+evo_metrics = pytest.importorskip("evo.core.metrics")
+from evo.core import sync as evo_sync  # noqa: E402
+from evo.main_ape import ape as evo_ape  # noqa: E402
+from evo.main_rpe import rpe as evo_rpe  # noqa: E402
+from evo.tools import file_interface as evo_files  # noqa: E402
+
+REL = 1e-6
+
+# ------------------------------------------------------------------------------------------
+# synthetic trajectories
+
+
+def smooth_motion(rng: np.random.Generator):
+    """A random smooth trajectory t -> T_world_sensor(t) (sums of sinusoids, a slow spin)."""
+    amp = rng.uniform(0.5, 5.0, size=(3, 3))
+    freq = rng.uniform(0.05, 0.4, size=(3, 3))
+    phase = rng.uniform(0, 2 * np.pi, size=(3, 3))
+    vel = rng.uniform(-0.5, 0.5, size=3)
+    rot_amp = rng.uniform(0.1, 0.6, size=3)
+    rot_freq = rng.uniform(0.05, 0.3, size=3)
+    spin = rng.uniform(-0.2, 0.2)
+
+    def poses(times: np.ndarray) -> np.ndarray:
+        out = np.empty((len(times), 4, 4))
+        for k, t in enumerate(times):
+            p = (amp * np.sin(freq * t + phase)).sum(axis=0) + vel * t
+            rotvec = rot_amp * np.sin(rot_freq * t) + np.array([0.0, 0.0, spin * t])
+            out[k] = se3.make_T(se3.so3_exp(rotvec), p)
+        return out
+
+    return poses
+
+
+def perturbed(rng, poses, times, *, noise_t=0.02, noise_r=0.005, drift=0.01, yaw_drift=0.002, scale=1.0):
+    """An estimate: drift D(t) on the left, noise on the right, then scale and a random world offset."""
+    T_off = se3.random_T(rng, max_trans=20.0)
+    out = np.empty_like(poses)
+    drift_dir = rng.normal(size=3)
+    for k, (Q, t) in enumerate(zip(poses, times)):
+        D = se3.make_T(se3.so3_exp([0.0, 0.0, yaw_drift * t]), drift * t * drift_dir)
+        N = se3.make_T(se3.so3_exp(rng.normal(scale=noise_r, size=3)), rng.normal(scale=noise_t, size=3))
+        P = D @ Q @ N
+        P[:3, 3] *= scale
+        out[k] = T_off @ P
+    return out
+
+
+def tum_pair(seed: int, gt_hz: float, est_hz: float, jitter: float, offset: float, scale: float = 1.0,
+             span: tuple[float, float] = (2.0, 28.0)):
+    """GT over 30 s and an estimate over ``span`` at another rate, jittered and offset in time."""
+    rng = np.random.default_rng(seed)
+    motion = smooth_motion(rng)
+    t0 = 1.6e9 + rng.uniform(0, 1000)
+    t_gt = t0 + np.arange(0.0, 30.0, 1.0 / gt_hz)
+    t_est = t0 + np.arange(*span, 1.0 / est_hz) + offset
+    t_est = np.sort(t_est + rng.uniform(-jitter, jitter, size=len(t_est)))
+    gt = Trajectory(motion(t_gt), t_gt)
+    est = Trajectory(perturbed(rng, motion(t_est), t_est - t0, scale=scale), t_est)
+    return gt, est
+
+
+def kitti_pair(seed: int, n: int = 400, scale: float = 1.0):
+    rng = np.random.default_rng(seed)
+    motion = smooth_motion(rng)
+    times = np.arange(n) * 0.1
+    gt_poses = motion(times)
+    return Trajectory(gt_poses), Trajectory(perturbed(rng, gt_poses, times, scale=scale))
+
+
+# ------------------------------------------------------------------------------------------
+# evo as the oracle
+
+
+def evo_result(fmt: str, gt_path: Path, est_path: Path, align: str, delta: int, max_diff: float = 0.01):
+    """The numbers of ``evo_ape``/``evo_rpe <fmt> gt est [-a|-as] --delta d --delta_unit f``."""
+    read = evo_files.read_tum_trajectory_file if fmt == "tum" else evo_files.read_kitti_poses_file
+    ref, est = read(str(gt_path)), read(str(est_path))
+    if fmt == "tum":
+        ref, est = evo_sync.associate_trajectories(ref, est, max_diff=max_diff)
+    kw = dict(align=align != "none", correct_scale=align == "sim3")
+    rel = evo_metrics.PoseRelation
+
+    def run(fn, relation, **extra):
+        return fn(copy.deepcopy(ref), copy.deepcopy(est), relation, **kw, **extra).stats
+
+    ape = run(evo_ape, rel.translation_part)
+    rpe_kw = dict(delta=delta, delta_unit=evo_metrics.Unit.frames)
+    rpe_t = run(evo_rpe, rel.translation_part, **rpe_kw)
+    rpe_r = run(evo_rpe, rel.rotation_angle_deg, **rpe_kw)
+    summary = {
+        "ate": {k: float(ape[k]) for k in ("rmse", "mean", "median", "max")},
+        "rpe": {"trans_rmse": float(rpe_t["rmse"]), "rot_rmse_deg": float(rpe_r["rmse"]), "delta": delta},
+        "pairs": ref.num_poses,
+    }
+    return summary, ref
+
+
+def assert_same(ours: dict, theirs: dict) -> None:
+    assert ours.keys() == theirs.keys() and ours["pairs"] == theirs["pairs"]
+    for group in ("ate", "rpe"):
+        assert ours[group].keys() == theirs[group].keys()
+        for key, value in theirs[group].items():
+            assert ours[group][key] == pytest.approx(value, rel=REL, abs=0), f"{group}.{key}"
+
+
+def check_parity(tmp_path, fmt, gt, est, align, delta, max_diff=0.01):
+    write = write_tum if fmt == "tum" else write_kitti
+    gt_path, est_path = write(tmp_path / "gt.txt", gt), write(tmp_path / "est.txt", est)
+    ours = evaluate(read_trajectory(gt_path), read_trajectory(est_path), align, delta, max_diff)
+    theirs, evo_ref = evo_result(fmt, gt_path, est_path, align, delta, max_diff)
+    assert_same(ours.to_json(), theirs)
+    return ours, evo_ref
+
+
+TUM_CASES = [
+    # seed, gt_hz, est_hz, jitter, offset, scale, est span, align, delta
+    (11, 20.0, 30.0, 0.004, 0.003, 1.0, (2.0, 28.0), "se3", 1),  # est longer: GT stamps searched in est
+    (12, 20.0, 10.0, 0.012, -0.002, 1.0, (2.0, 28.0), "se3", 1),  # est shorter
+    (13, 25.0, 25.0, 0.012, 0.001, 0.7, (0.0, 30.0), "sim3", 1),  # equal lengths: est searched in GT
+    (14, 30.0, 20.0, 0.003, 0.004, 1.3, (2.0, 28.0), "sim3", 5),
+    (15, 20.0, 20.0, 0.002, 0.0, 1.0, (2.0, 28.0), "none", 3),  # every est pose matched
+]
+
+
+@pytest.mark.parametrize("seed,gt_hz,est_hz,jitter,offset,scale,span,align,delta", TUM_CASES)
+def test_tum_parity_with_evo(tmp_path, seed, gt_hz, est_hz, jitter, offset, scale, span, align, delta):
+    gt, est = tum_pair(seed, gt_hz, est_hz, jitter, offset, scale, span)
+    if seed == 13:
+        assert len(gt) == len(est)
+    ours, evo_ref = check_parity(tmp_path, "tum", gt, est, align, delta)
+    i_ref, _ = associate(read_trajectory(tmp_path / "gt.txt"), read_trajectory(tmp_path / "est.txt"))
+    np.testing.assert_array_equal(gt.timestamps[i_ref], evo_ref.timestamps)  # the same association
+    all_matched = seed == 15
+    assert (ours.pairs == len(est)) if all_matched else (0 < ours.pairs < min(len(gt), len(est)))
+
+
+def test_tum_parity_with_wider_window(tmp_path):
+    gt, est = tum_pair(16, 20.0, 30.0, 0.01, 0.005)
+    check_parity(tmp_path, "tum", gt, est, "se3", 2, max_diff=0.02)
+
+
+@pytest.mark.parametrize("seed,scale,align,delta", [(21, 1.0, "se3", 1), (22, 0.5, "sim3", 1),
+                                                    (23, 1.0, "none", 10), (24, 2.0, "sim3", 4)])
+def test_kitti_parity_with_evo(tmp_path, seed, scale, align, delta):
+    gt, est = kitti_pair(seed, scale=scale)
+    check_parity(tmp_path, "kitti", gt, est, align, delta)
+
+
+@pytest.mark.parametrize("align,delta", [("se3", 1), ("sim3", 1), ("none", 1), ("se3", 10)])
+def test_euroc_openvins_parity_with_evo(shared_data, align, delta):
+    root = shared_data / "euroc_V1_01_easy_micro"
+    gt_path = require(root / "groundtruth_evo" / "V101_gt.txt")
+    est_path = require(root / "estimate_evo" / "V101_openvins.txt")
+    ours = evaluate(read_trajectory(gt_path), read_trajectory(est_path), align, delta)
+    theirs, _ = evo_result("tum", gt_path, est_path, align, delta)
+    assert_same(ours.to_json(), theirs)
+    assert ours.pairs == 2760
+
+
+@pytest.mark.parametrize("align", ["se3", "sim3"])
+def test_kitti_00_perturbed_parity_with_evo(shared_data, tmp_path, align):
+    gt_path = require(shared_data / "kitti_odometry_00_scans_1-10" / "poses" / "00.txt")
+    gt = read_trajectory(gt_path)
+    rng = np.random.default_rng(7)
+    est = Trajectory(perturbed(rng, gt.poses, np.arange(len(gt)) * 0.1, noise_t=0.05, drift=0.02,
+                               scale=1.1 if align == "sim3" else 1.0))
+    est_path = write_kitti(tmp_path / "est.txt", est)
+    ours = evaluate(gt, read_trajectory(est_path), align)
+    theirs, _ = evo_result("kitti", gt_path, est_path, align, 1)
+    assert_same(ours.to_json(), theirs)
+
+
+def test_evo_cli_scripts_agree(shared_data, tmp_path):
+    """The installed ``evo_ape``/``evo_rpe`` scripts themselves, not only their Python API."""
+    root = shared_data / "euroc_V1_01_easy_micro"
+    gt = str(require(root / "groundtruth_evo" / "V101_gt.txt"))
+    est = str(require(root / "estimate_evo" / "V101_openvins.txt"))
+    bindir = Path(sys.executable).parent
+    stats = {}
+    for name, tool, extra in (("ape", "evo_ape", []), ("rpe_t", "evo_rpe", ["--delta", "1", "--delta_unit", "f"]),
+                              ("rpe_r", "evo_rpe", ["--delta", "1", "--delta_unit", "f", "-r", "angle_deg"])):
+        out = tmp_path / f"{name}.zip"
+        subprocess.run([str(bindir / tool), "tum", gt, est, "-as", *extra, "--save_results", str(out),
+                        "--no_warnings"], check=True, capture_output=True, timeout=60)
+        stats[name] = evo_files.load_res_file(out).stats
+    ours = evaluate(read_trajectory(gt), read_trajectory(est), "sim3").to_json()
+    assert ours["ate"]["rmse"] == pytest.approx(stats["ape"]["rmse"], rel=REL)
+    assert ours["ate"]["max"] == pytest.approx(stats["ape"]["max"], rel=REL)
+    assert ours["rpe"]["trans_rmse"] == pytest.approx(stats["rpe_t"]["rmse"], rel=REL)
+    assert ours["rpe"]["rot_rmse_deg"] == pytest.approx(stats["rpe_r"]["rmse"], rel=REL)
+
+
+# ------------------------------------------------------------------------------------------
+# building blocks
+
+
+def test_umeyama_recovers_a_known_similarity():
+    rng = np.random.default_rng(3)
+    src = rng.normal(size=(50, 3)) * 4.0
+    T = se3.random_T(rng, max_trans=10.0)
+    dst = 2.5 * src @ T[:3, :3].T + T[:3, 3]
+    R, t, s = umeyama_alignment(src, dst, with_scale=True)
+    np.testing.assert_allclose(R, T[:3, :3], atol=1e-12)
+    np.testing.assert_allclose(t, T[:3, 3], atol=1e-10)
+    assert s == pytest.approx(2.5, rel=1e-12)
+    R, t, s = umeyama_alignment(src, dst / 2.5, with_scale=False)
+    assert s == 1.0 and se3.is_rigid(se3.make_T(R, t))
+
+
+def test_umeyama_matches_evo():
+    from evo.core.geometry import umeyama_alignment as evo_umeyama
+
+    rng = np.random.default_rng(4)
+    src, dst = rng.normal(size=(40, 3)), rng.normal(size=(40, 3))
+    for with_scale in (False, True):
+        ours, theirs = umeyama_alignment(src, dst, with_scale), evo_umeyama(src.T, dst.T, with_scale)
+        for a, b in zip(ours, theirs):
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
+
+
+def test_apply_alignment_keeps_poses_rigid_and_scales_translation():
+    rng = np.random.default_rng(5)
+    poses = np.array([se3.random_T(rng) for _ in range(5)])
+    R = se3.random_T(rng)[:3, :3]
+    out = apply_alignment(poses, R, np.array([1.0, 2.0, 3.0]), 2.0)
+    assert all(se3.is_rigid(T) for T in out)
+    np.testing.assert_allclose(out[:, :3, 3], 2.0 * poses[:, :3, 3] @ R.T + [1, 2, 3], atol=1e-12)
+
+
+def test_association_rule_matches_evo_on_edge_cases():
+    """Ties go to the earlier stamp; the window is inclusive; out-of-range stamps are dropped."""
+    from evo.core.sync import matching_time_indices
+
+    long_stamps = np.array([0.0, 0.5, 1.0, 1.5, 2.0, 2.5])
+    short_stamps = np.array([-0.25, 0.25, 0.75, 1.0, 1.375, 2.75, 3.0])
+    ref = Trajectory(np.stack([np.eye(4)] * 6), long_stamps)
+    est = Trajectory(np.stack([np.eye(4)] * 7), short_stamps)
+    for max_diff in (0.0, 0.125, 0.25, 0.3):
+        i_ref, i_est = associate(ref, est, max_diff)  # est longer: ref searched in est
+        evo_ref, evo_est = matching_time_indices(long_stamps, short_stamps, max_diff)
+        assert (list(i_ref), list(i_est)) == (evo_ref, evo_est)
+        i_est2, i_ref2 = associate(est, ref, max_diff)
+        assert (list(i_ref2), list(i_est2)) == (evo_ref, evo_est)
+    i_ref, i_est = associate(ref, est, 0.25)
+    assert list(zip(i_ref, i_est)) == [(0, 0), (1, 1), (2, 3), (3, 4), (5, 5)]
+
+
+def test_association_direction_on_equal_lengths_matches_evo():
+    """Nearest-neighbour matching is not symmetric: on a tie in length evo searches the estimate."""
+    from evo.core.trajectory import PoseTrajectory3D
+
+    ref_t, est_t = np.array([0.0, 1.0, 1.1]), np.array([0.95, 1.04, 5.0])
+    ref, est = Trajectory(np.stack([np.eye(4)] * 3), ref_t), Trajectory(np.stack([np.eye(4)] * 3), est_t)
+    i_ref, i_est = associate(ref, est, 0.1)
+    assert list(zip(i_ref, i_est)) == [(1, 0), (1, 1)]  # searching ref in est would give (1,1), (2,1)
+
+    def evo_traj(t):
+        return PoseTrajectory3D(np.zeros((len(t), 3)), np.tile([1.0, 0, 0, 0], (len(t), 1)), t)
+
+    evo_ref, evo_est = evo_sync.associate_trajectories(evo_traj(ref_t), evo_traj(est_t), max_diff=0.1)
+    np.testing.assert_array_equal(ref_t[i_ref], evo_ref.timestamps)
+    np.testing.assert_array_equal(est_t[i_est], evo_est.timestamps)
+
+
+def test_index_association_over_common_prefix():
+    a = Trajectory(np.stack([np.eye(4)] * 7))
+    b = Trajectory(np.stack([np.eye(4)] * 4), np.arange(4.0))
+    i_a, i_b = associate(a, b)
+    assert list(i_a) == list(i_b) == [0, 1, 2, 3]
+
+
+def test_perfect_estimate_has_zero_error_and_recovers_the_offset():
+    gt, _ = kitti_pair(31, n=50)
+    T = se3.random_T(np.random.default_rng(0), max_trans=5.0)
+    est = Trajectory(np.array([se3.inv(T) @ Q for Q in gt.poses]))
+    result = evaluate(gt, est, "se3")
+    assert result.ate.max < 1e-9 and result.rpe_trans_rmse < 1e-9 and result.rpe_rot_rmse_deg < 1e-6
+    np.testing.assert_allclose(result.T_ref_est, T, atol=1e-9)
+    assert result.pairs == 50 and len(result.ate_errors) == 50 and len(result.rpe_trans_errors) == 49
+
+
+def test_rpe_uses_consecutive_not_overlapping_pairs():
+    gt, est = kitti_pair(32, n=23)
+    assert len(evaluate(gt, est, "none", delta=5).rpe_trans_errors) == 4  # (0,5) (5,10) (10,15) (15,20)
+
+
+# ------------------------------------------------------------------------------------------
+# checks at the door
+
+
+def _line(n: int, stamps: bool = False) -> Trajectory:
+    poses = np.stack([se3.make_T(t=[float(i), 0.0, 0.0]) for i in range(n)])
+    return Trajectory(poses, np.arange(n, dtype=float) if stamps else None)
+
+
+@pytest.mark.parametrize("kwargs,problem", [
+    (dict(align="affine"), "unknown alignment 'affine'"),
+    (dict(delta=0), "delta must be a whole number"),
+    (dict(delta=1.5), "delta must be a whole number"),
+    (dict(max_time_diff=-1.0), "max_time_diff"),
+    (dict(max_time_diff=float("nan")), "max_time_diff"),
+])
+def test_bad_arguments(kwargs, problem):
+    gt, est = kitti_pair(33, n=10)
+    with pytest.raises(EvaluationError, match=problem):
+        evaluate(gt, est, **kwargs)
+
+
+def test_too_few_pairs_and_too_large_delta():
+    gt, est = kitti_pair(34, n=10)
+    with pytest.raises(EvaluationError, match="only 2 associated pose.*se3 alignment needs at least 3"):
+        evaluate(gt, Trajectory(est.poses[:2]), "se3")
+    with pytest.raises(EvaluationError, match="only 1 associated pose.*needs at least 2"):
+        evaluate(gt, Trajectory(est.poses[:1]), "none")
+    with pytest.raises(EvaluationError, match="RPE delta 10 needs at least 11 associated poses, got 10"):
+        evaluate(gt, est, "se3", delta=10)
+    assert evaluate(gt, est, "se3", delta=9).rpe_trans_errors.size == 1
+
+
+def test_no_matching_timestamps():
+    gt = _line(10, stamps=True)
+    est = Trajectory(gt.poses, gt.timestamps + 100.0)
+    with pytest.raises(EvaluationError, match="no timestamps match within 0.01 s"):
+        evaluate(gt, est)
+
+
+def test_unsorted_timestamps_built_in_code():
+    gt = _line(5, stamps=True)
+    est = Trajectory(gt.poses, gt.timestamps[::-1].copy())
+    with pytest.raises(EvaluationError, match="estimate timestamps are not strictly increasing"):
+        evaluate(gt, est)
+
+
+def test_degenerate_alignment_on_a_straight_line():
+    gt = _line(10)
+    with pytest.raises(EvaluationError, match="degenerate.*--align none"):
+        evaluate(gt, gt, "se3")
+    assert evaluate(gt, gt, "none").ate.rmse == 0.0
+
+
+# ------------------------------------------------------------------------------------------
+# the CLI
+
+
+@pytest.fixture
+def only_present_commands(monkeypatch):
+    """Build the CLI from the command modules that exist yet (others are written in parallel)."""
+    present = [c for c in cli.COMMANDS if importlib.util.find_spec(f"app.commands.{c}") is not None]
+    assert "evaluate" in present
+    monkeypatch.setattr(cli, "COMMANDS", present)
+
+
+@pytest.fixture
+def pair_files(tmp_path):
+    gt, est = tum_pair(41, 20.0, 20.0, 0.002, 0.0)
+    return write_tum(tmp_path / "gt.txt", gt), write_tum(tmp_path / "est.txt", est)
+
+
+def test_cli_json(only_present_commands, pair_files, capsys):
+    gt, est = pair_files
+    rc = cli.main(["evaluate", str(gt), str(est), "--json", "--align", "sim3", "--delta", "2"])
+    captured = capsys.readouterr()
+    assert rc == 0
+    data = json.loads(captured.out)
+    assert set(data) == {"ate", "rpe", "pairs"}
+    assert set(data["ate"]) == {"rmse", "mean", "median", "max"}
+    assert set(data["rpe"]) == {"trans_rmse", "rot_rmse_deg", "delta"}
+    expected = evaluate(read_trajectory(gt), read_trajectory(est), "sim3", delta=2).to_json()
+    assert data == expected and data["rpe"]["delta"] == 2
+    theirs, _ = evo_result("tum", gt, est, "sim3", 2)
+    assert_same(data, theirs)
+
+
+def test_cli_table_and_config_defaults(only_present_commands, pair_files, capsys):
+    gt, est = pair_files
+    assert cli.main(["-q", "evaluate", str(gt), str(est), "--format", "tum"]) == 0
+    out = capsys.readouterr().out
+    assert "ATE rmse" in out and "RPE rot rmse" in out and "(delta 1 frames)" in out
+
+
+def test_cli_bad_file_is_one_line_error(only_present_commands, pair_files, tmp_path, capsys):
+    gt, _ = pair_files
+    bad = tmp_path / "bad.txt"
+    bad.write_text("1.0 0 0 0 0 0 0 1\n2.0 0 0 zero 0 0 0 1\n")
+    rc = cli.main(["evaluate", str(gt), str(bad), "--json"])
+    captured = capsys.readouterr()
+    assert rc == 1 and captured.out == ""
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("flockmap: error:")
+    assert f"{bad}:2:" in lines[0] and "not a number" in lines[0] and "Traceback" not in captured.err
+
+
+def test_cli_evaluation_error_is_one_line(only_present_commands, pair_files, capsys):
+    gt, est = pair_files
+    assert cli.main(["evaluate", str(gt), str(est), "--delta", "100000"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("flockmap: error: RPE delta 100000")

@@ -1,0 +1,93 @@
+"""Property tests of registration/se3.py on seeded random transforms."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from registration import se3
+
+SEEDS = range(5)
+N = 200  # transforms per seed
+
+
+def random_transforms(seed: int, n: int = N, max_angle: float = np.pi) -> list[np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return [se3.random_T(rng, max_angle=max_angle, max_trans=10.0) for _ in range(n)]
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_random_T_is_rigid(seed):
+    assert all(se3.is_rigid(T) for T in random_transforms(seed))
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_compose_with_relative_gives_target(seed):
+    Ts = random_transforms(seed, 2 * N)
+    for a, b in zip(Ts[::2], Ts[1::2]):
+        np.testing.assert_allclose(a @ se3.relative(a, b), b, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_inverse(seed):
+    for T in random_transforms(seed):
+        np.testing.assert_allclose(se3.inv(T) @ T, np.eye(4), atol=1e-12)
+        np.testing.assert_allclose(T @ se3.inv(T), np.eye(4), atol=1e-12)
+        np.testing.assert_allclose(se3.inv(se3.inv(T)), T, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_so3_exp_log_round_trip(seed):
+    rng = np.random.default_rng(seed)
+    axes = rng.normal(size=(N, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = rng.uniform(0.0, np.pi - 1e-6, size=N)
+    for rotvec in axes * angles[:, None]:
+        np.testing.assert_allclose(se3.so3_log(se3.so3_exp(rotvec)), rotvec, atol=1e-9)
+        assert np.isclose(se3.rotation_angle(se3.so3_exp(rotvec)), np.linalg.norm(rotvec), atol=1e-9)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_so3_log_exp_round_trip(seed):
+    for T in random_transforms(seed):
+        R = T[:3, :3]
+        np.testing.assert_allclose(se3.so3_exp(se3.so3_log(R)), R, atol=1e-12)
+
+
+def test_small_angles_are_accurate():
+    for angle in (1e-12, 1e-9, 1e-6, 1e-3):
+        rotvec = np.array([0.3, -0.4, 0.5]) / np.linalg.norm([0.3, -0.4, 0.5]) * angle
+        assert se3.rotation_angle(se3.so3_exp(rotvec)) == pytest.approx(angle, rel=1e-6)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_quaternion_round_trip(seed):
+    for T in random_transforms(seed):
+        back = se3.from_quat_translation(se3.to_quat_xyzw(T[:3, :3]), T[:3, 3])
+        np.testing.assert_allclose(back, T, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_transform_points_matches_matrix_product(seed):
+    rng = np.random.default_rng(seed)
+    T = random_transforms(seed, 1)[0]
+    pts = rng.normal(size=(50, 3))
+    homog = np.c_[pts, np.ones(50)] @ T.T
+    np.testing.assert_allclose(se3.transform_points(T, pts), homog[:, :3], atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_right_jacobian_first_order(seed):
+    rng = np.random.default_rng(seed)
+    phi = rng.normal(size=3)
+    d = 1e-6 * rng.normal(size=3)
+    lhs = se3.so3_exp(phi + d)
+    rhs = se3.so3_exp(phi) @ se3.so3_exp(se3.right_jacobian(phi) @ d)
+    np.testing.assert_allclose(lhs, rhs, atol=1e-10)
+
+
+def test_pose_error_of_known_offset():
+    T = se3.from_yaw(0.3, [1.0, 2.0, 3.0])
+    E = se3.make_T(se3.so3_exp([0.0, np.radians(2.0), 0.0]), [0.0, 0.0, 0.5])
+    trans, rot_deg = se3.pose_error(T, T @ E)
+    assert trans == pytest.approx(0.5) and rot_deg == pytest.approx(2.0)
