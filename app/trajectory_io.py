@@ -137,8 +137,8 @@ def _parse_tum(path: Path, lines: list[_Line]) -> Trajectory:
         kind = "duplicate" if stamps[k] == stamps[k - 1] else "decreasing"
         raise _error(
             path,
-            f"{kind} timestamp {stamps[k]!r} (previous pose, line {lines[k - 1][0]}, has "
-            f"{stamps[k - 1]!r}); TUM timestamps must be strictly increasing",
+            f"{kind} timestamp {float(stamps[k])!r} (previous pose, line {lines[k - 1][0]}, has "
+            f"{float(stamps[k - 1])!r}); TUM timestamps must be strictly increasing",
             lines[k][0],
         )
     return Trajectory(poses, stamps)

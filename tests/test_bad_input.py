@@ -206,7 +206,7 @@ def test_unsorted_groundtruth(tmp_path, run_cli, capsys):
     for k in range(3):
         np.save(root / f"{k}.npy", np.ones((5, 3)))
     (root / "groundtruth.txt").write_text("# t x y z qx qy qz qw\n1 0 0 0 0 0 0 1\n0.5 0 0 0 0 0 0 1\n2 0 0 0 0 0 0 1\n")
-    one_error_line(capsys, run_cli(["inspect", str(root)]), str(root / "groundtruth.txt"), "line 3", "strictly increasing")
+    one_error_line(capsys, run_cli(["inspect", str(root)]), str(root / "groundtruth.txt") + ":3:", "strictly increasing")
 
 
 def test_unsorted_imu_csv(tmp_path, run_cli, capsys):

@@ -31,6 +31,7 @@ import numpy as np
 from app.config import DatasetConfig
 from app.datasets.base import DatasetInfo, Frame
 from app.datasets.imu_csv import load_imu_csv
+from app import trajectory_io
 from app.errors import DatasetError
 from fusion.imu import ImuSamples
 from registration import se3
@@ -101,20 +102,9 @@ def read_times(path: str | Path) -> np.ndarray:
 
 
 def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """TUM trajectory ``t tx ty tz qx qy qz qw`` -> (t (K,), T (K,4,4)); strictly increasing t."""
-    path = Path(path)
-    rows = _data_lines(path)
-    if not rows:
-        raise DatasetError(f"{path}: empty trajectory (no poses)")
-    vals = np.array([_floats(path, n, line, 8, "TUM: t tx ty tz qx qy qz qw") for n, line in rows])
-    norms = np.linalg.norm(vals[:, 4:8], axis=1)
-    bad = np.flatnonzero(np.abs(norms - 1.0) > 1e-2)
-    if bad.size:
-        i = int(bad[0])
-        raise DatasetError(f"{path} line {rows[i][0]}: quaternion norm {norms[i]:.4f} is not 1")
-    T = np.stack([se3.from_quat_translation(v[4:8] / np.linalg.norm(v[4:8]), v[1:4]) for v in vals])
-    check_increasing(vals[:, 0], path, [n for n, _ in rows])
-    return vals[:, 0].copy(), T
+    """TUM trajectory -> (t (K,), T_world_sensor (K,4,4)); strictly increasing t (app.trajectory_io)."""
+    traj = trajectory_io.read_tum(path)
+    return traj.timestamps, traj.poses
 
 
 def read_matrix4(path: str | Path) -> np.ndarray:

@@ -24,6 +24,7 @@ import numpy as np
 from app.config import DatasetConfig
 from app.datasets.base import DatasetInfo
 from app.datasets.generic import ScanSequence, _data_lines, _floats, check_rigid, read_times, require_folder
+from app.trajectory_io import read_kitti
 from app.errors import DatasetError
 from registration import se3
 
@@ -42,19 +43,6 @@ def read_calib_tr(path: Path) -> np.ndarray | None:
             T[:3, :] = np.array(vals).reshape(3, 4)
             return check_rigid(T, f"{path} line {lineno}: Tr", atol=1e-3)
     return None
-
-
-def read_kitti_poses(path: Path) -> np.ndarray:
-    """KITTI pose file: one 3x4 row-major matrix a line -> (K, 4, 4)."""
-    rows = _data_lines(path)
-    if not rows:
-        raise DatasetError(f"{path}: empty pose file")
-    out = np.tile(np.eye(4), (len(rows), 1, 1))
-    for k, (lineno, line) in enumerate(rows):
-        out[k, :3, :] = np.array(_floats(path, lineno, line, 12, "a 3x4 row-major pose")).reshape(3, 4)
-        if not se3.is_rigid(out[k], atol=1e-3):
-            raise DatasetError(f"{path} line {lineno}: not a rigid pose (rotation block not orthonormal)")
-    return out
 
 
 def resolve_sequence(data: Path, sequence: str | None) -> tuple[Path, Path | None]:
@@ -110,7 +98,7 @@ class KittiDataset(ScanSequence):
         pose_path = next((p for p in candidates if p.is_file()), None)
         gt_poses = None
         if pose_path is not None:
-            P = read_kitti_poses(pose_path)
+            P = read_kitti(pose_path).poses
             if stems[-1] >= len(P):
                 raise DatasetError(
                     f"{pose_path}: {len(P)} poses, but scans go up to {scans[-1].name} (needs {stems[-1] + 1})"
