@@ -72,7 +72,8 @@ class LidarOdometry:
     def prepare(self, points_sensor: np.ndarray) -> PreparedScan:
         p = self.params
         cropped = crop_range(points_sensor, p.min_range, p.max_range)
-        return PreparedScan(cropped, downsample(cropped, p.voxel_size), downsample(cropped, p.map_voxel_size))
+        map_points = downsample(cropped, p.map_voxel_size)
+        return PreparedScan(cropped, downsample(map_points, p.voxel_size), map_points)
 
     def register(self, scan: PreparedScan, T_world_sensor_guess: np.ndarray) -> RegistrationResult:
         """Point-to-plane ICP of the scan onto the local map, from the guess."""
@@ -84,7 +85,7 @@ class LidarOdometry:
         thr = self.threshold.value
         estimation = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=thr))
         source = to_o3d(scan.source_points)
-        res = reg.registration_icp(source, self.map.cloud(), thr, T_world_sensor_guess, estimation, self._criteria)
+        res = reg.registration_icp(source, self.map.cloud, thr, T_world_sensor_guess, estimation, self._criteria)
         T = np.asarray(res.transformation).copy()
         corr = np.asarray(res.correspondence_set)
         if len(corr) < 6 or res.fitness < p.min_fitness:
@@ -102,11 +103,11 @@ class LidarOdometry:
         p = self.params
         self._T_last = T_world_sensor.copy()
         pts_world = se3.transform_points(T_world_sensor, scan.map_points)
-        new = self.map.new_voxel_mask(pts_world)
-        if new.any():
+        new, keys = self.map.new_points(pts_world)
+        if len(new):
             normals_sensor = knn_normals(scan.map_points[new], scan.map_points, p.normal_max_nn,
                                          p.normal_radius, viewpoint=np.zeros(3))
-            self.map.add(pts_world[new], normals_sensor @ T_world_sensor[:3, :3].T)
+            self.map.add(pts_world[new], normals_sensor @ T_world_sensor[:3, :3].T, keys)
         self.map.remove_far(T_world_sensor[:3, 3])
 
     def register_frame(self, points_sensor: np.ndarray, T_world_sensor_guess: np.ndarray) -> RegistrationResult:

@@ -1,4 +1,4 @@
-"""Voxel keys and downsampling on numpy arrays (Open3D does the averaging kind)."""
+"""Voxel keys, voxel membership and downsampling on numpy arrays."""
 
 from __future__ import annotations
 
@@ -10,14 +10,36 @@ _OFFSET = 1 << 20  # +-1M voxels per axis
 
 def voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
     """One int64 key per point: its voxel's integer coordinates packed 21 bits per axis."""
-    ijk = np.floor(points / voxel_size).astype(np.int64) + _OFFSET
+    ijk = np.floor(points * (1.0 / voxel_size)).astype(np.int64) + _OFFSET
     return (ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2]
 
 
-def first_per_voxel(points: np.ndarray, voxel_size: float) -> np.ndarray:
-    """Indices of the first point in each occupied voxel (points are kept, not averaged)."""
-    _, idx = np.unique(voxel_keys(points, voxel_size), return_index=True)
-    return np.sort(idx)
+class VoxelSet:
+    """The set of occupied voxels, as a sorted key array: membership and insertion in O(n log m)."""
+
+    def __init__(self, voxel_size: float):
+        self.voxel_size = voxel_size
+        self.keys = np.zeros(0, dtype=np.int64)
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def new_points(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(indices, keys) of the first point of every voxel that is not in the set yet."""
+        keys = voxel_keys(points, self.voxel_size)
+        uniq, first = np.unique(keys, return_index=True)
+        if len(self.keys):
+            pos = np.minimum(np.searchsorted(self.keys, uniq), len(self.keys) - 1)
+            fresh = self.keys[pos] != uniq
+            uniq, first = uniq[fresh], first[fresh]
+        return first, uniq
+
+    def insert(self, sorted_new_keys: np.ndarray) -> None:
+        """Insert keys returned by :meth:`new_points` (sorted, unique, absent)."""
+        self.keys = np.insert(self.keys, np.searchsorted(self.keys, sorted_new_keys), sorted_new_keys)
+
+    def reset(self, keys: np.ndarray) -> None:
+        self.keys = np.unique(keys)
 
 
 def to_o3d(points: np.ndarray, normals: np.ndarray | None = None) -> o3d.geometry.PointCloud:
