@@ -99,6 +99,8 @@ class EkfConfig(_Strict):
 
 class MapConfig(_Strict):
     voxel_size: float
+    keyframe_distance: float
+    keyframe_angle_deg: float
 
 
 class EvaluationConfig(_Strict):

@@ -19,6 +19,7 @@ from app.trajectory_io import Trajectory
 from fusion.ekf import EkfParams, PoseEkf, static_alignment
 from fusion.imu import ImuNoise
 from fusion.measurement import pose_measurement_covariance
+from mapping.keyframes import KeyframeSelector
 from mapping.voxel_map import VoxelMap
 from registration import se3
 from registration.odometry import LidarOdometry, OdometryParams
@@ -101,6 +102,7 @@ def run_lidar(dataset: Dataset, cfg: FlockmapConfig, progress: bool = True, desc
     odom = LidarOdometry(odometry_params(cfg))
     ekf = PoseEkf(ekf_params(cfg, info), use_imu=use_imu)
     vmap = VoxelMap(cfg.map.voxel_size)
+    map_keyframes = KeyframeSelector(cfg.map.keyframe_distance, cfg.map.keyframe_angle_deg)
     max_gap = cfg.dataset.imu_gap_factor * _imu_period(info)
     rot_floor = np.radians(cfg.ekf.r_rot_floor_deg)
     stats = FrameStats()
@@ -131,7 +133,8 @@ def run_lidar(dataset: Dataset, cfg: FlockmapConfig, progress: bool = True, desc
                             frame.index, frame.source, result.reason)
         T_world_sensor = ekf.T_world_imu @ T_imu_sensor
         odom.update_map(scan, T_world_sensor)
-        vmap.integrate(se3.transform_points(T_world_sensor, scan.points))
+        if map_keyframes.is_keyframe(T_world_sensor):
+            vmap.integrate(se3.transform_points(T_world_sensor, scan.points))
         busy += time.perf_counter() - t_start
         stamps.append(frame.timestamp)
         poses.append(T_world_sensor)

@@ -13,13 +13,13 @@ preprocess:
   max_range: 80.0           # m
 
 odometry:
-  voxel_size: 0.6           # m, downsampling of the scan that is registered
-  map_voxel_size: 0.3       # m, one point per voxel in the local map
+  voxel_size: 1.0           # m, downsampling of the scan that is registered
+  map_voxel_size: 0.8       # m, one point per voxel in the local map
   local_map_radius: 80.0    # m, map points kept around the sensor
-  normal_radius: 1.0        # m, normals of map points come from the scan they were added with
+  normal_radius: 1.6        # m, normals of map points come from the scan they were added with
   normal_max_nn: 20
   icp_max_iterations: 30
-  icp_relative_rmse: 1.0e-6
+  icp_relative_rmse: 1.0e-4
   threshold_initial: 2.0    # m, correspondence distance before motion statistics exist
   threshold_min: 0.3        # m
   threshold_max: 5.0        # m
@@ -42,7 +42,9 @@ ekf:
   max_consecutive_rejections: 3  # then the filter re-anchors on the odometry pose
 
 map:
-  voxel_size: 0.2           # m, exported voxel point map
+  voxel_size: 0.2           # m, exported voxel point map (first point per voxel kept)
+  keyframe_distance: 1.0    # m, a scan joins the exported map after this much travel ...
+  keyframe_angle_deg: 10.0  # ... or this much rotation since the last scan that joined it
 
 evaluation:
   max_time_diff: 0.01       # s, TUM association (evo's default)

@@ -128,31 +128,42 @@ class PoseEkf:
         self._R_prev_update, self._t_prev_update = self.R.copy(), self.t
 
     # ------------------------------------------------------------ prediction
-    def _imu_step(self, dt: float, gyro: np.ndarray, accel: np.ndarray) -> None:
-        n = self.params.imu_noise
-        q = self.params.q_scale
-        w = gyro - self.bg
-        a = accel - self.ba
-        R = self.R
-        a_world = R @ a + self.g_world
-        # Nominal state.
-        self.p = self.p + self.v * dt + 0.5 * a_world * dt * dt
-        self.v = self.v + a_world * dt
-        dR = se3.so3_exp(w * dt)
-        self.R = R @ dR
-        self.omega = w
-        # Error-state transition.
+    def _imu_interval(self, dts: np.ndarray, gyro: np.ndarray, accel: np.ndarray) -> None:
+        """Propagate through consecutive IMU samples (``dts[i]`` ends at sample ``i``).
+
+        The nominal state integrates every sample; the covariance takes one step over the whole
+        interval, linearised at its start with the mean bias-corrected rates. Over a LiDAR frame
+        (0.1 s) the difference is far below the noise, and it keeps the filter off the hot path.
+        """
+        R0 = self.R
+        w_all = gyro - self.bg
+        a_all = accel - self.ba
+        p, v, R = self.p, self.v, self.R
+        for dt, w, a in zip(dts, w_all, a_all):
+            a_world = R @ a + self.g_world
+            p = p + v * dt + (0.5 * dt * dt) * a_world
+            v = v + a_world * dt
+            R = R @ se3.so3_exp(w * dt)
+        self.p, self.v, self.R = p, v, R
+        self.omega = w_all[-1]
+        T = float(np.sum(dts))
+        n, q = self.params.imu_noise, self.params.q_scale
+        w_mean, a_mean = w_all.mean(axis=0), a_all.mean(axis=0)
+        dR = se3.so3_exp(w_mean * T)
         F = np.eye(15)
-        F[P_, V_] = np.eye(3) * dt
-        F[V_, TH_] = -R @ se3.skew(a) * dt
-        F[V_, BA_] = -R * dt
+        F[P_, V_] = np.eye(3) * T
+        F[P_, TH_] = -0.5 * R0 @ se3.skew(a_mean) * T * T
+        F[V_, TH_] = -R0 @ se3.skew(a_mean) * T
+        F[V_, BA_] = -R0 * T
+        F[P_, BA_] = -0.5 * R0 * T * T
         F[TH_, TH_] = dR.T
-        F[TH_, BG_] = -np.eye(3) * dt
+        F[TH_, BG_] = -np.eye(3) * T
         Q = np.zeros(15)
-        Q[V_] = (q * n.accel_noise_density) ** 2 * dt
-        Q[TH_] = (q * n.gyro_noise_density) ** 2 * dt
-        Q[BA_] = (q * n.accel_bias_random_walk) ** 2 * dt
-        Q[BG_] = (q * n.gyro_bias_random_walk) ** 2 * dt
+        Q[V_] = (q * n.accel_noise_density) ** 2 * T
+        Q[P_] = (q * n.accel_noise_density) ** 2 * T**3 / 3.0
+        Q[TH_] = (q * n.gyro_noise_density) ** 2 * T
+        Q[BA_] = (q * n.accel_bias_random_walk) ** 2 * T
+        Q[BG_] = (q * n.gyro_bias_random_walk) ** 2 * T
         _, self.P = kf_predict(np.zeros(15), self.P, F, np.diag(Q))
 
     def _cv_step(self, dt: float) -> None:
@@ -176,26 +187,34 @@ class PoseEkf:
             raise FusionError(f"predict to t={t:.6f} s is not after the filter time {self.t:.6f} s")
         cv = False
         if self.use_imu and len(imu):
-            t_prev = self.t
-            for ti, g, a in zip(imu.t, imu.gyro, imu.accel):
-                if ti <= t_prev:
-                    continue
-                dt = ti - t_prev
-                if dt > max_imu_gap:
-                    log.warning("IMU gap of %.3f s before t=%.3f s: constant-velocity prediction", dt, ti)
-                    self._cv_step(dt)
-                    cv = True
-                else:
-                    self._imu_step(dt, g, a)
-                t_prev = ti
-            if t > t_prev:
-                tail = t - t_prev
-                if tail > max_imu_gap:
-                    log.warning("IMU gap of %.3f s before t=%.3f s: constant-velocity prediction", tail, t)
-                    self._cv_step(tail)
-                    cv = True
-                else:  # hold the last sample over the short tail
-                    self._imu_step(tail, imu.gyro[-1], imu.accel[-1])
+            t_s = imu.t[imu.t > self.t]
+            g_s, a_s = imu.gyro[imu.t > self.t], imu.accel[imu.t > self.t]
+            # Segments between gaps are integrated sample by sample; gaps at constant velocity.
+            edges = np.concatenate([[self.t], t_s])
+            dts = np.diff(edges)
+            t_prev, start = self.t, 0
+            for gap in np.flatnonzero(dts > max_imu_gap):
+                if gap > start:
+                    self._imu_interval(dts[start:gap], g_s[start:gap], a_s[start:gap])
+                log.warning("IMU gap of %.3f s before t=%.3f s: constant-velocity prediction", dts[gap], t_s[gap])
+                self._cv_step(dts[gap])
+                cv = True
+                # the sample that ends the gap starts the next segment with a zero-length step
+                dts[gap] = 0.0
+                start = gap
+            if len(t_s) > start:
+                self._imu_interval(dts[start:], g_s[start:], a_s[start:])
+            t_prev = t_s[-1] if len(t_s) else self.t
+            tail = t - t_prev
+            if tail > max_imu_gap:
+                log.warning("IMU gap of %.3f s before t=%.3f s: constant-velocity prediction", tail, t)
+                self._cv_step(tail)
+                cv = True
+            elif tail > 0 and len(t_s):  # hold the last sample over the short tail
+                self._imu_interval(np.array([tail]), g_s[-1:], a_s[-1:])
+            elif tail > 0:
+                self._cv_step(tail)
+                cv = True
         else:
             if self.use_imu:
                 log.warning("no IMU samples in (%.3f, %.3f] s: constant-velocity prediction", self.t, t)

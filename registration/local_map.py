@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 
-from registration.voxel import VoxelSet, voxel_keys
+from registration.voxel import VoxelSet
 
 
 class LocalMap:
@@ -17,10 +17,13 @@ class LocalMap:
     the sensor are dropped.
     """
 
-    def __init__(self, voxel_size: float, radius: float):
+    def __init__(self, voxel_size: float, radius: float, prune_every_m: float | None = None):
         self.radius = radius
+        self.prune_every_m = 0.1 * radius if prune_every_m is None else prune_every_m
         self.voxels = VoxelSet(voxel_size)
         self.cloud = o3d.geometry.PointCloud()
+        self._keys = np.zeros(0, dtype=np.int64)  # voxel key of each cloud point, in cloud order
+        self._last_prune: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.cloud.points)
@@ -44,12 +47,18 @@ class LocalMap:
         self.cloud.points.extend(o3d.utility.Vector3dVector(points_world))
         self.cloud.normals.extend(o3d.utility.Vector3dVector(normals_world))
         self.voxels.insert(keys)
+        self._keys = np.concatenate([self._keys, keys])
 
     def remove_far(self, center_world: np.ndarray) -> None:
+        """Drop points beyond ``radius``; checked each time the sensor has moved ``prune_every_m``."""
+        if self._last_prune is not None and np.linalg.norm(center_world - self._last_prune) < self.prune_every_m:
+            return
+        self._last_prune = np.array(center_world, dtype=np.float64)
         d = self.points - center_world
         keep = np.einsum("ij,ij->i", d, d) <= self.radius * self.radius
         if not keep.all():
             pts, nrm = self.points[keep], self.normals[keep]
             self.cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
             self.cloud.normals = o3d.utility.Vector3dVector(nrm)
-            self.voxels.reset(voxel_keys(pts, self.voxels.voxel_size))
+            self._keys = self._keys[keep]
+            self.voxels.keys = np.sort(self._keys)

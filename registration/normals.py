@@ -18,7 +18,7 @@ def knn_normals(query: np.ndarray, support: np.ndarray, k: int, max_radius: floa
         return np.zeros((0, 3))
     tree = tree or cKDTree(support)
     k = min(k, len(support))
-    dist, idx = tree.query(query, k=k, distance_upper_bound=max_radius, workers=-1)
+    dist, idx = tree.query(query, k=k, distance_upper_bound=max_radius, workers=1)
     if k == 1:
         dist, idx = dist[:, None], idx[:, None]
     valid = np.isfinite(dist)

@@ -26,8 +26,14 @@ def skew(v: np.ndarray) -> np.ndarray:
 
 
 def so3_exp(rotvec: np.ndarray) -> np.ndarray:
-    """Rotation matrix of a rotation vector (Rodrigues)."""
-    return Rotation.from_rotvec(np.asarray(rotvec, dtype=np.float64)).as_matrix()
+    """Rotation matrix of a rotation vector (Rodrigues; a hot path of the IMU propagation)."""
+    phi = np.asarray(rotvec, dtype=np.float64)
+    theta2 = float(phi @ phi)
+    K = skew(phi)
+    if theta2 < 1e-16:
+        return np.eye(3) + K
+    theta = np.sqrt(theta2)
+    return np.eye(3) + (np.sin(theta) / theta) * K + ((1.0 - np.cos(theta)) / theta2) * (K @ K)
 
 
 def so3_log(R: np.ndarray) -> np.ndarray:

@@ -38,9 +38,6 @@ class VoxelSet:
         """Insert keys returned by :meth:`new_points` (sorted, unique, absent)."""
         self.keys = np.insert(self.keys, np.searchsorted(self.keys, sorted_new_keys), sorted_new_keys)
 
-    def reset(self, keys: np.ndarray) -> None:
-        self.keys = np.unique(keys)
-
 
 def to_o3d(points: np.ndarray, normals: np.ndarray | None = None) -> o3d.geometry.PointCloud:
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
