@@ -31,7 +31,8 @@ def render_map(points: np.ndarray, out_png: str | Path, trajectory_xyz: np.ndarr
     cloud["height [m]"] = z
     plotter.add_mesh(cloud, scalars="height [m]", cmap="viridis", clim=(lo, max(hi, lo + 1e-3)),
                      point_size=point_size, render_points_as_spheres=False,
-                     scalar_bar_args={"title": "height [m]", "color": "black"})
+                     scalar_bar_args={"title": "height [m]", "color": "black", "vertical": True,
+                                      "position_x": 0.88, "position_y": 0.1, "height": 0.8})
     if trajectory_xyz is not None and len(trajectory_xyz) >= 2:
         lift = np.array([0.0, 0.0, 0.5])
         line = pv.lines_from_points(np.ascontiguousarray(trajectory_xyz + lift, dtype=np.float32))

@@ -11,13 +11,12 @@ columns such as colours are ignored), ``.npy`` (Nx3 or Nx4, the 4th column is in
 
 from __future__ import annotations
 
-import os
-import tempfile
 import warnings
 from pathlib import Path
 
 import numpy as np
 
+from registration.atomic import atomic_path
 from registration.errors import CloudFileError
 
 CLOUD_EXTENSIONS = (".bin", ".npy", ".pcd", ".ply", ".xyz")
@@ -138,14 +137,6 @@ def read_points(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
     return points, intensity
 
 
-def _atomic_tmp(path: Path, suffix: str) -> Path:
-    """A fresh temporary file beside ``path`` (same folder, so ``os.replace`` is atomic)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
-    os.close(fd)
-    return Path(tmp)
-
-
 def write_points_ply(path: str | Path, points: np.ndarray, colors: np.ndarray | None = None) -> Path:
     """Write a binary PLY atomically (temp file beside the target, then rename).
 
@@ -164,14 +155,9 @@ def write_points_ply(path: str | Path, points: np.ndarray, colors: np.ndarray | 
             raise _fail(path, f"colors of shape {col.shape} do not match points of shape {pts.shape}")
         col = col.astype(np.float64) / 255.0 if np.issubdtype(col.dtype, np.integer) else col.astype(np.float64)
         pcd.colors = o3d.utility.Vector3dVector(np.clip(col, 0.0, 1.0))
-    tmp = _atomic_tmp(path, ".ply")
-    try:
+    with atomic_path(path, suffix=".ply") as tmp:
         with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
             ok = o3d.io.write_point_cloud(str(tmp), pcd, write_ascii=False)
         if not ok:
             raise _fail(path, "Open3D failed to write the PLY file")
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return path
