@@ -14,9 +14,8 @@ import app.cli as cli
 
 
 @pytest.fixture
-def run_cli(monkeypatch):
-    """``flockmap`` main with only the inspect command registered (others are built elsewhere)."""
-    monkeypatch.setattr(cli, "COMMANDS", ["inspect"])
+def run_cli():
+    """``flockmap`` main, the full CLI."""
     return cli.main
 
 

@@ -82,9 +82,8 @@ def make_sim(root: Path, n: int = 5, points: int = 300, seed: int = 0) -> Path:
 
 
 @pytest.fixture
-def run_cli(monkeypatch):
-    """``flockmap`` main with only the inspect command registered (others are built elsewhere)."""
-    monkeypatch.setattr(cli, "COMMANDS", ["inspect"])
+def run_cli():
+    """``flockmap`` main, the full CLI."""
     return cli.main
 
 

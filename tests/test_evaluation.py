@@ -9,7 +9,6 @@ both sides, so the I/O is part of what is compared.
 from __future__ import annotations
 
 import copy
-import importlib.util
 import json
 import subprocess
 import sys
@@ -369,13 +368,6 @@ def test_degenerate_alignment_on_a_straight_line():
 # the CLI
 
 
-@pytest.fixture
-def only_present_commands(monkeypatch):
-    """Build the CLI from the command modules that exist yet (others are written in parallel)."""
-    present = [c for c in cli.COMMANDS if importlib.util.find_spec(f"app.commands.{c}") is not None]
-    assert "evaluate" in present
-    monkeypatch.setattr(cli, "COMMANDS", present)
-
 
 @pytest.fixture
 def pair_files(tmp_path):
@@ -383,7 +375,7 @@ def pair_files(tmp_path):
     return write_tum(tmp_path / "gt.txt", gt), write_tum(tmp_path / "est.txt", est)
 
 
-def test_cli_json(only_present_commands, pair_files, capsys):
+def test_cli_json(pair_files, capsys):
     gt, est = pair_files
     rc = cli.main(["evaluate", str(gt), str(est), "--json", "--align", "sim3", "--delta", "2"])
     captured = capsys.readouterr()
@@ -398,14 +390,14 @@ def test_cli_json(only_present_commands, pair_files, capsys):
     assert_same(data, theirs)
 
 
-def test_cli_table_and_config_defaults(only_present_commands, pair_files, capsys):
+def test_cli_table_and_config_defaults(pair_files, capsys):
     gt, est = pair_files
     assert cli.main(["-q", "evaluate", str(gt), str(est), "--format", "tum"]) == 0
     out = capsys.readouterr().out
     assert "ATE rmse" in out and "RPE rot rmse" in out and "(delta 1 frames)" in out
 
 
-def test_cli_bad_file_is_one_line_error(only_present_commands, pair_files, tmp_path, capsys):
+def test_cli_bad_file_is_one_line_error(pair_files, tmp_path, capsys):
     gt, _ = pair_files
     bad = tmp_path / "bad.txt"
     bad.write_text("1.0 0 0 0 0 0 0 1\n2.0 0 0 zero 0 0 0 1\n")
@@ -417,7 +409,7 @@ def test_cli_bad_file_is_one_line_error(only_present_commands, pair_files, tmp_p
     assert f"{bad}:2:" in lines[0] and "not a number" in lines[0] and "Traceback" not in captured.err
 
 
-def test_cli_evaluation_error_is_one_line(only_present_commands, pair_files, capsys):
+def test_cli_evaluation_error_is_one_line(pair_files, capsys):
     gt, est = pair_files
     assert cli.main(["evaluate", str(gt), str(est), "--delta", "100000"]) == 1
     err = capsys.readouterr().err.strip().splitlines()

@@ -311,7 +311,8 @@ def test_rerun_into_same_folder_drops_stale_scans(tmp_path):
 
 
 def test_output_loads_as_a_dataset(run_dir):
-    registry = pytest.importorskip("app.datasets.registry")
+    from app.datasets import registry
+
     ds = registry.open_dataset(run_dir, load_config().dataset)
     assert ds.info.format == "flockmap-sim" and len(ds) == FRAMES
     assert np.allclose(ds.info.T_imu_sensor, T_IMU_LIDAR)
@@ -324,15 +325,8 @@ def test_output_loads_as_a_dataset(run_dir):
 
 @pytest.fixture
 def cli_main():
-    """``app.cli.main``, or a skip while another command module is not there yet."""
     from app import cli
 
-    try:
-        cli.build_parser()
-    except ModuleNotFoundError as exc:
-        if exc.name and exc.name.startswith("app.commands.") and exc.name != "app.commands.simulate":
-            pytest.skip(f"{exc.name} is not written yet")
-        raise
     return cli.main
 
 
