@@ -1,0 +1,174 @@
+"""The LiDAR-inertial front end against simulator ground truth, and the CLI end to end."""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from app.cli import main
+from app.config import load_config
+from app.datasets.registry import open_dataset
+from app.pipeline import odometry_params, run_lidar
+from app.simulator import build_scenario, simulate
+from registration import se3
+from registration.odometry import LidarOdometry
+
+FRAMES = 120  # 12 s: the 1 s standstill, the ramp, a straight and a first corner
+
+
+@pytest.fixture(scope="module")
+def sim_dir(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("sim") / "sim50"
+    simulate(load_config().simulator, out, max_frames=FRAMES, progress=False)
+    return out
+
+
+def _run(path: Path, overrides: dict | None = None):
+    cfg = load_config(None, overrides or {})
+    return run_lidar(open_dataset(path, cfg.dataset), cfg, progress=False), cfg
+
+
+def test_odometry_recovers_a_known_transform_from_a_perturbed_start():
+    cfg = load_config()
+    scen = build_scenario(cfg.simulator)
+    k0, k1 = 60, 63  # 0.3 s apart, past the ramp
+    T_w_l0, T_w_l1 = scen.T_world_lidar(np.array([k0, k1]) / cfg.simulator.rate_hz)
+    odom = LidarOdometry(odometry_params(cfg))
+    odom.update_map(odom.prepare(scen.scan(k0).points), T_w_l0)
+    scan1 = odom.prepare(scen.scan(k1).points)
+    guess = T_w_l1 @ se3.from_rotvec_translation([0.0, 0.0, np.radians(3.0)], [0.4, -0.3, 0.05])
+    result = odom.register(scan1, guess)
+    assert result.converged and result.fitness > 0.8
+    trans, rot = se3.pose_error(T_w_l1, result.T_target_source)
+    # one sparse scan as the map: a few cm (the pipeline's accumulated map does better, below)
+    assert trans < 0.06 and rot < 0.5, (trans, rot)
+    assert trans < 0.1 * se3.pose_error(T_w_l1, guess)[0]
+    assert np.all(np.linalg.eigvalsh(result.information) > 0)  # well-conditioned in this street
+
+
+def test_empty_map_is_an_explicit_failure_not_identity():
+    odom = LidarOdometry(odometry_params(load_config()))
+    scan = odom.prepare(np.random.default_rng(0).uniform(-20, 20, (2000, 3)))
+    result = odom.register(scan, se3.make_T(t=[1.0, 2.0, 3.0]))
+    assert not result.converged and "empty" in result.reason
+
+
+def test_fused_run_stays_close_to_ground_truth(sim_dir):
+    result, _ = _run(sim_dir)
+    assert result.frames == FRAMES
+    assert result.stats.registration_failures == 0 and result.stats.nis_rejections <= 2
+    from app.evaluation import evaluate
+
+    ev = evaluate(result.gt, result.trajectory)
+    assert ev.ate.rmse < 0.05, ev.to_json()
+    assert ev.rpe_trans_rmse < 0.01 and ev.rpe_rot_rmse_deg < 0.1
+    assert len(result.voxel_map) > 10_000
+    # gravity alignment: the fused world's z axis is the simulator's (both are gravity-up)
+    z_est = result.trajectory.poses[-1][:3, :3] @ [0, 0, 1]
+    z_gt = result.gt.poses[-1][:3, :3] @ [0, 0, 1]
+    assert np.degrees(np.arccos(np.clip(z_est @ z_gt, -1, 1))) < 0.5
+
+
+def test_without_imu_it_runs_on_constant_velocity(sim_dir):
+    result, _ = _run(sim_dir, {"ekf": {"use_imu": False}})
+    from app.evaluation import evaluate
+
+    ev = evaluate(result.gt, result.trajectory)
+    assert result.stats.registration_failures == 0
+    assert ev.ate.rmse < 0.15, ev.to_json()
+
+
+def test_imu_gaps_are_bridged_and_logged(sim_dir, tmp_path, caplog):
+    gappy = tmp_path / "gappy"
+    shutil.copytree(sim_dir, gappy)
+    lines = (gappy / "imu.csv").read_text().splitlines()
+    t_ns = np.array([int(line.split(",")[0]) for line in lines[1:]])
+    hole = (t_ns > 6.02e9) & (t_ns < 6.33e9)  # 0.3 s without IMU, mid-run
+    (gappy / "imu.csv").write_text("\n".join([lines[0]] + [l for l, h in zip(lines[1:], hole) if not h]) + "\n")
+    assert main(["inspect", str(gappy)]) == 1  # a gap is an error unless allowed
+    with caplog.at_level(logging.WARNING):
+        result, _ = _run(gappy, {"dataset": {"allow_imu_gaps": True}})
+    assert result.stats.constant_velocity_predictions >= 1
+    assert any("constant-velocity" in r.message for r in caplog.records)
+    from app.evaluation import evaluate
+
+    assert evaluate(result.gt, result.trajectory).ate.rmse < 0.1
+
+
+# ------------------------------------------------------------------------------ CLI end to end
+
+
+def test_cli_run_writes_every_output(sim_dir, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["run", str(sim_dir), "--out", str(out), "--no-progress"]) == 0
+    for name in ["trajectory_tum.txt", "trajectory_kitti.txt", "map.ply", "snapshot.png", "report.json", "config.yaml"]:
+        assert (out / name).is_file(), name
+    report = json.loads((out / "report.json").read_text())
+    assert report["frames"] == FRAMES and report["fps"] > 0
+    assert report["map"]["points"] > 10_000 and report["ate"]["rmse"] < 0.05
+    assert set(report["rpe"]) == {"trans_rmse", "rot_rmse_deg", "delta"}
+    # the resolved config loads back as it is
+    assert load_config(out / "config.yaml") == load_config()
+    # the written trajectory evaluates to the same ATE through the evaluate command
+    capsys.readouterr()
+    assert main(["evaluate", str(sim_dir / "groundtruth.txt"), str(out / "trajectory_tum.txt"), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["ate"]["rmse"] == pytest.approx(report["ate"]["rmse"], rel=1e-6)
+
+
+def test_cli_render_is_not_blank(sim_dir, tmp_path):
+    import matplotlib.image as mpimg
+
+    out = tmp_path / "run"
+    assert main(["run", str(sim_dir), "--out", str(out), "--no-progress", "--no-snapshot"]) == 0
+    png = tmp_path / "oblique.png"
+    assert main(["render", str(out / "map.ply"), "--out", str(png), "--trajectory",
+                 str(out / "trajectory_tum.txt"), "--view", "oblique"]) == 0
+    img = mpimg.imread(png)[..., :3]
+    assert img.shape[0] > 400 and img.std() > 0.05  # a map, not a blank canvas
+    assert (np.abs(img - 1.0).sum(axis=-1) > 0.3).mean() > 0.05  # >5% of the pixels are not white
+
+
+def test_cli_compare_and_bad_config(sim_dir, tmp_path, capsys):
+    out = tmp_path / "cmp"
+    assert main(["compare", str(sim_dir), "--out", str(out), "--no-progress"]) == 0
+    summary = json.loads((out / "compare.json").read_text())
+    assert set(summary["systems"]) == {"flockmap", "kiss-icp"}
+    for s in summary["systems"].values():
+        assert s["frames"] == FRAMES and s["fps"] > 0 and s["ate_rmse_m"] is not None
+    assert (out / "trajectories.png").is_file() and "kiss-icp" in (out / "compare.md").read_text()
+    capsys.readouterr()
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump({"odometry": {"threshold_min": 3.0}}))
+    assert main(["run", str(sim_dir), "--config", str(bad), "--out", str(tmp_path / "x")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "threshold_min <= threshold_initial" in err[0] and str(bad) in err[0]
+
+
+def test_cli_run_names_a_corrupt_scan(sim_dir, tmp_path, capsys):
+    broken = tmp_path / "broken"
+    shutil.copytree(sim_dir, broken)
+    scan = broken / "scans" / "000050.bin"
+    scan.write_bytes(scan.read_bytes()[:-6])
+    assert main(["run", str(broken), "--out", str(tmp_path / "o"), "--no-progress"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "000050.bin" in err[0] and "multiple of 16" in err[0]
+    assert not (tmp_path / "o" / "map.ply").exists()  # nothing half-written
+
+
+def test_cli_compare_on_real_kitti(shared_data, tmp_path):
+    kitti = shared_data / "kitti_odometry_00_scans_1-10"
+    if not kitti.is_dir():
+        pytest.skip(f"real data missing: {kitti}")
+    out = tmp_path / "kitti"
+    assert main(["compare", str(kitti), "--format", "kitti", "--out", str(out), "--no-progress"]) == 0
+    systems = json.loads((out / "compare.json").read_text())["systems"]
+    f, k = systems["flockmap"], systems["kiss-icp"]
+    assert f["frames"] == k["frames"] == 10
+    # both measure ~11% less motion than KITTI's poses: compare side by side, not absolutely
+    assert f["ate_rmse_m"] < 1.5 * k["ate_rmse_m"]
