@@ -31,6 +31,7 @@ import numpy as np
 from app.config import DatasetConfig
 from app.datasets.base import DatasetInfo, Frame
 from app.datasets.imu_csv import load_imu_csv
+from app.datasets.textfile import read_text_file
 from app import trajectory_io
 from app.errors import DatasetError
 from fusion.imu import ImuSamples
@@ -50,12 +51,7 @@ NS_STEM_MIN_DIGITS = 13
 
 def _data_lines(path: Path) -> list[tuple[int, str]]:
     """(line number, stripped text) of the non-empty, non-'#' lines of a text file."""
-    if not path.is_file():
-        raise DatasetError(f"{path}: no such file" if not path.exists() else f"{path}: not a regular file")
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DatasetError(f"{path}: cannot read ({getattr(exc, 'strerror', None) or exc})") from None
+    text = read_text_file(path)
     out = []
     for lineno, raw in enumerate(text.splitlines(), start=1):
         line = raw.strip()
@@ -232,6 +228,30 @@ def require_folder(path: str | Path) -> Path:
     if not path.is_dir():
         raise DatasetError(f"{path}: not a folder (a dataset is a folder of scans and metadata)")
     return path
+
+
+def indexed_bin_scans(scan_dir: Path, times_path: Path) -> tuple[list[Path], list[int], np.ndarray]:
+    """``NNNNNN.bin`` scans sorted by index, their indices, and their times from ``times_path``.
+
+    The file name is the line of ``times_path`` (KITTI's and the simulator's layout), so a
+    folder may start at any index.
+    """
+    if not scan_dir.is_dir():
+        raise DatasetError(f"{scan_dir}: no such folder")
+    scans = [p for p in scan_dir.iterdir() if p.suffix.lower() == ".bin" and not p.name.startswith(".")]
+    if not scans:
+        raise DatasetError(f"{scan_dir}: no .bin scans")
+    bad = [p.name for p in scans if not (p.stem.isascii() and p.stem.isdigit())]
+    if bad:
+        raise DatasetError(f"{scan_dir}: scan file {bad[0]} is not named by its index (000000.bin, ...)")
+    scans.sort(key=lambda p: int(p.stem))
+    stems = [int(p.stem) for p in scans]
+    all_t = read_times(times_path)
+    if stems[-1] >= len(all_t):
+        raise DatasetError(
+            f"{times_path}: {len(all_t)} timestamps, but scans go up to {scans[-1].name} (needs {stems[-1] + 1})"
+        )
+    return scans, stems, all_t[stems]
 
 
 def list_clouds(folder: Path) -> list[Path]:

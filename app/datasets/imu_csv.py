@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from app.datasets.textfile import read_text_file
 from app.errors import DatasetError
 from fusion.imu import ImuSamples
 
@@ -47,12 +48,7 @@ def read_imu_csv(path: str | Path, gap_factor: float = 10.0) -> ImuCsv:
     column count, a non-numeric or non-finite value, or timestamps that are not strictly increasing.
     """
     path = Path(path)
-    if not path.is_file():
-        raise DatasetError(f"{path}: no such file" if not path.exists() else f"{path}: not a regular file")
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DatasetError(f"{path}: cannot read ({getattr(exc, 'strerror', None) or exc})") from None
+    text = read_text_file(path)
 
     stamps: list[int] = []
     values: list[list[float]] = []

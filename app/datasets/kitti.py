@@ -23,7 +23,7 @@ import numpy as np
 
 from app.config import DatasetConfig
 from app.datasets.base import DatasetInfo
-from app.datasets.generic import ScanSequence, _data_lines, _floats, check_rigid, read_times, require_folder
+from app.datasets.generic import ScanSequence, _data_lines, _floats, check_rigid, indexed_bin_scans, require_folder
 from app.trajectory_io import read_kitti
 from app.errors import DatasetError
 from registration import se3
@@ -74,23 +74,7 @@ class KittiDataset(ScanSequence):
         data = require_folder(root)
         seq_dir, kitti_root = resolve_sequence(data, cfg.kitti_sequence)
         seq = seq_dir.name
-        velo = seq_dir / "velodyne"
-        scans = [p for p in velo.iterdir() if p.suffix.lower() == ".bin" and not p.name.startswith(".")]
-        if not scans:
-            raise DatasetError(f"{velo}: no .bin scans")
-        bad = [p.name for p in scans if not (p.stem.isascii() and p.stem.isdigit())]
-        if bad:
-            raise DatasetError(f"{velo}: scan file {bad[0]} is not named by its index (000000.bin, ...)")
-        scans.sort(key=lambda p: int(p.stem))
-        stems = [int(p.stem) for p in scans]
-
-        times_path = seq_dir / "times.txt"
-        all_t = read_times(times_path)
-        if stems[-1] >= len(all_t):
-            raise DatasetError(
-                f"{times_path}: {len(all_t)} timestamps, but scans go up to {scans[-1].name} (needs {stems[-1] + 1})"
-            )
-        t = all_t[stems]
+        scans, stems, t = indexed_bin_scans(seq_dir / "velodyne", seq_dir / "times.txt")
 
         candidates = ([kitti_root / "poses" / f"{seq}.txt"] if kitti_root is not None else []) + [
             seq_dir.parent.parent / "poses" / f"{seq}.txt"

@@ -26,7 +26,7 @@ import yaml
 
 from app.config import DatasetConfig
 from app.datasets.base import DatasetInfo
-from app.datasets.generic import ScanSequence, check_rigid, gt_for_scans, load_imu, read_times, read_tum, require_folder
+from app.datasets.generic import ScanSequence, check_rigid, gt_for_scans, indexed_bin_scans, load_imu, read_tum, require_folder
 from app.errors import DatasetError
 from fusion.imu import ImuNoise
 
@@ -82,25 +82,7 @@ class SimDataset(ScanSequence):
         noise = ImuNoise(**{k: _number(imu_meta, k, meta_path, "imu.") for k in _NOISE_KEYS})
         rate_hz = _number(imu_meta, "rate_hz", meta_path, "imu.")
 
-        scan_dir = root / "scans"
-        if not scan_dir.is_dir():
-            raise DatasetError(f"{scan_dir}: no such folder")
-        scans = [p for p in scan_dir.iterdir() if p.suffix.lower() == ".bin" and not p.name.startswith(".")]
-        if not scans:
-            raise DatasetError(f"{scan_dir}: no .bin scans")
-        bad = [p.name for p in scans if not (p.stem.isascii() and p.stem.isdigit())]
-        if bad:
-            raise DatasetError(f"{scan_dir}: scan file {bad[0]} is not named by its index (000000.bin, ...)")
-        scans.sort(key=lambda p: int(p.stem))
-        stems = [int(p.stem) for p in scans]
-
-        times_path = root / "times.txt"
-        all_t = read_times(times_path)
-        if stems[-1] >= len(all_t):
-            raise DatasetError(
-                f"{times_path}: {len(all_t)} timestamps, but scans go up to {scans[-1].name} (needs {stems[-1] + 1})"
-            )
-        t = all_t[stems]
+        scans, stems, t = indexed_bin_scans(root / "scans", root / "times.txt")
 
         gt_poses = None
         gt_path = root / "groundtruth.txt"
