@@ -18,7 +18,11 @@ COMMANDS = ["simulate", "inspect", "run", "compare", "evaluate", "render", "demo
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="flockmap", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="flockmap",
+        description="flockmap: LiDAR-inertial mapping on Open3D (EKF-fused ICP odometry, voxel maps, "
+        "evo-exact evaluation, side-by-side comparison with kiss-icp).",
+    )
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     parser.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
