@@ -32,7 +32,7 @@ ekf:
   gyro_noise_density: null
   accel_bias_random_walk: null
   gyro_bias_random_walk: null
-  q_scale: 1.0              # multiplies the IMU noise densities in the filter
+  q_scale: 5.0              # multiplies the IMU noise densities in the filter (unmodelled effects)
   cv_accel_sigma: 3.0       # m/s^2/sqrt(Hz), process noise of the constant-velocity model
   cv_gyro_sigma: 0.5        # rad/s/sqrt(Hz)
   r_trans_floor: 0.02       # m, smallest standard deviation of an odometry position update
