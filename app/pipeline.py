@@ -80,9 +80,13 @@ def _imu_period(info: DatasetInfo) -> float:
 
 
 def _initialize(ekf: PoseEkf, info: DatasetInfo, t0: float, use_imu: bool) -> None:
-    """World frame: gravity-aligned at the first IMU pose (with an IMU), else the first sensor pose."""
-    if not use_imu:
-        ekf.initialize(t0, np.eye(4) @ se3.inv(info.T_imu_sensor), sigma_v=5.0)
+    """World frame: gravity-aligned at the first IMU pose (with an IMU), else the first sensor pose.
+
+    The alignment looks at the IMU samples of the first half second, as a filter waiting for a
+    static start would.
+    """
+    if not use_imu:  # the filter's body is the sensor itself
+        ekf.initialize(t0, np.eye(4), sigma_v=5.0)
         return
     window = info.imu.between(t0 - 0.5, t0 + 0.5)
     aligned = static_alignment(window)
