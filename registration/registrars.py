@@ -1,0 +1,214 @@
+"""Registration backends with one result type: ICP, RANSAC-FPFH+ICP, FGR+ICP, PSO and PSO->ICP.
+
+``register(method, source, target, params, ...)`` is the facade. Every backend returns a
+``RegistrationResult``; a failure comes back with ``converged=False`` and a reason, never as a
+silent identity. Times measured by callers include each method's own preprocessing (normals,
+FPFH features, the distance field).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import open3d as o3d
+
+from registration import se3
+from registration.errors import RegistrationError
+from registration.result import RegistrationResult
+from registration.rigid_objective import DistanceField, RigidObjective
+from registration.swarm import SwarmParams, minimize
+from registration.voxel import to_o3d
+
+reg = o3d.pipelines.registration
+METHODS = ("icp", "pso", "pso-icp", "ransac", "fgr")
+
+
+@dataclass(frozen=True)
+class RegistrationParams:
+    """Scale-free settings: lengths are fractions of the target's bounding-box diagonal."""
+
+    swarm: SwarmParams = field(default_factory=lambda: SwarmParams(tol=1e-3, patience=10, restarts=0))
+    source_samples: int = 128  # source points scored per particle
+    field_voxel: float = 1.0 / 40  # distance-field voxel
+    truncation: float = 0.15  # truncated-MSE cut-off
+    rotation_bound: float = np.pi  # |rotation-vector component| <= this (pi: every rotation)
+    translation_bound: float = 0.3  # |dt| per axis, around the centroid-aligned start
+    velocity_fraction: float = 0.2  # the paper's clamp, in coordinates normalised to [-1, 1]
+    init_oversample: int = 40  # global search: start at the best P of this many x P rotations
+    icp_candidates: int = 4  # best distinct swarm positions refined by ICP
+    icp_voxel: float = 1.0 / 50  # downsampling for ICP and FPFH (0: none)
+    icp_max_correspondence: float = 2.0  # in ICP voxels
+    icp_iterations: int = 30
+    min_fitness: float = 0.3  # a refined result with less overlap than this is a failure
+
+
+def diagonal(points: np.ndarray) -> float:
+    return float(np.linalg.norm(np.ptp(points, axis=0)))
+
+
+def _check(points: np.ndarray, name: str) -> None:
+    if points.ndim != 2 or points.shape[1] != 3 or len(points) < 10:
+        raise RegistrationError(f"{name} cloud needs at least 10 points of shape Nx3, got {points.shape}")
+    if not np.all(np.isfinite(points)):
+        raise RegistrationError(f"{name} cloud holds NaN or inf values")
+
+
+@dataclass
+class _Prepared:
+    """A cloud downsampled with normals (and FPFH features on demand)."""
+
+    cloud: o3d.geometry.PointCloud
+    voxel: float
+
+    @staticmethod
+    def of(points: np.ndarray, voxel: float, normals: bool = True) -> "_Prepared":
+        """Point-to-plane ICP needs normals on the target only; FPFH needs them on both."""
+        cloud = to_o3d(points)
+        if voxel > 0:
+            cloud = cloud.voxel_down_sample(voxel)
+        if normals:
+            cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * voxel, max_nn=30))
+        return _Prepared(cloud, voxel)
+
+    def fpfh(self):
+        return reg.compute_fpfh_feature(self.cloud, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * self.voxel, max_nn=100))
+
+
+def _icp(src: _Prepared, tgt: _Prepared, T_init: np.ndarray, params: RegistrationParams):
+    """Open3D point-to-plane ICP from ``T_init``: its raw result (no information matrix yet)."""
+    return reg.registration_icp(
+        src.cloud, tgt.cloud, params.icp_max_correspondence * tgt.voxel, T_init,
+        reg.TransformationEstimationPointToPlane(),
+        reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=params.icp_iterations),
+    )
+
+
+def _result(src: _Prepared, tgt: _Prepared, res, params: RegistrationParams, **extra) -> RegistrationResult:
+    """The shared result type, with Open3D's information matrix at the final transform."""
+    T = np.asarray(res.transformation).copy()
+    max_corr = params.icp_max_correspondence * tgt.voxel
+    info = np.asarray(reg.get_information_matrix_from_point_clouds(src.cloud, tgt.cloud, max_corr, T))
+    ok = res.fitness >= params.min_fitness
+    return RegistrationResult(T, float(res.fitness), float(res.inlier_rmse), info, extra.pop("iterations", -1), ok,
+                              reason="" if ok else f"ICP fitness {res.fitness:.2f} below {params.min_fitness:.2f}",
+                              **extra)
+
+
+def pso_search(source: np.ndarray, target: np.ndarray, params: RegistrationParams, seed: int,
+               T_init: np.ndarray | None = None, offset: np.ndarray | None = None):
+    """The swarm search alone: returns (objective, SwarmResult)."""
+    diag = diagonal(target)
+    rng = np.random.default_rng(seed)
+    n = min(params.source_samples, len(source))
+    sample = source[rng.choice(len(source), size=n, replace=False)]
+    field_ = DistanceField(target, params.field_voxel * diag, params.truncation * diag)
+    pivot = source.mean(axis=0)
+    if offset is None:
+        offset = target.mean(axis=0) - pivot
+    objective = RigidObjective(sample, field_, pivot, np.asarray(offset, dtype=np.float64))
+    half = np.r_[[params.rotation_bound] * 3, [params.translation_bound * diag] * 3]
+    swarm = replace(params.swarm, v_max=tuple(params.velocity_fraction * half))
+    init = None
+    if T_init is not None:  # the initial guess joins the swarm as one particle
+        rv = se3.so3_log(T_init[:3, :3])
+        dt = T_init[:3, 3] - (pivot + objective.offset - T_init[:3, :3] @ pivot)
+        init = np.r_[rv, dt][None]
+    sampler = _uniform_rotations(half, objective, params.init_oversample) if params.rotation_bound >= np.pi else None
+    result = minimize(objective, -half, half, swarm, seed=rng, init=init, sampler=sampler)
+    return objective, result
+
+
+def _uniform_rotations(half: np.ndarray, objective: RigidObjective, oversample: int):
+    """Start positions: the best of ``oversample`` x P rotations drawn uniformly on SO(3).
+
+    A uniform box over rotation vectors over-samples large angles, and a swarm started at P
+    random rotations falls into one of the shape's symmetric local minima more often than not;
+    scoring a larger uniform draw once (one batched evaluation) and keeping the best P starts
+    the swarm in the right basins. Translations start at the centroid-aligned pose, jittered.
+    """
+    from scipy.spatial.transform import Rotation
+
+    def sample(rng: np.random.Generator, n: int) -> np.ndarray:
+        m = n * max(1, oversample)
+        rv = Rotation.random(m, random_state=rng).as_rotvec()
+        x = np.c_[rv, rng.uniform(-0.25 * half[3:], 0.25 * half[3:], size=(m, 3))]
+        if m == n:
+            return x
+        return x[np.argsort(objective(x))[:n]]
+
+    return sample
+
+
+def _distinct_candidates(objective: RigidObjective, result, k: int, min_angle_deg: float = 20.0,
+                         max_ratio: float = 5.0) -> list[np.ndarray]:
+    """Up to ``k`` swarm answers, best first, that differ by ``min_angle_deg`` in rotation.
+
+    Answers scoring worse than ``max_ratio`` x the best are dropped: a wrong symmetric basin
+    scores tens of times worse than the right one, and each candidate costs an ICP.
+    """
+    order = np.argsort(result.p_best_f)
+    runs = sorted(result.run_bests, key=lambda xf: xf[1])
+    xfs = runs + [(result.p_best[i], result.p_best_f[i]) for i in order]
+    limit = max_ratio * max(result.f, 1e-300)
+    chosen: list[np.ndarray] = []
+    for x, f in xfs:
+        if f > limit:
+            continue
+        T = objective.transform(x)
+        if all(se3.rotation_angle(T[:3, :3].T @ C[:3, :3]) > np.radians(min_angle_deg) for C in chosen):
+            chosen.append(T)
+        if len(chosen) == k:
+            break
+    return chosen
+
+
+def register(method: str, source: np.ndarray, target: np.ndarray, params: RegistrationParams = RegistrationParams(),
+             T_init: np.ndarray | None = None, seed: int = 0) -> RegistrationResult:
+    """Register ``source`` onto ``target`` (Nx3 arrays, same units); see ``METHODS``."""
+    if method not in METHODS:
+        raise RegistrationError(f"unknown registration method {method!r} (choose {', '.join(METHODS)})")
+    _check(source, "source")
+    _check(target, "target")
+    diag = diagonal(target)
+    voxel = params.icp_voxel * diag
+    T0 = np.eye(4) if T_init is None else np.asarray(T_init, dtype=np.float64)
+    if method == "icp":
+        src, tgt = _Prepared.of(source, voxel, normals=False), _Prepared.of(target, voxel)
+        return _result(src, tgt, _icp(src, tgt, T0, params), params)
+    if method in ("pso", "pso-icp"):
+        objective, result = pso_search(source, target, params, seed, T_init)
+        if method == "pso":
+            T = objective.transform(result.x)
+            rmse = float(np.sqrt(result.f))
+            ok = np.isfinite(result.f) and rmse < params.truncation * diag
+            return RegistrationResult(T, _overlap(objective, result.x), rmse, np.zeros((6, 6)), result.iterations,
+                                      bool(ok), list(result.history), reason="" if ok else "no overlap found")
+        src, tgt = _Prepared.of(source, voxel, normals=False), _Prepared.of(target, voxel)
+        best = None
+        for T in _distinct_candidates(objective, result, params.icp_candidates):
+            r = _icp(src, tgt, T, params)
+            if best is None or (r.fitness, -r.inlier_rmse) > (best.fitness, -best.inlier_rmse):
+                best = r
+        return _result(src, tgt, best, params, iterations=result.iterations, history=list(result.history))
+    src, tgt = _Prepared.of(source, voxel), _Prepared.of(target, voxel)
+    f_src, f_tgt = src.fpfh(), tgt.fpfh()
+    if method == "ransac":
+        coarse = reg.registration_ransac_based_on_feature_matching(
+            src.cloud, tgt.cloud, f_src, f_tgt, True, 1.5 * voxel,
+            reg.TransformationEstimationPointToPoint(False), 3,
+            [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
+            reg.RANSACConvergenceCriteria(100000, 0.999),
+        )
+    else:
+        coarse = reg.registration_fgr_based_on_feature_matching(
+            src.cloud, tgt.cloud, f_src, f_tgt, reg.FastGlobalRegistrationOption(maximum_correspondence_distance=0.5 * voxel)
+        )
+    return _result(src, tgt, _icp(src, tgt, np.asarray(coarse.transformation), params), params)
+
+
+def _overlap(objective: RigidObjective, x: np.ndarray) -> float:
+    """Fraction of the scored source points that land within a field voxel of the target."""
+    T = objective.transform(x)
+    d = objective.field(se3.transform_points(T, objective.source))
+    return float(np.mean(d <= objective.field.voxel_size * 1.5))
