@@ -177,14 +177,16 @@ def register(method: str, source: np.ndarray, target: np.ndarray, params: Regist
         src, tgt = _Prepared.of(source, voxel, normals=False), _Prepared.of(target, voxel)
         return _result(src, tgt, _icp(src, tgt, T0, params), params)
     if method in ("pso", "pso-icp"):
-        objective, result = pso_search(source, target, params, seed, T_init)
+        # The swarm scores points drawn from the voxel-downsampled source: an even spread over
+        # the structure, not the sensor's density (a LiDAR scan is mostly nearby ground).
+        src, tgt = _Prepared.of(source, voxel, normals=False), _Prepared.of(target, voxel, normals=method == "pso-icp")
+        objective, result = pso_search(np.asarray(src.cloud.points), np.asarray(tgt.cloud.points), params, seed, T_init)
         if method == "pso":
             T = objective.transform(result.x)
             rmse = float(np.sqrt(result.f))
             ok = np.isfinite(result.f) and rmse < params.truncation * diag
             return RegistrationResult(T, _overlap(objective, result.x), rmse, np.zeros((6, 6)), result.iterations,
                                       bool(ok), list(result.history), reason="" if ok else "no overlap found")
-        src, tgt = _Prepared.of(source, voxel, normals=False), _Prepared.of(target, voxel)
         best = None
         for T in _distinct_candidates(objective, result, params.icp_candidates):
             r = _icp(src, tgt, T, params)
