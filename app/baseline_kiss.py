@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from itertools import islice
 
 import numpy as np
 from tqdm import tqdm
@@ -11,7 +12,7 @@ from app.datasets.base import Dataset
 from app.trajectory_io import Trajectory
 
 
-def run_kiss_icp(dataset: Dataset, progress: bool = True) -> tuple[Trajectory, float]:
+def run_kiss_icp(dataset: Dataset, progress: bool = True, max_frames: int | None = None) -> tuple[Trajectory, float]:
     """Poses ``T_world_sensor`` (world = first scan, kiss-icp's convention) and the busy time (s).
 
     ``load_config(None)`` is kiss-icp's own default (a ``KISSConfig()`` built directly leaves the
@@ -24,7 +25,8 @@ def run_kiss_icp(dataset: Dataset, progress: bool = True) -> tuple[Trajectory, f
     no_stamps = np.zeros(0)
     stamps, poses = [], []
     busy = 0.0
-    for frame in tqdm(dataset, total=len(dataset), desc="kiss-icp", unit="scan", disable=not progress, leave=False):
+    n = len(dataset) if max_frames is None else min(len(dataset), max_frames)
+    for frame in tqdm(islice(dataset, n), total=n, desc="kiss-icp", unit="scan", disable=not progress, leave=False):
         t0 = time.perf_counter()
         kiss.register_frame(frame.points, no_stamps)
         busy += time.perf_counter() - t0

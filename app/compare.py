@@ -18,6 +18,7 @@ from app.trajectory_io import Trajectory, write_tum
 
 log = logging.getLogger(__name__)
 SYSTEMS = ("flockmap", "kiss-icp")
+WARMUP_FRAMES = 10
 
 
 def _system_entry(traj: Trajectory, busy_s: float, gt: Trajectory | None, cfg: FlockmapConfig) -> dict:
@@ -36,6 +37,9 @@ def compare(data: str | Path, cfg: FlockmapConfig, out_dir: str | Path, progress
     """Run both systems on ``data``; write flockmap's run files plus compare.{json,md} and trajectories.png."""
     out_dir = Path(out_dir)
     dataset = open_dataset(data, cfg.dataset)
+    # Warm both systems up (imports, thread pools, allocator) so neither pays it in its timing.
+    run_lidar(open_dataset(data, cfg.dataset), cfg, progress=False, max_frames=WARMUP_FRAMES)
+    run_kiss_icp(open_dataset(data, cfg.dataset), progress=False, max_frames=WARMUP_FRAMES)
     result = run_lidar(dataset, cfg, progress=progress)
     report = write_run(out_dir, result, cfg, dataset.info.name)
     kiss_traj, kiss_busy = run_kiss_icp(open_dataset(data, cfg.dataset), progress=progress)

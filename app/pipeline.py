@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import time
+from itertools import islice
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -98,7 +99,8 @@ def _initialize(ekf: PoseEkf, info: DatasetInfo, t0: float, use_imu: bool) -> No
         ekf.initialize(t0, se3.make_T(R_world_imu), v_world=np.zeros(3), bg=bg, sigma_v=0.05, sigma_bg=0.002)
 
 
-def run_lidar(dataset: Dataset, cfg: FlockmapConfig, progress: bool = True, desc: str = "flockmap") -> RunResult:
+def run_lidar(dataset: Dataset, cfg: FlockmapConfig, progress: bool = True, desc: str = "flockmap",
+              max_frames: int | None = None) -> RunResult:
     info = dataset.info
     use_imu = cfg.ekf.use_imu and info.has_imu
     T_imu_sensor = info.T_imu_sensor if use_imu else np.eye(4)
@@ -112,7 +114,9 @@ def run_lidar(dataset: Dataset, cfg: FlockmapConfig, progress: bool = True, desc
     stats = FrameStats()
     stamps, poses, gt = [], [], []
     busy = 0.0
-    for frame in tqdm(dataset, total=len(dataset), desc=desc, unit="scan", disable=not progress, leave=False):
+    n = len(dataset) if max_frames is None else min(len(dataset), max_frames)
+    frames = islice(dataset, n)
+    for frame in tqdm(frames, total=n, desc=desc, unit="scan", disable=not progress, leave=False):
         t_start = time.perf_counter()
         scan = odom.prepare(frame.points)
         if not poses:

@@ -150,21 +150,27 @@ class PoseEkf:
         n, q = self.params.imu_noise, self.params.q_scale
         w_mean, a_mean = w_all.mean(axis=0), a_all.mean(axis=0)
         dR = se3.so3_exp(w_mean * T)
+        Ra = R0 @ se3.skew(a_mean)
+        I3 = np.eye(3)
         F = np.eye(15)
-        F[P_, V_] = np.eye(3) * T
-        F[P_, TH_] = -0.5 * R0 @ se3.skew(a_mean) * T * T
-        F[V_, TH_] = -R0 @ se3.skew(a_mean) * T
-        F[V_, BA_] = -R0 * T
+        F[P_, V_] = I3 * T
+        F[P_, TH_] = -0.5 * Ra * T * T
         F[P_, BA_] = -0.5 * R0 * T * T
+        F[P_, BG_] = Ra * T**3 / 6.0
+        F[V_, TH_] = -Ra * T
+        F[V_, BA_] = -R0 * T
+        F[V_, BG_] = 0.5 * Ra * T * T
         F[TH_, TH_] = dR.T
-        F[TH_, BG_] = -np.eye(3) * T
-        Q = np.zeros(15)
-        Q[V_] = (q * n.accel_noise_density) ** 2 * T
-        Q[P_] = (q * n.accel_noise_density) ** 2 * T**3 / 3.0
-        Q[TH_] = (q * n.gyro_noise_density) ** 2 * T
-        Q[BA_] = (q * n.accel_bias_random_walk) ** 2 * T
-        Q[BG_] = (q * n.gyro_bias_random_walk) ** 2 * T
-        _, self.P = kf_predict(np.zeros(15), self.P, F, np.diag(Q))
+        F[TH_, BG_] = -se3.right_jacobian(w_mean * T) * T
+        sa2 = (q * n.accel_noise_density) ** 2
+        Q = np.zeros((15, 15))
+        Q[P_, P_] = I3 * sa2 * T**3 / 3.0
+        Q[P_, V_] = Q[V_, P_] = I3 * sa2 * T**2 / 2.0
+        Q[V_, V_] = I3 * sa2 * T
+        Q[TH_, TH_] = I3 * (q * n.gyro_noise_density) ** 2 * T
+        Q[BA_, BA_] = I3 * (q * n.accel_bias_random_walk) ** 2 * T
+        Q[BG_, BG_] = I3 * (q * n.gyro_bias_random_walk) ** 2 * T
+        _, self.P = kf_predict(np.zeros(15), self.P, F, Q)
 
     def _cv_step(self, dt: float) -> None:
         """Constant velocity: zero world acceleration, angular rate held."""
@@ -174,10 +180,16 @@ class PoseEkf:
         F = np.eye(15)
         F[P_, V_] = np.eye(3) * dt
         F[TH_, TH_] = dR.T
-        Q = np.zeros(15)
-        Q[V_] = self.params.cv_accel_sigma**2 * dt
-        Q[TH_] = self.params.cv_gyro_sigma**2 * dt
-        _, self.P = kf_predict(np.zeros(15), self.P, F, np.diag(Q))
+        sa2 = self.params.cv_accel_sigma**2
+        n, q = self.params.imu_noise, self.params.q_scale
+        Q = np.zeros((15, 15))
+        Q[P_, P_] = np.eye(3) * sa2 * dt**3 / 3.0
+        Q[P_, V_] = Q[V_, P_] = np.eye(3) * sa2 * dt**2 / 2.0
+        Q[V_, V_] = np.eye(3) * sa2 * dt
+        Q[TH_, TH_] = np.eye(3) * self.params.cv_gyro_sigma**2 * dt
+        Q[BA_, BA_] = np.eye(3) * (q * n.accel_bias_random_walk) ** 2 * dt  # biases keep drifting
+        Q[BG_, BG_] = np.eye(3) * (q * n.gyro_bias_random_walk) ** 2 * dt
+        _, self.P = kf_predict(np.zeros(15), self.P, F, Q)
 
     def predict(self, imu: ImuSamples, t: float, max_imu_gap: float = 0.05) -> Prediction:
         """Propagate to time ``t`` with the IMU samples of the interval (``self.t < t_i <= t``)."""
@@ -187,8 +199,8 @@ class PoseEkf:
             raise FusionError(f"predict to t={t:.6f} s is not after the filter time {self.t:.6f} s")
         cv = False
         if self.use_imu and len(imu):
-            t_s = imu.t[imu.t > self.t]
-            g_s, a_s = imu.gyro[imu.t > self.t], imu.accel[imu.t > self.t]
+            inside = (imu.t > self.t) & (imu.t <= t)  # samples of this interval only
+            t_s, g_s, a_s = imu.t[inside], imu.gyro[inside], imu.accel[inside]
             # Segments between gaps are integrated sample by sample; gaps at constant velocity.
             edges = np.concatenate([[self.t], t_s])
             dts = np.diff(edges)
@@ -290,9 +302,12 @@ def static_alignment(imu: ImuSamples, gravity_m_s2: float = GRAVITY_M_S2) -> tup
     if np.max(np.std(imu.accel, axis=0)) > 0.5:
         return None
     up_imu = f / np.linalg.norm(f)  # at rest the specific force points up
-    # Smallest rotation taking up_imu to world +z.
+    # Smallest rotation taking up_imu to world +z (a half turn about x when upside down).
     z = np.array([0.0, 0.0, 1.0])
     axis = np.cross(up_imu, z)
     s, c = np.linalg.norm(axis), float(up_imu @ z)
-    rotvec = np.zeros(3) if s < 1e-12 else axis / s * np.arctan2(s, c)
+    if s < 1e-12:
+        rotvec = np.zeros(3) if c > 0 else np.array([np.pi, 0.0, 0.0])
+    else:
+        rotvec = axis / s * np.arctan2(s, c)
     return se3.so3_exp(rotvec), imu.gyro.mean(axis=0)

@@ -7,24 +7,26 @@ from scipy.spatial import cKDTree
 
 
 def knn_normals(query: np.ndarray, support: np.ndarray, k: int, max_radius: float,
-                viewpoint: np.ndarray | None = None, tree: cKDTree | None = None) -> np.ndarray:
+                viewpoint: np.ndarray | None = None, tree: cKDTree | None = None,
+                min_neighbours: int = 4) -> tuple[np.ndarray, np.ndarray]:
     """Unit normals of ``query`` by PCA over up to ``k`` neighbours within ``max_radius``.
 
-    Neighbours beyond the radius are replaced by the query point itself (they add no spread);
-    a point with fewer than 3 real neighbours gets the normal of its degenerate fit anyway,
-    which point-to-plane ICP tolerates. Normals face ``viewpoint`` when one is given.
+    Returns ``(normals, valid)``: a point with fewer than ``min_neighbours`` neighbours (itself
+    included) has no well-defined plane, and ``valid`` is False for it. Neighbours beyond the
+    radius are replaced by the query point itself (they add no spread). Normals face
+    ``viewpoint`` when one is given.
     """
     if len(query) == 0:
-        return np.zeros((0, 3))
+        return np.zeros((0, 3)), np.zeros(0, dtype=bool)
     tree = tree or cKDTree(support)
     k = min(k, len(support))
     dist, idx = tree.query(query, k=k, distance_upper_bound=max_radius, workers=1)
     if k == 1:
         dist, idx = dist[:, None], idx[:, None]
-    valid = np.isfinite(dist)
-    idx = np.where(valid, idx, 0)
+    found = np.isfinite(dist)
+    idx = np.where(found, idx, 0)
     nbrs = support[idx]  # (M, k, 3)
-    nbrs = np.where(valid[..., None], nbrs, query[:, None, :])
+    nbrs = np.where(found[..., None], nbrs, query[:, None, :])
     centered = nbrs - nbrs.mean(axis=1, keepdims=True)
     cov = np.einsum("mki,mkj->mij", centered, centered)
     _, vecs = np.linalg.eigh(cov)
@@ -32,4 +34,4 @@ def knn_normals(query: np.ndarray, support: np.ndarray, k: int, max_radius: floa
     if viewpoint is not None:
         flip = np.einsum("ij,ij->i", normals, viewpoint - query) < 0
         normals[flip] *= -1.0
-    return normals
+    return normals, found.sum(axis=1) >= min(min_neighbours, k)

@@ -105,9 +105,11 @@ class LidarOdometry:
         pts_world = se3.transform_points(T_world_sensor, scan.map_points)
         new, keys = self.map.new_points(pts_world)
         if len(new):
-            normals_sensor = knn_normals(scan.map_points[new], scan.map_points, p.normal_max_nn,
-                                         p.normal_radius, viewpoint=np.zeros(3))
-            self.map.add(pts_world[new], normals_sensor @ T_world_sensor[:3, :3].T, keys)
+            normals_sensor, ok = knn_normals(scan.map_points[new], scan.map_points, p.normal_max_nn,
+                                             p.normal_radius, viewpoint=np.zeros(3))
+            # a point without a plane around it waits for a later scan that sees more of it
+            new, keys = new[ok], keys[ok]
+            self.map.add(pts_world[new], normals_sensor[ok] @ T_world_sensor[:3, :3].T, keys)
         self.map.remove_far(T_world_sensor[:3, 3])
 
     def register_frame(self, points_sensor: np.ndarray, T_world_sensor_guess: np.ndarray) -> RegistrationResult:

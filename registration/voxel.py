@@ -5,12 +5,22 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 
+from registration.errors import RegistrationError
+
 _OFFSET = 1 << 20  # +-1M voxels per axis
 
 
 def voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
-    """One int64 key per point: its voxel's integer coordinates packed 21 bits per axis."""
+    """One int64 key per point: its voxel's integer coordinates packed 21 bits per axis.
+
+    Coordinates must lie within +-2^20 voxels of the origin (+-210 km at 0.2 m); beyond that
+    keys would collide, so it is an error.
+    """
     ijk = np.floor(points * (1.0 / voxel_size)).astype(np.int64) + _OFFSET
+    if len(ijk) and (ijk.min() < 0 or ijk.max() >= 2 * _OFFSET):
+        raise RegistrationError(
+            f"points beyond +-{_OFFSET * voxel_size / 1000:.0f} km of the origin cannot be voxelised at {voxel_size} m"
+        )
     return (ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2]
 
 

@@ -155,3 +155,64 @@ def test_update_rejects_malformed_measurements(bad):
     ekf.initialize(0.0, np.eye(4))
     with pytest.raises(FusionError):
         ekf.update(bad, R_MEAS)
+
+
+def test_static_alignment_upside_down():
+    f = np.array([0.0, 0.0, -GRAVITY_M_S2])  # z axis pointing down
+    imu = ImuSamples(np.arange(50) / RATE, np.zeros((50, 3)), np.tile(f, (50, 1)))
+    R, _ = static_alignment(imu)
+    np.testing.assert_allclose(R @ f, [0, 0, GRAVITY_M_S2], atol=1e-9)
+
+
+def test_predict_ignores_samples_after_the_target_time():
+    ekf_a, ekf_b = make_ekf(), make_ekf()
+    T0, v0 = circle_state(0.0)
+    for e in (ekf_a, ekf_b):
+        e.initialize(0.0, T0, v_world=v0)
+    ekf_a.predict(circle_imu(0.0, 0.1), 0.1)
+    ekf_b.predict(circle_imu(0.0, 0.3), 0.1)  # extra samples beyond t must not be integrated
+    np.testing.assert_allclose(ekf_a.T_world_imu, ekf_b.T_world_imu, atol=1e-12)
+
+
+def test_covariance_step_matches_numerical_jacobian():
+    """The one-step error-state transition against finite differences of the nominal integration."""
+    ekf = make_ekf()
+    T0, v0 = circle_state(0.0)
+    ekf.initialize(0.0, T0, v_world=v0)
+    imu = circle_imu(0.0, 0.1, ba=np.array([0.05, 0.0, 0.0]), bg=np.array([0.0, 0.0, 0.01]))
+    dts = np.diff(np.r_[0.0, imu.t])
+
+    def propagate(dx):
+        e = make_ekf()
+        e.initialize(0.0, se3.make_T(T0[:3, :3] @ se3.so3_exp(dx[6:9]), T0[:3, 3] + dx[0:3]), v_world=v0 + dx[3:6])
+        e.ba, e.bg = dx[9:12].copy(), dx[12:15].copy()
+        e._imu_interval(dts, imu.gyro, imu.accel)
+        return e
+
+    base = propagate(np.zeros(15))
+    F_num = np.zeros((15, 15))
+    eps = 1e-6
+    for j in range(15):
+        dx = np.zeros(15)
+        dx[j] = eps
+        e = propagate(dx)
+        F_num[0:3, j] = (e.p - base.p) / eps
+        F_num[3:6, j] = (e.v - base.v) / eps
+        F_num[6:9, j] = se3.so3_log(base.R.T @ e.R) / eps
+        F_num[9:15, j] = np.r_[e.ba - base.ba, e.bg - base.bg] / eps
+    ekf.P = np.zeros((15, 15))
+    # F P F^T with P = e_j e_j^T recovers column j of F: use the identity to read F back
+    F_code = np.zeros((15, 15))
+    for j in range(15):
+        e = make_ekf()
+        e.initialize(0.0, T0, v_world=v0)
+        e.P = np.zeros((15, 15))
+        e.P[j, j] = 1.0
+        e.params = EkfParams(ImuNoise(0.0, 0.0, 0.0, 0.0), 1.0, 3.0, 0.5, 0.999, 3)
+        e._imu_interval(dts, imu.gyro, imu.accel)
+        col = e.P[:, j] / max(np.sqrt(e.P[j, j]), 1e-30)
+        F_code[:, j] = col
+    # one linearisation over 0.1 s (0.05 rad of turn) is within ~0.006 of the exact Jacobian;
+    # a missing coupling block (velocity <- gyro bias is ~0.012 here) would fall outside
+    np.testing.assert_allclose(F_code, F_num, atol=7e-3)
+    assert np.abs(F_num[3:6, 12:15]).max() > 0.01  # the test exercises that block
