@@ -85,8 +85,9 @@ def make_trial(pair: Pair, lo: float, hi: float, rng: np.random.Generator) -> tu
     return se3.transform_points(P, pair.source), pair.T_ref @ se3.inv(P)
 
 
-def run_bench(data_root: Path | None, trials: int = 30, methods=METHODS, seed: int = 0, progress: bool = True) -> dict:
-    pairs = load_pairs(data_root)
+def run_bench(data_root: Path | None, trials: int = 30, methods=METHODS, seed: int = 0, progress: bool = True,
+              params: RegistrationParams = RegistrationParams(), datasets: tuple[str, ...] | None = None) -> dict:
+    pairs = [p for p in load_pairs(data_root) if datasets is None or p.name in datasets]
     cases = []
     total = len(pairs) * len(BINS) * trials * len(methods)
     bar = tqdm(total=total, desc="bench", unit="reg", disable=not progress, leave=False)
@@ -99,7 +100,7 @@ def run_bench(data_root: Path | None, trials: int = 30, methods=METHODS, seed: i
                 src, T_gt = make_trial(pair, lo, hi, rng)
                 for m in methods:
                     t0 = time.perf_counter()
-                    res = register(m, src, pair.target, seed=k)
+                    res = register(m, src, pair.target, params, seed=k)
                     dt = time.perf_counter() - t0
                     te, re = se3.pose_error(T_gt, res.T_target_source)
                     stats[m][0].append(bool(te < 0.05 * diag and re < 5.0))

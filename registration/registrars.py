@@ -29,7 +29,7 @@ class RegistrationParams:
     """Scale-free settings: lengths are fractions of the target's bounding-box diagonal."""
 
     swarm: SwarmParams = field(default_factory=lambda: SwarmParams(tol=1e-3, patience=10, restarts=0))
-    source_samples: int = 128  # source points scored per particle
+    source_samples: int = 256  # source points scored per particle
     field_voxel: float = 1.0 / 40  # distance-field voxel
     truncation: float = 0.15  # truncated-MSE cut-off
     rotation_bound: float = np.pi  # |rotation-vector component| <= this (pi: every rotation)
@@ -40,6 +40,7 @@ class RegistrationParams:
     icp_voxel: float = 1.0 / 50  # downsampling for ICP and FPFH (0: none)
     icp_max_correspondence: float = 2.0  # in ICP voxels
     icp_iterations: int = 30
+    icp_coarse_factor: float = 3.0  # a first ICP pass this many times wider, for swarm answers
     min_fitness: float = 0.3  # a refined result with less overlap than this is a failure
 
 
@@ -75,13 +76,19 @@ class _Prepared:
         return reg.compute_fpfh_feature(self.cloud, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * self.voxel, max_nn=100))
 
 
-def _icp(src: _Prepared, tgt: _Prepared, T_init: np.ndarray, params: RegistrationParams):
-    """Open3D point-to-plane ICP from ``T_init``: its raw result (no information matrix yet)."""
-    return reg.registration_icp(
-        src.cloud, tgt.cloud, params.icp_max_correspondence * tgt.voxel, T_init,
-        reg.TransformationEstimationPointToPlane(),
-        reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=params.icp_iterations),
-    )
+def _icp(src: _Prepared, tgt: _Prepared, T_init: np.ndarray, params: RegistrationParams, coarse_first: bool = False):
+    """Open3D point-to-plane ICP from ``T_init``: its raw result (no information matrix yet).
+
+    ``coarse_first`` runs a pass with a ``icp_coarse_factor`` times wider correspondence distance
+    first, which widens the basin for a start that is tens of degrees off (swarm answers).
+    """
+    criteria = reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=params.icp_iterations)
+    estimation = reg.TransformationEstimationPointToPlane()
+    dist = params.icp_max_correspondence * tgt.voxel
+    if coarse_first and params.icp_coarse_factor > 1:
+        T_init = reg.registration_icp(src.cloud, tgt.cloud, params.icp_coarse_factor * dist, T_init, estimation,
+                                      criteria).transformation
+    return reg.registration_icp(src.cloud, tgt.cloud, dist, T_init, estimation, criteria)
 
 
 def _result(src: _Prepared, tgt: _Prepared, res, params: RegistrationParams, **extra) -> RegistrationResult:
@@ -189,7 +196,7 @@ def register(method: str, source: np.ndarray, target: np.ndarray, params: Regist
                                       bool(ok), list(result.history), reason="" if ok else "no overlap found")
         best = None
         for T in _distinct_candidates(objective, result, params.icp_candidates):
-            r = _icp(src, tgt, T, params)
+            r = _icp(src, tgt, T, params, coarse_first=True)
             if best is None or (r.fitness, -r.inlier_rmse) > (best.fitness, -best.inlier_rmse):
                 best = r
         return _result(src, tgt, best, params, iterations=result.iterations, history=list(result.history))

@@ -56,10 +56,16 @@ class DistanceField:
 
     def __call__(self, points: np.ndarray) -> np.ndarray:
         """Distances for points of shape (..., 3)."""
-        ijk = ((points - self.origin) * (1.0 / self.voxel_size)).astype(np.int64)
-        np.maximum(ijk, 0, out=ijk)
-        np.minimum(ijk, self._max, out=ijk)
-        return self.values[ijk @ self._strides]
+        g = (points - self.origin) * (1.0 / self.voxel_size)
+        return self.at_grid(g[..., 0], g[..., 1], g[..., 2])
+
+    def at_grid(self, gx: np.ndarray, gy: np.ndarray, gz: np.ndarray) -> np.ndarray:
+        """Distances at grid coordinates (cell units from ``origin``), any equal shapes."""
+        i = np.clip(gx.astype(np.int32), 0, self._max[0])
+        j = np.clip(gy.astype(np.int32), 0, self._max[1])
+        k = np.clip(gz.astype(np.int32), 0, self._max[2])
+        flat = i.astype(np.int64) * self._strides[0] + j * self._strides[1] + k
+        return self.values[flat]
 
 
 @dataclass
@@ -94,6 +100,8 @@ class RigidObjective:
     def __call__(self, x: np.ndarray) -> np.ndarray:
         R = rotvecs_to_matrices(x[:, :3])
         t = self.pivot + self.offset + x[:, 3:6] - R @ self.pivot  # (P, 3)
-        moved = (R @ self._source_t).transpose(0, 2, 1) + t[:, None, :]  # batched BLAS, not einsum
-        d = self.field(moved)
+        # Straight into grid coordinates: one batched BLAS product, then a gather.
+        inv = 1.0 / self.field.voxel_size
+        g = (R * inv) @ self._source_t + ((t - self.field.origin) * inv)[:, :, None]  # (P, 3, N)
+        d = self.field.at_grid(g[:, 0], g[:, 1], g[:, 2])
         return np.mean(d * d, axis=1)
