@@ -18,12 +18,7 @@ def render_map(points: np.ndarray, out_png: str | Path, trajectory_xyz: np.ndarr
         raise RenderError(f"{out_png}: nothing to render, the map is empty")
     if view not in ("top", "oblique"):
         raise RenderError(f"unknown view {view!r}: choose top or oblique")
-    os.environ.setdefault("PYVISTA_OFF_SCREEN", "true")
-    import pyvista as pv
-
-    pv.OFF_SCREEN = True
-    _quiet_vtk()
-    plotter = pv.Plotter(off_screen=True, window_size=list(size))
+    pv, plotter = offscreen_plotter(size)
     plotter.set_background("white")
     cloud = pv.PolyData(np.ascontiguousarray(points, dtype=np.float32))
     z = points[:, 2]
@@ -46,9 +41,29 @@ def render_map(points: np.ndarray, out_png: str | Path, trajectory_xyz: np.ndarr
     else:
         eye = center + np.array([-0.75, -1.0, 0.95]) * 1.15 * extent
         plotter.camera_position = [tuple(eye), tuple(center), (0, 0, 1)]
-    with atomic_path(out_png, suffix=".png") as tmp:
-        plotter.screenshot(str(tmp))
-    plotter.close()
+    return save_screenshot(plotter, out_png)
+
+
+def offscreen_plotter(size: tuple[int, int] = (1280, 960), shape: tuple[int, int] = (1, 1)):
+    """``(pyvista, Plotter)`` for off-screen rendering (never a display), VTK's noise silenced.
+
+    ``shape`` lays out subplots (rows, columns), as in ``pyvista.Plotter``.
+    """
+    os.environ.setdefault("PYVISTA_OFF_SCREEN", "true")
+    import pyvista as pv
+
+    pv.OFF_SCREEN = True
+    _quiet_vtk()
+    return pv, pv.Plotter(off_screen=True, window_size=list(size), shape=shape)
+
+
+def save_screenshot(plotter, out_png: str | Path) -> Path:
+    """Write the plotter's image to ``out_png`` atomically and close the plotter."""
+    try:
+        with atomic_path(out_png, suffix=".png") as tmp:
+            plotter.screenshot(str(tmp))
+    finally:
+        plotter.close()
     return Path(out_png)
 
 
