@@ -1,0 +1,63 @@
+"""The paper's Fig. 3 and the registration benchmark, end to end on small settings."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from app.cli import main
+from app.experiments.fig3 import run_fig3
+from registration.voxel import voxel_keys
+
+
+@pytest.mark.parametrize("use_data", [True, False])
+def test_fig3_meets_the_papers_claims(use_data, request):
+    root = request.getfixturevalue("shared_data") if use_data else None
+    summary = run_fig3(root, seed=0).summary()
+    assert summary["mse_drop_at_iter5"] >= 0.98
+    assert summary["final_translation_error_m"] <= 0.01
+    assert summary["final_rotation_error_deg"] <= 1.0
+    assert summary["converged_iteration"] <= 20
+    h = np.asarray(summary["mse_history"])
+    assert len(h) == 101 and np.all(np.diff(h) <= 0)  # the global best never gets worse
+    assert ("bunny" in summary["shape"]) == use_data
+
+
+def test_fig3_cli_writes_json_and_figure(tmp_path, capsys):
+    assert main(["experiment", "fig3", "--out", str(tmp_path)]) == 0
+    data = json.loads((tmp_path / "fig3.json").read_text())
+    for key in ["mse_history", "mse_drop_at_iter5", "converged_iteration", "final_translation_error_m",
+                "final_rotation_error_deg", "runtime_s"]:
+        assert key in data
+    assert (tmp_path / "fig3.png").stat().st_size > 10_000
+    assert "paper: 98%" in capsys.readouterr().out
+
+
+def test_bench_registration_cli(shared_data, tmp_path):
+    assert main(["bench", "registration", "--trials", "1", "--out", str(tmp_path), "--no-progress"]) == 0
+    bench = json.loads((tmp_path / "bench.json").read_text())
+    cases = bench["cases"]
+    assert {c["method"] for c in cases} == {"icp", "ransac", "fgr", "pso-icp"}
+    assert {c["bin"] for c in cases} == {"0-30", "30-90", "90-180"}
+    assert {"bunny", "redwood-fragments", "lidar-pair"} <= {c["dataset"] for c in cases}
+    for c in cases:
+        assert set(c) == {"dataset", "bin", "method", "trials", "success_rate", "median_time_s"}
+        assert 0.0 <= c["success_rate"] <= 1.0 and c["median_time_s"] > 0
+    bunny_pso = [c for c in cases if c["dataset"] == "bunny" and c["method"] == "pso-icp"]
+    assert all(c["success_rate"] == 1.0 for c in bunny_pso)
+    assert "| 90-180 |" in (tmp_path / "bench.md").read_text()
+
+
+def test_bench_rejects_zero_trials(tmp_path, capsys):
+    assert main(["bench", "registration", "--trials", "0", "--out", str(tmp_path)]) == 1
+    assert capsys.readouterr().err.startswith("flockmap: error: --trials must be >= 1")
+
+
+def test_voxel_keys_refuse_coordinates_that_would_collide():
+    from registration.errors import RegistrationError
+
+    assert len(set(voxel_keys(np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]]), 0.5))) == 3
+    with pytest.raises(RegistrationError, match="km of the origin"):
+        voxel_keys(np.array([[0.0, 0.0, 3.0e5]]), 0.2)
