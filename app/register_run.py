@@ -106,16 +106,18 @@ def run_registration(src_path: str | Path, tgt_path: str | Path, method: str, ou
     source = load_cloud(src_path)
     target = load_cloud(tgt_path)
 
-    if method in INIT_UNUSED:  # these draw from Open3D's global RNG, which register() leaves unseeded
-        import open3d as o3d
+    import open3d as o3d
 
-        o3d.utility.random.seed(int(seed))
-    t0 = time.perf_counter()
-    try:
-        result = register(method, source, target, params or RegistrationParams(), T_init=T_init, seed=seed)
-    except RegistrationError as exc:
-        raise RegistrationError(f"{src_path} onto {tgt_path}: {exc}") from None
-    time_s = time.perf_counter() - t0
+    # Open3D prints its own warnings ("too few correspondences") straight to the terminal; the
+    # result says whether registration failed, so keep them for -v only.
+    verbosity = o3d.utility.VerbosityLevel.Warning if log.isEnabledFor(logging.DEBUG) else o3d.utility.VerbosityLevel.Error
+    with o3d.utility.VerbosityContextManager(verbosity):
+        t0 = time.perf_counter()
+        try:
+            result = register(method, source, target, params or RegistrationParams(), T_init=T_init, seed=seed)
+        except RegistrationError as exc:
+            raise RegistrationError(f"{src_path} onto {tgt_path}: {exc}") from None
+        time_s = time.perf_counter() - t0
     log.debug("%s: %.3f s, fitness %.3f, converged %s", method, time_s, result.fitness, result.converged)
 
     T = np.asarray(result.T_target_source, dtype=np.float64)
@@ -133,6 +135,7 @@ def run_registration(src_path: str | Path, tgt_path: str | Path, method: str, ou
         "T_target_source": T.tolist(),
     }
     out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "result.json").unlink(missing_ok=True)  # a stale one would vouch for a half-rewritten folder
     with atomic_path(out_dir / "T_target_source.txt", suffix=".txt") as tmp:
         np.savetxt(tmp, T, fmt="%.17g")
     aligned = se3.transform_points(T, source)
@@ -207,10 +210,12 @@ def render_before_after(target: np.ndarray, source_initial: np.ndarray, source_a
     center = 0.5 * (lo + hi)
     radius = max(0.5 * float(np.linalg.norm(hi - lo)), 1e-6)
     direction = np.array([-0.75, -1.0, 0.95]) / np.linalg.norm([-0.75, -1.0, 0.95])
-    eye = center + direction * radius / np.tan(np.radians(15.0)) * 0.8  # 30 deg view angle; the bounding sphere is loose
+    distance = 1.05 * radius / np.sin(np.radians(15.0))  # the bounding sphere fits a 30 deg view (square panels)
     plotter.subplot(0, 0)
-    plotter.camera_position = [tuple(eye), tuple(center), (0.0, 0.0, 1.0)]
+    plotter.camera_position = [tuple(center + distance * direction), tuple(center), (0.0, 0.0, 1.0)]
     plotter.link_views()  # one camera for both panels
+    # the clipping range must hold the right panel's actors too, not only the left's
+    plotter.renderer.camera.clipping_range = (max(distance - 1.5 * radius, 1e-3 * distance), distance + 1.5 * radius)
     return save_screenshot(plotter, out_png)
 
 

@@ -53,6 +53,8 @@ def _check(points: np.ndarray, name: str) -> None:
         raise RegistrationError(f"{name} cloud needs at least 10 points of shape Nx3, got {points.shape}")
     if not np.all(np.isfinite(points)):
         raise RegistrationError(f"{name} cloud holds NaN or inf values")
+    if diagonal(points) <= 0.0:
+        raise RegistrationError(f"{name} cloud has no extent: all its points coincide")
 
 
 @dataclass
@@ -190,10 +192,11 @@ def register(method: str, source: np.ndarray, target: np.ndarray, params: Regist
         objective, result = pso_search(np.asarray(src.cloud.points), np.asarray(tgt.cloud.points), params, seed, T_init)
         if method == "pso":
             T = objective.transform(result.x)
-            rmse = float(np.sqrt(result.f))
-            ok = np.isfinite(result.f) and rmse < params.truncation * diag
-            return RegistrationResult(T, _overlap(objective, result.x), rmse, np.zeros((6, 6)), result.iterations,
-                                      bool(ok), list(result.history), reason="" if ok else "no overlap found")
+            overlap = _overlap(objective, result.x)
+            ok = bool(np.isfinite(result.f) and overlap >= params.min_fitness)
+            return RegistrationResult(T, overlap, float(np.sqrt(result.f)), np.zeros((6, 6)), result.iterations, ok,
+                                      list(result.history),
+                                      reason="" if ok else f"overlap {overlap:.2f} below {params.min_fitness:.2f}")
         best = None
         for T in _distinct_candidates(objective, result, params.icp_candidates):
             r = _icp(src, tgt, T, params, coarse_first=True)
@@ -202,6 +205,7 @@ def register(method: str, source: np.ndarray, target: np.ndarray, params: Regist
         return _result(src, tgt, best, params, iterations=result.iterations, history=list(result.history))
     src, tgt = _Prepared.of(source, voxel), _Prepared.of(target, voxel)
     f_src, f_tgt = src.fpfh(), tgt.fpfh()
+    o3d.utility.random.seed(int(seed))  # RANSAC and FGR draw from Open3D's global generator
     if method == "ransac":
         coarse = reg.registration_ransac_based_on_feature_matching(
             src.cloud, tgt.cloud, f_src, f_tgt, True, 1.5 * voxel,
