@@ -22,6 +22,7 @@ from registration.voxel import to_o3d
 
 reg = o3d.pipelines.registration
 METHODS = ("icp", "pso", "pso-icp", "ransac", "fgr")
+SCREEN_POINTS = 64  # points scoring the oversampled starting rotations (a coarse screen)
 
 
 @dataclass(frozen=True)
@@ -36,7 +37,9 @@ class RegistrationParams:
     translation_bound: float = 0.3  # |dt| per axis, around the centroid-aligned start
     velocity_fraction: float = 0.2  # the paper's clamp, in coordinates normalised to [-1, 1]
     init_oversample: int = 40  # global search: start at the best P of this many x P rotations
-    icp_candidates: int = 4  # best distinct swarm positions refined by ICP
+    icp_candidates: int = 6  # best distinct swarm positions refined by ICP ...
+    icp_accept_fitness: float = 0.9  # ... until one reaches this ICP fitness
+    unsure_restarts: int = 1  # fresh swarms while no candidate reached icp_accept_fitness
     icp_voxel: float = 1.0 / 50  # downsampling for ICP and FPFH (0: none)
     icp_max_correspondence: float = 2.0  # in ICP voxels
     icp_iterations: int = 30
@@ -88,8 +91,9 @@ def _icp(src: _Prepared, tgt: _Prepared, T_init: np.ndarray, params: Registratio
     estimation = reg.TransformationEstimationPointToPlane()
     dist = params.icp_max_correspondence * tgt.voxel
     if coarse_first and params.icp_coarse_factor > 1:
+        wide = reg.ICPConvergenceCriteria(relative_fitness=1e-4, relative_rmse=1e-4, max_iteration=15)
         T_init = reg.registration_icp(src.cloud, tgt.cloud, params.icp_coarse_factor * dist, T_init, estimation,
-                                      criteria).transformation
+                                      wide).transformation
     return reg.registration_icp(src.cloud, tgt.cloud, dist, T_init, estimation, criteria)
 
 
@@ -138,13 +142,15 @@ def _uniform_rotations(half: np.ndarray, objective: RigidObjective, oversample: 
     """
     from scipy.spatial.transform import Rotation
 
+    screen = replace(objective, source=objective.source[:SCREEN_POINTS])  # a random subset already
+
     def sample(rng: np.random.Generator, n: int) -> np.ndarray:
         m = n * max(1, oversample)
         rv = Rotation.random(m, random_state=rng).as_rotvec()
         x = np.c_[rv, rng.uniform(-0.25 * half[3:], 0.25 * half[3:], size=(m, 3))]
         if m == n:
             return x
-        return x[np.argsort(objective(x))[:n]]
+        return x[np.argsort(screen(x))[:n]]
 
     return sample
 
@@ -197,12 +203,22 @@ def register(method: str, source: np.ndarray, target: np.ndarray, params: Regist
             return RegistrationResult(T, overlap, float(np.sqrt(result.f)), np.zeros((6, 6)), result.iterations, ok,
                                       list(result.history),
                                       reason="" if ok else f"overlap {overlap:.2f} below {params.min_fitness:.2f}")
-        best = None
-        for T in _distinct_candidates(objective, result, params.icp_candidates):
-            r = _icp(src, tgt, T, params, coarse_first=True)
-            if best is None or (r.fitness, -r.inlier_rmse) > (best.fitness, -best.inlier_rmse):
-                best = r
-        return _result(src, tgt, best, params, iterations=result.iterations, history=list(result.history))
+        best, history, iterations = None, list(result.history), result.iterations
+        for attempt in range(1 + params.unsure_restarts):
+            if attempt:  # no candidate was clearly right: a fresh swarm, a fresh screen
+                objective, result = pso_search(np.asarray(src.cloud.points), np.asarray(tgt.cloud.points), params,
+                                               seed + 7919 * attempt, T_init)
+                history += result.history
+                iterations += result.iterations
+            for T in _distinct_candidates(objective, result, params.icp_candidates):
+                r = _icp(src, tgt, T, params, coarse_first=True)
+                if best is None or (r.fitness, -r.inlier_rmse) > (best.fitness, -best.inlier_rmse):
+                    best = r
+                if best.fitness >= params.icp_accept_fitness:  # clearly right: skip the other candidates
+                    break
+            if best.fitness >= params.icp_accept_fitness:
+                break
+        return _result(src, tgt, best, params, iterations=iterations, history=history)
     src, tgt = _Prepared.of(source, voxel), _Prepared.of(target, voxel)
     f_src, f_tgt = src.fpfh(), tgt.fpfh()
     o3d.utility.random.seed(int(seed))  # RANSAC and FGR draw from Open3D's global generator

@@ -61,10 +61,14 @@ class DistanceField:
 
     def at_grid(self, gx: np.ndarray, gy: np.ndarray, gz: np.ndarray) -> np.ndarray:
         """Distances at grid coordinates (cell units from ``origin``), any equal shapes."""
-        i = np.clip(gx.astype(np.int32), 0, self._max[0])
-        j = np.clip(gy.astype(np.int32), 0, self._max[1])
-        k = np.clip(gz.astype(np.int32), 0, self._max[2])
-        flat = i.astype(np.int64) * self._strides[0] + j * self._strides[1] + k
+        flat = None
+        for g, n_max, stride in zip((gx, gy, gz), self._max, self._strides):
+            c = g.astype(np.int64)
+            np.maximum(c, 0, out=c)
+            np.minimum(c, n_max, out=c)
+            if stride != 1:
+                c *= stride
+            flat = c if flat is None else flat + c
         return self.values[flat]
 
 
