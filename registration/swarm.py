@@ -94,11 +94,16 @@ def minimize(objective: Objective, lower: np.ndarray, upper: np.ndarray, params:
         p_best, p_best_f = x.copy(), f.copy()
         g = int(np.argmin(f))
         g_best, g_best_f = x[g].copy(), float(f[g])
-        if g_best_f < best_f:
-            best_x, best_f = g_best.copy(), g_best_f
-        history.append(best_f)
-        if params.record_positions:
-            positions.append(x.copy())
+
+        def record(x_now: np.ndarray) -> None:
+            nonlocal best_x, best_f
+            if g_best_f < best_f:
+                best_x, best_f = g_best.copy(), g_best_f
+            history.append(best_f)
+            if params.record_positions:
+                positions.append(x_now.copy())
+
+        record(x)
         stall = 0
         converged = False
         for _ in range(params.iterations):
@@ -120,11 +125,7 @@ def minimize(objective: Objective, lower: np.ndarray, upper: np.ndarray, params:
             previous = g_best_f
             if p_best_f[g] < g_best_f:
                 g_best, g_best_f = p_best[g].copy(), float(p_best_f[g])
-            if g_best_f < best_f:
-                best_x, best_f = g_best.copy(), g_best_f
-            history.append(best_f)
-            if params.record_positions:
-                positions.append(x.copy())
+            record(x)
             if params.tol is not None:
                 rel = (previous - g_best_f) / max(abs(previous), 1e-300)
                 stall = stall + 1 if rel < params.tol else 0
