@@ -87,9 +87,13 @@ class EkfConfig(_Strict):
     r_rmse_scale: float
     nis_gate_probability: float
     max_consecutive_rejections: int
+    adaptive_r: bool
+    adaptive_window: int
 
     @model_validator(mode="after")
     def _checks(self):
+        if self.adaptive_window < 10:
+            raise ValueError("adaptive_window must be at least 10 updates")
         if not 0.5 < self.nis_gate_probability < 1.0:
             raise ValueError("nis_gate_probability must be in (0.5, 1)")
         if self.r_trans_floor <= 0 or self.r_rot_floor_deg <= 0:

@@ -17,6 +17,7 @@ from tqdm import tqdm
 from app.config import FlockmapConfig
 from app.datasets.base import Dataset, DatasetInfo
 from app.trajectory_io import Trajectory
+from fusion.adaptive import WindowedNoiseAdapter
 from fusion.ekf import EkfParams, PoseEkf, static_alignment
 from fusion.imu import ImuNoise
 from fusion.measurement import pose_measurement_covariance
@@ -106,7 +107,8 @@ def run_lidar(dataset: Dataset, cfg: FlockmapConfig, progress: bool = True, desc
     T_imu_sensor = info.T_imu_sensor if use_imu else np.eye(4)
     T_sensor_imu = se3.inv(T_imu_sensor)
     odom = LidarOdometry(odometry_params(cfg))
-    ekf = PoseEkf(ekf_params(cfg, info), use_imu=use_imu)
+    adapter = WindowedNoiseAdapter(cfg.ekf.adaptive_window) if cfg.ekf.adaptive_r else None
+    ekf = PoseEkf(ekf_params(cfg, info), use_imu=use_imu, adapter=adapter)
     vmap = VoxelMap(cfg.map.voxel_size)
     map_keyframes = KeyframeSelector(cfg.map.keyframe_distance, cfg.map.keyframe_angle_deg)
     max_gap = cfg.dataset.imu_gap_factor * _imu_period(info)

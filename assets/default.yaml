@@ -40,6 +40,8 @@ ekf:
   r_rmse_scale: 1.0         # R = floor^2 + scale * rmse^2 * inv(information)
   nis_gate_probability: 0.999  # chi-square gate on the 6-dof innovation
   max_consecutive_rejections: 3  # then the filter re-anchors on the odometry pose
+  adaptive_r: false         # innovation-based (windowed covariance matching) scaling of R
+  adaptive_window: 30       # updates in the matching window
 
 map:
   voxel_size: 0.2           # m, exported voxel point map (first point per voxel kept)

@@ -25,6 +25,7 @@ from filterpy.kalman import predict as kf_predict
 from filterpy.kalman import update as kf_update
 from scipy.stats import chi2
 
+from fusion.adaptive import WindowedNoiseAdapter
 from fusion.errors import FusionError
 from fusion.imu import GRAVITY_M_S2, ImuNoise, ImuSamples
 from registration import se3
@@ -33,6 +34,7 @@ log = logging.getLogger(__name__)
 
 # Error-state slices.
 P_, V_, TH_, BA_, BG_ = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15)
+ADAPT_OUTLIER_FACTOR = 10.0  # innovations beyond this many gates are outliers, even for R adaptation
 _H = np.zeros((6, 15))
 _H[0:3, P_] = np.eye(3)
 _H[3:6, TH_] = np.eye(3)
@@ -68,9 +70,10 @@ class UpdateOutcome:
 class PoseEkf:
     """Error-state EKF on ``T_world_imu``; see the module docstring."""
 
-    def __init__(self, params: EkfParams, use_imu: bool = True):
+    def __init__(self, params: EkfParams, use_imu: bool = True, adapter: "WindowedNoiseAdapter | None" = None):
         self.params = params
         self.use_imu = use_imu
+        self.adapter = adapter  # innovation-based R adaptation, or None (fixed R)
         self.gate = float(chi2.ppf(params.nis_gate_probability, df=6))
         self.g_world = np.array([0.0, 0.0, -params.gravity_m_s2])
         self.t: float | None = None
@@ -243,8 +246,15 @@ class PoseEkf:
         if T_world_imu_meas.shape != (4, 4) or not np.all(np.isfinite(T_world_imu_meas)):
             raise FusionError("pose measurement must be a finite 4x4 matrix")
         z = np.r_[T_world_imu_meas[:3, 3] - self.p, se3.so3_log(self.R.T @ T_world_imu_meas[:3, :3])]
-        S = _H @ self.P @ _H.T + R_meas
+        R_nominal = R_meas
+        if self.adapter is not None:
+            R_meas = self.adapter.adapt(R_meas)
+        HPHt = _H @ self.P @ _H.T
+        S = HPHt + R_meas
         nis = float(z @ np.linalg.solve(S, z))
+        if self.adapter is not None and nis < ADAPT_OUTLIER_FACTOR * self.gate:
+            # gated-out but plausible innovations count too, or a noisier sensor could never raise R
+            self.adapter.observe(z, HPHt, R_nominal)
         if nis > self.gate:
             self._rejections += 1
             if self._rejections <= self.params.max_consecutive_rejections:

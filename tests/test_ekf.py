@@ -216,3 +216,27 @@ def test_covariance_step_matches_numerical_jacobian():
     # a missing coupling block (velocity <- gyro bias is ~0.012 here) would fall outside
     np.testing.assert_allclose(F_code, F_num, atol=7e-3)
     assert np.abs(F_num[3:6, 12:15]).max() > 0.01  # the test exercises that block
+
+
+def test_adaptive_r_tracks_the_true_measurement_noise():
+    """Windowed covariance matching: noise 5x the nominal sigma -> R scaled up by ~25."""
+    from fusion.adaptive import WindowedNoiseAdapter
+
+    adapter = WindowedNoiseAdapter(window=60, min_samples=20)
+    ekf = PoseEkf(EkfParams(ImuNoise(), 1.0, 3.0, 0.5, 0.9999999, 3), adapter=adapter)
+    T0, v0 = circle_state(0.0)
+    ekf.initialize(0.0, T0, v_world=v0)
+    rng = np.random.default_rng(3)
+    sigma_t, sigma_r = 0.01, np.radians(0.1)  # nominal (R_MEAS) ...
+    for k in range(200):
+        t = (k + 1) * 0.1
+        ekf.predict(circle_imu(k * 0.1, t), t)
+        noise = se3.from_rotvec_translation(rng.normal(0, 5 * sigma_r, 3), rng.normal(0, 5 * sigma_t, 3))
+        ekf.update(circle_state(t)[0] @ noise, R_MEAS)  # ... but the truth is 5x larger
+    lam = adapter.scales()
+    assert 12 < lam[0] < 40 and 12 < lam[1] < 40, lam
+    # inflate-only by default: a nominal R that is too large is left alone
+    quiet = WindowedNoiseAdapter(window=30, min_samples=10)
+    for _ in range(30):
+        quiet.observe(np.full(6, 1e-4), np.eye(6) * 1e-9, np.eye(6) * 1e-2)
+    np.testing.assert_allclose(quiet.scales(), [1.0, 1.0])
