@@ -107,6 +107,32 @@ class MapConfig(_Strict):
     keyframe_angle_deg: float
 
 
+class BackendConfig(_Strict):
+    enabled: bool
+    keyframe_distance: float
+    keyframe_angle_deg: float
+    keyframe_voxel: float
+    loop_min_separation: int
+    loop_radius: float
+    loop_radius_per_m: float
+    loop_sc_max_distance: float
+    loop_verify_distance: float
+    loop_min_fitness: float
+    loop_max_rmse: float
+    loop_info_scale: float
+    loop_kernel: Literal["cauchy", "huber"] | None
+
+    @model_validator(mode="after")
+    def _checks(self):
+        if self.keyframe_distance <= 0 or self.keyframe_voxel <= 0:
+            raise ValueError("keyframe_distance and keyframe_voxel must be > 0")
+        if not 0.0 < self.loop_min_fitness <= 1.0:
+            raise ValueError("loop_min_fitness is a fraction in (0, 1]")
+        if self.loop_min_separation < 2:
+            raise ValueError("loop_min_separation must be at least 2 keyframes")
+        return self
+
+
 class EvaluationConfig(_Strict):
     max_time_diff: float
     rpe_delta: int
@@ -164,6 +190,7 @@ class FlockmapConfig(_Strict):
     odometry: OdometryConfig
     ekf: EkfConfig
     map: MapConfig
+    backend: BackendConfig
     evaluation: EvaluationConfig
     simulator: SimulatorConfig
 

@@ -21,6 +21,7 @@ from fusion.adaptive import WindowedNoiseAdapter
 from fusion.ekf import EkfParams, PoseEkf, static_alignment
 from fusion.imu import ImuNoise
 from fusion.measurement import pose_measurement_covariance
+from mapping.backend import BackendParams, LoopClosingBackend
 from mapping.keyframes import KeyframeSelector
 from mapping.voxel_map import VoxelMap
 from registration import se3
@@ -41,11 +42,13 @@ class FrameStats:
 
 @dataclass
 class RunResult:
-    trajectory: Trajectory  # T_world_sensor per processed frame
+    trajectory: Trajectory  # T_world_sensor per processed frame (after loop closure, with a back end)
     gt: Trajectory | None  # ground truth of the same frames, when the dataset has it
     runtime_s: float  # per-frame work only
     voxel_map: VoxelMap
     stats: FrameStats
+    odometry: Trajectory | None = None  # the front end's poses, when a back end re-anchored them
+    backend: "LoopClosingBackend | None" = None
 
     @property
     def frames(self) -> int:
@@ -54,6 +57,11 @@ class RunResult:
     @property
     def fps(self) -> float:
         return self.frames / self.runtime_s if self.runtime_s > 0 else float("nan")
+
+
+def backend_params(cfg: FlockmapConfig) -> BackendParams:
+    b = cfg.backend
+    return BackendParams(**{k: getattr(b, k) for k in BackendParams.__dataclass_fields__ if hasattr(b, k)})
 
 
 def odometry_params(cfg: FlockmapConfig) -> OdometryParams:
@@ -110,6 +118,7 @@ def run_lidar(dataset: Dataset, cfg: FlockmapConfig, progress: bool = True, desc
     adapter = WindowedNoiseAdapter(cfg.ekf.adaptive_window) if cfg.ekf.adaptive_r else None
     ekf = PoseEkf(ekf_params(cfg, info), use_imu=use_imu, adapter=adapter)
     vmap = VoxelMap(cfg.map.voxel_size)
+    backend = LoopClosingBackend(backend_params(cfg)) if cfg.backend.enabled else None
     map_keyframes = KeyframeSelector(cfg.map.keyframe_distance, cfg.map.keyframe_angle_deg)
     max_gap = cfg.dataset.imu_gap_factor * _imu_period(info)
     rot_floor = np.radians(cfg.ekf.r_rot_floor_deg)
@@ -143,7 +152,10 @@ def run_lidar(dataset: Dataset, cfg: FlockmapConfig, progress: bool = True, desc
                             frame.index, frame.source, result.reason)
         T_world_sensor = ekf.T_world_imu @ T_imu_sensor
         odom.update_map(scan, T_world_sensor)
-        if map_keyframes.is_keyframe(T_world_sensor):
+        if backend is not None:
+            if backend.is_keyframe(T_world_sensor):
+                backend.add_keyframe(len(poses), T_world_sensor, scan.points)
+        elif map_keyframes.is_keyframe(T_world_sensor):
             vmap.integrate(se3.transform_points(T_world_sensor, scan.points))
         busy += time.perf_counter() - t_start
         stamps.append(frame.timestamp)
@@ -152,4 +164,11 @@ def run_lidar(dataset: Dataset, cfg: FlockmapConfig, progress: bool = True, desc
             gt.append(frame.T_world_sensor_gt)
     traj = Trajectory(np.array(poses).reshape(-1, 4, 4), np.array(stamps))
     gt_traj = Trajectory(np.array(gt), np.array(stamps)) if gt and len(gt) == len(poses) else None
-    return RunResult(traj, gt_traj, busy, vmap, stats)
+    odometry = None
+    if backend is not None:  # the end of the run: optimise, re-anchor every frame, rebuild the map
+        t_start = time.perf_counter()
+        backend.finish()
+        odometry, traj = traj, Trajectory(backend.reanchor(traj.poses), traj.timestamps)
+        vmap.integrate(backend.map_points())
+        busy += time.perf_counter() - t_start
+    return RunResult(traj, gt_traj, busy, vmap, stats, odometry, backend)

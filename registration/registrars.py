@@ -101,7 +101,11 @@ def _result(src: _Prepared, tgt: _Prepared, res, params: RegistrationParams, **e
     """The shared result type, with Open3D's information matrix at the final transform."""
     T = np.asarray(res.transformation).copy()
     max_corr = params.icp_max_correspondence * tgt.voxel
-    info = np.asarray(reg.get_information_matrix_from_point_clouds(src.cloud, tgt.cloud, max_corr, T))
+    # Open3D's matrix is over a LEFT perturbation exp(xi) @ T in the target frame; the result
+    # type's convention is a RIGHT perturbation T @ exp(xi): L_right = Ad(T)^T L_left Ad(T).
+    info_left = np.asarray(reg.get_information_matrix_from_point_clouds(src.cloud, tgt.cloud, max_corr, T))
+    Ad = se3.adjoint(T)
+    info = Ad.T @ info_left @ Ad
     ok = res.fitness >= params.min_fitness
     return RegistrationResult(T, float(res.fitness), float(res.inlier_rmse), info, extra.pop("iterations", -1), ok,
                               reason="" if ok else f"ICP fitness {res.fitness:.2f} below {params.min_fitness:.2f}",

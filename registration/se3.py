@@ -84,6 +84,16 @@ def relative(T_w_a: np.ndarray, T_w_b: np.ndarray) -> np.ndarray:
     return inv(T_w_a) @ T_w_b
 
 
+def adjoint(T: np.ndarray) -> np.ndarray:
+    """6x6 adjoint in [rotation, translation] order: ``T @ exp(xi) == exp(adjoint(T) @ xi) @ T``."""
+    R, t = T[:3, :3], T[:3, 3]
+    A = np.zeros((6, 6))
+    A[:3, :3] = R
+    A[3:, 3:] = R
+    A[3:, :3] = skew(t) @ R
+    return A
+
+
 def transform_points(T_a_b: np.ndarray, points_b: np.ndarray) -> np.ndarray:
     """Map an Nx3 array of points from frame b to frame a."""
     return points_b @ T_a_b[:3, :3].T + T_a_b[:3, 3]

@@ -1,0 +1,248 @@
+"""The LiDAR back end: keyframes, loop candidates, PSO->ICP verification, a gtsam pose graph.
+
+Loosely coupled: the front end's fused poses feed the back end; the back end never changes
+the front end. Every keyframe becomes a graph node tied to the previous one by an odometry edge
+whose uncertainty grows with the distance travelled. Loop candidates come from two sources:
+
+* proximity on the current estimate: earlier keyframes within ``loop_radius`` plus
+  ``loop_radius_per_m`` per metre travelled since them (drift grows with distance);
+* Scan Context (``mapping.scan_context``), which finds a revisit after drift of metres.
+
+A candidate is verified by registering the keyframe's scan onto a submap around the candidate
+(its neighbouring keyframes, in the candidate's frame) with ``register("pso-icp", ...)``, started
+from the current estimate (proximity) or the descriptor's yaw (Scan Context). It is accepted when
+the registration's fitness and RMSE pass their thresholds and the correction it implies is
+within what the drift allows; accepted loops become robust (Cauchy) edges with the
+registration's information. Trigger: the graph is optimised (Levenberg-Marquardt) after each
+accepted loop, and at the end. Rejected candidates are counted.
+
+Every frame's optimised pose is its keyframe's optimised pose times the front end's motion since
+that keyframe (``reanchor``).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+import open3d as o3d
+
+from mapping.pose_graph import PoseGraph
+from mapping.scan_context import ScanContextDatabase, scan_context
+from registration import se3
+from registration.registrars import RegistrationParams, register
+from registration.voxel import downsample, to_o3d
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class BackendParams:
+    keyframe_distance: float = 2.0  # m
+    keyframe_angle_deg: float = 15.0
+    keyframe_voxel: float = 0.4  # m, stored keyframe scans (verification and map rebuild)
+    odom_sigma_trans_per_m: float = 0.01  # odometry edge: sigma grows with sqrt(distance)...
+    odom_sigma_rot_deg_per_m: float = 0.05
+    odom_sigma_trans_floor: float = 0.01  # ... from these floors (m, deg)
+    odom_sigma_rot_floor_deg: float = 0.05
+    loop_min_separation: int = 20  # keyframes between a candidate and the current one
+    loop_radius: float = 8.0  # m
+    loop_radius_per_m: float = 0.02  # m of extra radius per m travelled since the candidate
+    loop_sc_max_distance: float = 0.3  # Scan Context distance of a candidate
+    loop_verify_distance: float = 0.3  # m, correspondence distance of the geometric check ...
+    loop_min_fitness: float = 0.6  # ... the fraction of keyframe points within it ...
+    loop_max_rmse: float = 0.12  # m ... and their RMS distance
+    loop_submap_half: int = 3  # keyframes each side of the candidate in its submap
+    loop_info_scale: float = 1.0  # multiplies the loop edges' information
+    loop_kernel: str | None = "cauchy"
+    loop_cooldown: int = 3  # keyframes without new loop search after an accepted loop
+    loop_retry_after: int = 5  # keyframes before a rejected candidate's neighbourhood is tried again
+    rmse_floor: float = 0.03  # m, the smallest residual sigma a loop's information is scaled by
+
+
+@dataclass
+class Keyframe:
+    key: int
+    frame_index: int  # position in the run's frame sequence
+    T_world_kf_odom: np.ndarray  # the front end's pose when the keyframe was made
+    points: np.ndarray  # Nx3 float32, sensor frame, downsampled
+    travelled_m: float  # path length from the first keyframe
+
+
+@dataclass
+class BackendStats:
+    loops_accepted: int = 0
+    loops_rejected: int = 0
+    candidates: int = 0
+    accepted_pairs: list[tuple[int, int]] = field(default_factory=list)
+    accepted_T: list[np.ndarray] = field(default_factory=list)  # T_i_j of each accepted loop
+
+
+class LoopClosingBackend:
+    def __init__(self, params: BackendParams = BackendParams(), registration: RegistrationParams | None = None):
+        self.params = params
+        # Verification: a keyframe against a submap, from a start that is usually close (the
+        # current estimate joins the swarm), so two candidates and no restart suffice.
+        self.registration = registration or RegistrationParams(
+            icp_voxel=1.0 / 100, icp_candidates=2, unsure_restarts=0, icp_accept_fitness=params.loop_min_fitness)
+        self._rejected_until: dict[int, int] = {}  # candidate key -> keyframe key before which it is skipped
+        self.graph = PoseGraph()
+        self.scan_db = ScanContextDatabase()
+        self.keyframes: list[Keyframe] = []
+        self.stats = BackendStats()
+        self._cooldown = 0
+
+    # -- keyframes -------------------------------------------------------------------------------
+
+    def is_keyframe(self, T_world_sensor: np.ndarray) -> bool:
+        if not self.keyframes:
+            return True
+        T_rel = se3.relative(self.keyframes[-1].T_world_kf_odom, T_world_sensor)
+        return (np.linalg.norm(T_rel[:3, 3]) >= self.params.keyframe_distance
+                or se3.rotation_angle(T_rel[:3, :3]) >= np.radians(self.params.keyframe_angle_deg))
+
+    def add_keyframe(self, frame_index: int, T_world_sensor: np.ndarray, points_sensor: np.ndarray) -> bool:
+        """Add a keyframe, search and verify loops for it; True when a loop was accepted."""
+        p = self.params
+        key = len(self.keyframes)
+        pts = downsample(points_sensor, p.keyframe_voxel).astype(np.float32)
+        travelled = 0.0
+        if self.keyframes:
+            prev = self.keyframes[-1]
+            T_prev_cur = se3.relative(prev.T_world_kf_odom, T_world_sensor)
+            step = float(np.linalg.norm(T_prev_cur[:3, 3]))
+            travelled = prev.travelled_m + step
+            guess = self.graph.pose(prev.key) @ T_prev_cur
+            self.graph.add_node(key, guess)
+            self.graph.add_odometry(prev.key, key, T_prev_cur, self._odometry_information(step))
+        else:
+            self.graph.add_node(key, T_world_sensor)
+        kf = Keyframe(key, frame_index, T_world_sensor.copy(), pts, travelled)
+        self.keyframes.append(kf)
+        desc = scan_context(pts.astype(np.float64))
+        accepted = False
+        if self._cooldown > 0:
+            self._cooldown -= 1
+        else:
+            accepted = self._close_loops(kf, desc)
+        self.scan_db.add(key, desc)
+        return accepted
+
+    def _odometry_information(self, step_m: float) -> np.ndarray:
+        p = self.params
+        s_t = np.hypot(p.odom_sigma_trans_floor, p.odom_sigma_trans_per_m * np.sqrt(step_m))
+        s_r = np.radians(np.hypot(p.odom_sigma_rot_floor_deg, p.odom_sigma_rot_deg_per_m * np.sqrt(step_m)))
+        return np.diag(np.r_[[1.0 / s_r**2] * 3, [1.0 / s_t**2] * 3])
+
+    # -- loops ---------------------------------------------------------------------------------
+
+    def _candidates(self, kf: Keyframe, desc: np.ndarray) -> list[tuple[int, np.ndarray, str]]:
+        """(candidate key, initial T_candidate_current, source) from proximity, then Scan Context."""
+        p = self.params
+        last = kf.key - p.loop_min_separation
+        if last < 0:
+            return []
+        out: dict[int, tuple[np.ndarray, str]] = {}
+        T_cur = self.graph.pose(kf.key)
+        cands = self.keyframes[: last + 1]
+        pos = np.array([self.graph.pose(c.key)[:3, 3] for c in cands])
+        dist = np.linalg.norm(pos - T_cur[:3, 3], axis=1)
+        radius = p.loop_radius + p.loop_radius_per_m * (kf.travelled_m - np.array([c.travelled_m for c in cands]))
+        for i in np.argsort(dist)[:2]:
+            if dist[i] <= radius[i]:
+                out[cands[i].key] = (se3.relative(self.graph.pose(cands[i].key), T_cur), "proximity")
+        for key, d, yaw in self.scan_db.query(desc, exclude_recent=p.loop_min_separation, top_k=5,
+                                              max_distance=p.loop_sc_max_distance)[:1]:
+            if key not in out:
+                out[key] = (se3.from_yaw(yaw), "scan-context")
+        return [(k, T, src) for k, (T, src) in out.items()]
+
+    def _submap(self, center: int) -> np.ndarray:
+        """Points of the keyframes around ``center``, in ``center``'s frame (current estimates)."""
+        T_w_c = self.graph.pose(center)
+        lo = max(0, center - self.params.loop_submap_half)
+        hi = min(len(self.keyframes) - self.params.loop_min_separation, center + self.params.loop_submap_half + 1)
+        parts = [se3.transform_points(se3.relative(T_w_c, self.graph.pose(k)), self.keyframes[k].points.astype(np.float64))
+                 for k in range(lo, max(hi, center + 1))]
+        return np.concatenate(parts)
+
+    def _close_loops(self, kf: Keyframe, desc: np.ndarray) -> bool:
+        p = self.params
+        accepted = False
+        for cand, T_init, origin in self._candidates(kf, desc):
+            if self._rejected_until.get(cand, -1) > kf.key:
+                continue  # just failed: the next keyframes would see the same thing
+            self.stats.candidates += 1
+            target = self._submap(cand)
+            source = kf.points.astype(np.float64)
+            # A proximity candidate starts close: ICP from the estimate first. PSO->ICP takes over when
+            # that fails, and for descriptor candidates, whose start is only a yaw.
+            res = check = None
+            if origin == "proximity":
+                res = register("icp", source, target, self.registration, T_init=T_init)
+                check = self._verify(source, target, res.T_target_source)
+            if check is None or not self._passes(check):
+                res = register("pso-icp", source, target, self.registration, T_init=T_init, seed=kf.key)
+                check = self._verify(source, target, res.T_target_source)
+            T_c_k = res.T_target_source
+            travelled = kf.travelled_m - self.keyframes[cand].travelled_m
+            allowed = p.loop_radius + p.loop_radius_per_m * travelled
+            correction = float(np.linalg.norm(se3.relative(se3.relative(self.graph.pose(cand), self.graph.pose(kf.key)),
+                                                           T_c_k)[:3, 3]))
+            ok = res.converged and self._passes(check) and correction <= allowed
+            if not ok:
+                self.stats.loops_rejected += 1
+                for k in range(cand - p.loop_submap_half, cand + p.loop_submap_half + 1):
+                    self._rejected_until[k] = kf.key + p.loop_retry_after
+                log.debug("loop %d-%d rejected: fitness %.2f rmse %.3f correction %.2f m", cand, kf.key,
+                          check.fitness, check.inlier_rmse, correction)
+                continue
+            info = res.information * (p.loop_info_scale / max(check.inlier_rmse, p.rmse_floor) ** 2)
+            self.graph.add_loop(cand, kf.key, T_c_k, info, kernel=p.loop_kernel)
+            self.stats.loops_accepted += 1
+            self.stats.accepted_pairs.append((cand, kf.key))
+            self.stats.accepted_T.append(T_c_k.copy())
+            log.info("loop %d-%d accepted: fitness %.2f, rmse %.3f m, correction %.2f m", cand, kf.key,
+                     check.fitness, check.inlier_rmse, correction)
+            self.graph.optimize("lm")
+            self._cooldown = p.loop_cooldown
+            accepted = True
+            break
+        return accepted
+
+    def _verify(self, source: np.ndarray, target: np.ndarray, T_target_source: np.ndarray):
+        """Geometric check at a fixed, tight distance on the stored points themselves (independent
+        of the registration's internal downsampling)."""
+        return o3d.pipelines.registration.evaluate_registration(
+            to_o3d(source), to_o3d(target), self.params.loop_verify_distance, T_target_source)
+
+    def _passes(self, check) -> bool:
+        return check.fitness >= self.params.loop_min_fitness and check.inlier_rmse <= self.params.loop_max_rmse
+
+    # -- results -------------------------------------------------------------------------------
+
+    def finish(self) -> dict[int, np.ndarray]:
+        if len(self.keyframes) > 1:
+            self.graph.optimize("lm")
+        return self.graph.poses()
+
+    def reanchor(self, poses_odom: np.ndarray) -> np.ndarray:
+        """(N,4,4) optimised ``T_world_sensor`` of every frame from the front end's poses."""
+        out = poses_odom.copy()
+        if not self.keyframes:
+            return out
+        idx = np.array([k.frame_index for k in self.keyframes])
+        opt = self.graph.poses()
+        for f in range(len(poses_odom)):
+            k = int(np.searchsorted(idx, f, side="right")) - 1
+            if k < 0:
+                continue
+            kf = self.keyframes[k]
+            out[f] = opt[kf.key] @ se3.relative(kf.T_world_kf_odom, poses_odom[f])
+        return out
+
+    def map_points(self) -> np.ndarray:
+        """Every keyframe's points in the world at the optimised poses."""
+        opt = self.graph.poses()
+        return np.concatenate([se3.transform_points(opt[k.key], k.points.astype(np.float64)) for k in self.keyframes])

@@ -1,0 +1,8 @@
+"""The mapping package's own errors (rooted at :class:`registration.errors.FlockmapError`)."""
+
+from registration.errors import FlockmapError
+
+
+class PoseGraphError(FlockmapError):
+    """A pose-graph input was unusable (unknown or duplicate node, bad pose, non-SPD information)
+    or the graph could not be solved (a node not tied to the prior)."""
