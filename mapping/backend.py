@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import open3d as o3d
 
+from mapping.keyframes import KeyframeSelector
 from mapping.pose_graph import PoseGraph
 from mapping.scan_context import ScanContextDatabase, scan_context
 from registration import se3
@@ -90,17 +91,15 @@ class LoopClosingBackend:
         self.graph = PoseGraph()
         self.scan_db = ScanContextDatabase()
         self.keyframes: list[Keyframe] = []
+        self._selector = KeyframeSelector(params.keyframe_distance, params.keyframe_angle_deg)
         self.stats = BackendStats()
         self._cooldown = 0
 
     # -- keyframes -------------------------------------------------------------------------------
 
     def is_keyframe(self, T_world_sensor: np.ndarray) -> bool:
-        if not self.keyframes:
-            return True
-        T_rel = se3.relative(self.keyframes[-1].T_world_kf_odom, T_world_sensor)
-        return (np.linalg.norm(T_rel[:3, 3]) >= self.params.keyframe_distance
-                or se3.rotation_angle(T_rel[:3, :3]) >= np.radians(self.params.keyframe_angle_deg))
+        """True for the first pose and each one far enough from the last keyframe (then add it)."""
+        return self._selector.is_keyframe(T_world_sensor)
 
     def add_keyframe(self, frame_index: int, T_world_sensor: np.ndarray, points_sensor: np.ndarray) -> bool:
         """Add a keyframe, search and verify loops for it; True when a loop was accepted."""
