@@ -49,6 +49,13 @@ def compare(data: str | Path, cfg: FlockmapConfig, out_dir: str | Path, progress
         "flockmap": _system_entry(result.trajectory, result.runtime_s, gt, cfg),
         "kiss-icp": _system_entry(kiss_traj, kiss_busy, gt, cfg),
     }
+    if result.backend is not None:
+        before = evaluate_against_gt(gt, result.odometry, cfg)
+        systems["flockmap"].update({
+            "loops": result.backend.stats.loops_accepted,
+            "loops_rejected": result.backend.stats.loops_rejected,
+            "ate_before_loop_closure_m": before.ate.rmse if before else None,
+        })
     fps_f, fps_k = systems["flockmap"]["fps"], systems["kiss-icp"]["fps"]
     summary = {
         "dataset": dataset.info.name,
@@ -82,6 +89,10 @@ def compare_markdown(summary: dict) -> str:
             f"| {name} | {s['frames']} | {_fmt(s['ate_rmse_m'], '.3f')} | {_fmt(s['rpe_trans_rmse_m'], '.4f')} "
             f"| {_fmt(s['rpe_rot_rmse_deg'], '.3f')} | {_fmt(s['fps'], '.1f')} |"
         )
+    f = summary["systems"]["flockmap"]
+    if "loops" in f:
+        rows += ["", f"flockmap loop closure: {f['loops']} loops accepted, {f['loops_rejected']} candidates rejected; "
+                 f"ATE {_fmt(f['ate_before_loop_closure_m'], '.3f')} m before, {_fmt(f['ate_rmse_m'], '.3f')} m after."]
     ratio = summary.get("fps_ratio_flockmap_over_kiss")
     rows += ["", f"Throughput ratio flockmap / kiss-icp: {_fmt(ratio, '.2f')} (same process, loading excluded)."]
     if not summary["has_ground_truth"]:

@@ -52,6 +52,13 @@ def write_run(out_dir: Path, result: RunResult, cfg: FlockmapConfig, dataset_nam
     if ev is not None:
         j = ev.to_json()
         report["ate"], report["rpe"], report["pairs"] = j["ate"], j["rpe"], j["pairs"]
+    if result.backend is not None:
+        st = result.backend.stats
+        report["loops"] = {"accepted": st.loops_accepted, "rejected": st.loops_rejected,
+                           "keyframes": len(result.backend.keyframes)}
+        ev_odom = evaluate_against_gt(result.gt, result.odometry, cfg)
+        if ev_odom is not None:
+            report["ate_before_loop_closure"] = ev_odom.to_json()["ate"]
     if snapshot:
         render_map(result.voxel_map.points, out_dir / "snapshot.png", result.trajectory.positions, view="top")
         report["snapshot"] = str(out_dir / "snapshot.png")

@@ -49,18 +49,18 @@ map:
   keyframe_angle_deg: 10.0  # ... or this much rotation since the last scan that joined it
 
 backend:
-  enabled: false            # keyframes, loop closure (PSO->ICP verified), gtsam pose graph: work in progress (issue 4), off until it beats odometry
+  enabled: true             # keyframes, loop closure (ICP / PSO->ICP verified), gtsam pose graph
   keyframe_distance: 2.0    # m
   keyframe_angle_deg: 15.0
   keyframe_voxel: 0.2       # m, stored keyframe scans (loop verification, map rebuild)
   loop_min_separation: 20   # keyframes between a loop's ends
   loop_radius: 8.0          # m, proximity search radius ...
   loop_radius_per_m: 0.02   # ... growing by this per metre travelled since the candidate
-  loop_sc_max_distance: 0.3 # Scan Context distance of a descriptor candidate
+  loop_sc_max_distance: 0.15 # Scan Context distance of a descriptor candidate
   loop_verify_distance: 0.3 # m, geometric check after PSO->ICP: points within this distance ...
-  loop_min_fitness: 0.6     # ... must be at least this fraction of the keyframe ...
-  loop_max_rmse: 0.12       # ... with at most this RMS distance (m)
-  loop_info_scale: 1.0      # multiplies loop edges' information
+  loop_min_fitness: 0.5     # ... must be at least this fraction of the keyframe ...
+  loop_max_rmse: 0.2        # ... with at most this RMS distance (m)
+  loop_info_scale: 0.01     # multiplies loop edges' information (thousands of correlated points are not that sure)
   loop_kernel: cauchy       # cauchy | huber | null
 
 evaluation:

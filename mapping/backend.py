@@ -42,7 +42,7 @@ log = logging.getLogger(__name__)
 class BackendParams:
     keyframe_distance: float = 2.0  # m
     keyframe_angle_deg: float = 15.0
-    keyframe_voxel: float = 0.4  # m, stored keyframe scans (verification and map rebuild)
+    keyframe_voxel: float = 0.2  # m, stored keyframe scans (verification and map rebuild)
     odom_sigma_trans_per_m: float = 0.01  # odometry edge: sigma grows with sqrt(distance)...
     odom_sigma_rot_deg_per_m: float = 0.05
     odom_sigma_trans_floor: float = 0.01  # ... from these floors (m, deg)
@@ -50,12 +50,12 @@ class BackendParams:
     loop_min_separation: int = 20  # keyframes between a candidate and the current one
     loop_radius: float = 8.0  # m
     loop_radius_per_m: float = 0.02  # m of extra radius per m travelled since the candidate
-    loop_sc_max_distance: float = 0.3  # Scan Context distance of a candidate
+    loop_sc_max_distance: float = 0.15  # Scan Context distance of a candidate
     loop_verify_distance: float = 0.3  # m, correspondence distance of the geometric check ...
-    loop_min_fitness: float = 0.6  # ... the fraction of keyframe points within it ...
-    loop_max_rmse: float = 0.12  # m ... and their RMS distance
+    loop_min_fitness: float = 0.5  # ... the fraction of keyframe points within it ...
+    loop_max_rmse: float = 0.2  # m ... and their RMS distance
     loop_submap_half: int = 3  # keyframes each side of the candidate in its submap
-    loop_info_scale: float = 1.0  # multiplies the loop edges' information
+    loop_info_scale: float = 0.01  # multiplies the loop edges' information
     loop_kernel: str | None = "cauchy"
     loop_cooldown: int = 3  # keyframes without new loop search after an accepted loop
     loop_retry_after: int = 5  # keyframes before a rejected candidate's neighbourhood is tried again
@@ -87,6 +87,7 @@ class LoopClosingBackend:
         # current estimate joins the swarm), so two candidates and no restart suffice.
         self.registration = registration or RegistrationParams(
             icp_voxel=1.0 / 100, icp_candidates=2, unsure_restarts=0, icp_accept_fitness=params.loop_min_fitness)
+        self._fine = RegistrationParams(icp_voxel=1.0 / 400, icp_max_correspondence=1.5, icp_iterations=50)
         self._rejected_until: dict[int, int] = {}  # candidate key -> keyframe key before which it is skipped
         self.graph = PoseGraph()
         self.scan_db = ScanContextDatabase()
@@ -184,6 +185,11 @@ class LoopClosingBackend:
             if check is None or not self._passes(check):
                 res = register("pso-icp", source, target, self.registration, T_init=T_init, seed=kf.key)
                 check = self._verify(source, target, res.T_target_source)
+            if res.converged and self._passes(check):  # refine at the stored resolution before use
+                fine = register("icp", source, target, self._fine, T_init=res.T_target_source)
+                fine_check = self._verify(source, target, fine.T_target_source)
+                if fine.converged and fine_check.fitness >= check.fitness:
+                    res, check = fine, fine_check
             T_c_k = res.T_target_source
             travelled = kf.travelled_m - self.keyframes[cand].travelled_m
             allowed = p.loop_radius + p.loop_radius_per_m * travelled
