@@ -61,3 +61,11 @@ def test_voxel_keys_refuse_coordinates_that_would_collide():
     assert len(set(voxel_keys(np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]]), 0.5))) == 3
     with pytest.raises(RegistrationError, match="km of the origin"):
         voxel_keys(np.array([[0.0, 0.0, 3.0e5]]), 0.2)
+
+
+def test_bench_pose_graph_cli(tmp_path, capsys):
+    assert main(["bench", "pose-graph", "--keyframes", "300", "--loops", "15", "--out", str(tmp_path)]) == 0
+    result = json.loads((tmp_path / "pose_graph.json").read_text())
+    assert result["keyframes"] == 300 and result["loops"] == 15
+    assert result["ate_after_m"] < 0.5 * result["ate_before_m"]  # the loops pull the drift back
+    assert json.loads(capsys.readouterr().out)["optimize_s"] == result["optimize_s"]

@@ -1,4 +1,4 @@
-"""``flockmap bench registration --out DIR``: registration methods side by side on the same trials."""
+"""``flockmap bench registration|pose-graph``: registration methods side by side; pose-graph speed."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from pathlib import Path
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("bench", help="benchmarks (registration)", description=__doc__.splitlines()[0])
+    p = subparsers.add_parser("bench", help="benchmarks (registration, pose-graph)", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="bench", required=True, metavar="NAME")
     r = sub.add_parser("registration", help="ICP, RANSAC, FGR and PSO->ICP on the bunny, Redwood and LiDAR pairs")
     r.add_argument("--trials", type=int, default=30, help="trials per dataset and rotation bin (default 30)")
@@ -17,6 +17,28 @@ def add_parser(subparsers) -> None:
     r.add_argument("--out", type=Path, required=True, metavar="DIR")
     r.add_argument("--no-progress", action="store_true")
     r.set_defaults(func=run_registration_bench)
+    g = sub.add_parser("pose-graph", help="optimise a 2,000-keyframe, 100-loop gtsam graph (LM), median of 3")
+    g.add_argument("--keyframes", type=int, default=2000)
+    g.add_argument("--loops", type=int, default=100)
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--out", type=Path, default=None, metavar="DIR", help="also write pose_graph.json here")
+    g.set_defaults(func=run_pose_graph_bench)
+
+
+def run_pose_graph_bench(args: argparse.Namespace) -> int:
+    import json
+
+    from app.bench_pose_graph import bench_pose_graph
+    from app.errors import DatasetError
+    from app.io_utils import atomic_write_json
+
+    if args.keyframes < 2 or args.loops < 0:
+        raise DatasetError(f"need --keyframes >= 2 and --loops >= 0, got {args.keyframes} and {args.loops}")
+    result = bench_pose_graph(args.keyframes, args.loops, args.seed)
+    if args.out is not None:
+        atomic_write_json(args.out / "pose_graph.json", result)
+    print(json.dumps(result, indent=2))
+    return 0
 
 
 def run_registration_bench(args: argparse.Namespace) -> int:
