@@ -14,7 +14,7 @@ import sys
 
 from registration.errors import FlockmapError
 
-COMMANDS = ["simulate", "inspect", "run", "compare", "evaluate", "render", "register", "demo", "experiment", "bench"]
+COMMANDS = ["simulate", "inspect", "run", "compare", "evaluate", "render", "register", "demo", "experiment", "bench", "tune"]
 
 
 def build_parser() -> argparse.ArgumentParser:

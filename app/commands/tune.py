@@ -1,0 +1,64 @@
+"""``flockmap tune DATA --out DIR``: PSO over back-end and EKF parameters; writes tuned.yaml."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from app.commands.common import add_dataset_args, add_progress_arg, config_from_args
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("tune", help="PSO tuning of loop-closure, pose-graph and EKF parameters",
+                              description=__doc__.splitlines()[0])
+    add_dataset_args(p)
+    p.add_argument("--params", default=None,
+                   help="comma list from loop_threshold,loop_info_scale,robust_kernel,ekf_q_scale,ekf_r_scale,"
+                        "keyframe_dist (default: all)")
+    p.add_argument("--particles", type=int, default=8)
+    p.add_argument("--iterations", type=int, default=6)
+    p.add_argument("--workers", type=int, default=2, help="parallel pipeline runs (worker processes)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, required=True, metavar="DIR")
+    add_progress_arg(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from app.config import build_config, dump_config
+    from app.io_utils import atomic_path, atomic_write_json
+    from app.tune import DEFAULT_PARAMS, tune
+
+    base = config_from_args(args)
+    names = tuple(n.strip() for n in args.params.split(",")) if args.params else DEFAULT_PARAMS
+    out = tune(args.data, base, names, args.particles, args.iterations, args.seed, args.workers,
+               progress=not args.no_progress)
+    args.out.mkdir(parents=True, exist_ok=True)
+    dump_config(build_config(out["config"], "tuned"), args.out / "tuned.yaml")
+    atomic_write_json(args.out / "tune.json", {k: v for k, v in out.items() if k != "config"})
+    _plot(out, args.out / "convergence.png", atomic_path)
+    params = ", ".join(f"{k}={v:.4g}" for k, v in out["params"].items())
+    print(f"{out['objective']}: default {out['default_cost']:.4f} -> tuned {out['cost']:.4f} "
+          f"({out['evaluations']} runs); {params}")
+    print(f"-> {args.out / 'tuned.yaml'} (use: flockmap run DATA --config {args.out / 'tuned.yaml'})")
+    return 0
+
+
+def _plot(out: dict, path: Path, atomic_path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=110)
+    ax.plot(out["history"], "k.-", label="swarm global best")
+    ax.axhline(out["default_cost"], color="red", ls="--", label=f"default config: {out['default_cost']:.4f}")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel(out["objective"])
+    ax.set_title("flockmap tune: PSO over back-end and EKF parameters")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp)
+    plt.close(fig)

@@ -1,0 +1,160 @@
+"""``flockmap tune``: the paper's PSO feedback loop over the back end's and the EKF's parameters.
+
+The generic swarm (``registration.swarm``) searches a small vector of parameters; each particle
+is scored by running the whole pipeline on the data with those parameters, in parallel worker
+processes. The inner optimiser of every run is still gtsam: PSO over thousands of pose
+coordinates would not be a sane optimiser, PSO over six parameters is.
+
+Objective: the ATE RMSE (m) when the data has ground truth. Without it, a self-consistency
+cost: ``|log(mean NIS / 6)|``, how far the filter's normalised innovations are from what a
+consistent 6-dof filter produces (it only informs the EKF's parameters).
+"""
+
+from __future__ import annotations
+
+import math
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from app.config import FlockmapConfig, build_config, config_to_dict
+from app.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class Tunable:
+    name: str
+    lower: float
+    upper: float
+    log: bool  # searched in log10 space
+
+    def value(self, u: float):
+        return float(10.0**u) if self.log else float(u)
+
+    @property
+    def bounds(self) -> tuple[float, float]:
+        return (math.log10(self.lower), math.log10(self.upper)) if self.log else (self.lower, self.upper)
+
+
+TUNABLES = {
+    "loop_threshold": Tunable("loop_threshold", 0.3, 0.8, False),  # backend.loop_min_fitness
+    "loop_info_scale": Tunable("loop_info_scale", 1e-3, 1.0, True),
+    "robust_kernel": Tunable("robust_kernel", 0.0, 1.0, False),  # < 0.5 cauchy, else huber
+    "ekf_q_scale": Tunable("ekf_q_scale", 1.0, 30.0, True),
+    "ekf_r_scale": Tunable("ekf_r_scale", 0.25, 4.0, True),  # multiplies both R floors
+    "keyframe_dist": Tunable("keyframe_dist", 1.0, 4.0, False),
+}
+DEFAULT_PARAMS = ("loop_threshold", "loop_info_scale", "robust_kernel", "ekf_q_scale", "ekf_r_scale", "keyframe_dist")
+
+
+def overrides_for(names: tuple[str, ...], values: np.ndarray, base: FlockmapConfig) -> dict:
+    """The config overrides a parameter vector (in search coordinates) stands for."""
+    out: dict = {"backend": {}, "ekf": {}}
+    for name, u in zip(names, values):
+        v = TUNABLES[name].value(float(u))
+        if name == "loop_threshold":
+            out["backend"]["loop_min_fitness"] = v
+        elif name == "loop_info_scale":
+            out["backend"]["loop_info_scale"] = v
+        elif name == "robust_kernel":
+            out["backend"]["loop_kernel"] = "cauchy" if v < 0.5 else "huber"
+        elif name == "ekf_q_scale":
+            out["ekf"]["q_scale"] = v
+        elif name == "ekf_r_scale":
+            out["ekf"]["r_trans_floor"] = base.ekf.r_trans_floor * v
+            out["ekf"]["r_rot_floor_deg"] = base.ekf.r_rot_floor_deg * v
+        elif name == "keyframe_dist":
+            out["backend"]["keyframe_distance"] = v
+    return {k: v for k, v in out.items() if v}
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in base.items()}
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def evaluate_config(data: str, config: dict) -> float:
+    """One pipeline run; its cost (see the module docstring). Runs in a worker process."""
+    from app.datasets.registry import open_dataset
+    from app.outputs import evaluate_against_gt
+    from app.pipeline import run_lidar
+
+    cfg = build_config(config, "tune")
+    result = run_lidar(open_dataset(data, cfg.dataset), cfg, progress=False)
+    ev = evaluate_against_gt(result.gt, result.trajectory, cfg)
+    if ev is not None:
+        return float(ev.ate.rmse)
+    nis = np.asarray(result.stats.nis)
+    return float(abs(np.log(max(np.mean(nis), 1e-9) / 6.0))) if len(nis) else float("inf")
+
+
+def tune(data: str | Path, base: FlockmapConfig, names: tuple[str, ...] = DEFAULT_PARAMS, particles: int = 8,
+         iterations: int = 6, seed: int = 0, workers: int = 2, progress: bool = True) -> dict:
+    """PSO over ``names``; returns the best config (as a dict), its cost and the history."""
+    from registration.swarm import SwarmParams, minimize
+
+    unknown = [n for n in names if n not in TUNABLES]
+    if unknown:
+        raise ConfigError(f"unknown tunable parameter(s) {', '.join(unknown)}; choose from {', '.join(TUNABLES)}")
+    if particles < 2 or iterations < 1:
+        raise ConfigError(f"need --particles >= 2 and --iterations >= 1, got {particles} and {iterations}")
+    base_dict = config_to_dict(base)
+    lower = np.array([TUNABLES[n].bounds[0] for n in names])
+    upper = np.array([TUNABLES[n].bounds[1] for n in names])
+    data = str(data)
+    bar = tqdm(total=particles * (iterations + 1) + 1, desc="tune", unit="run", disable=not progress)
+
+    with ProcessPoolExecutor(max_workers=max(1, workers)) as pool:
+        def objective(x: np.ndarray) -> np.ndarray:
+            configs = [_merge(base_dict, overrides_for(names, xi, base)) for xi in x]
+            costs = []
+            for c in pool.map(evaluate_config, [data] * len(configs), configs):
+                costs.append(c)
+                bar.update()
+            return np.array(costs)
+
+        default_cost = float(objective(np.array([_default_vector(names, base)]))[0])
+        swarm = SwarmParams(particles=particles, iterations=iterations, v_max=tuple(0.2 * (upper - lower)),
+                            tol=1e-3, patience=3)
+        result = minimize(objective, lower, upper, swarm, seed=seed, init=np.array([_default_vector(names, base)]))
+    bar.close()
+    best_over = overrides_for(names, result.x, base)
+    return {
+        "params": {n: TUNABLES[n].value(float(u)) for n, u in zip(names, result.x)},
+        "overrides": best_over,
+        "config": _merge(base_dict, best_over),
+        "cost": result.f,
+        "default_cost": default_cost,
+        "objective": "ATE RMSE [m]" if _has_gt(data, base) else "|log(mean NIS / 6)|",
+        "history": result.history,
+        "evaluations": result.evaluations + 1,
+        "stopped_early": result.converged,
+    }
+
+
+def _default_vector(names: tuple[str, ...], base: FlockmapConfig) -> np.ndarray:
+    current = {
+        "loop_threshold": base.backend.loop_min_fitness,
+        "loop_info_scale": base.backend.loop_info_scale,
+        "robust_kernel": 0.25 if base.backend.loop_kernel == "cauchy" else 0.75,
+        "ekf_q_scale": base.ekf.q_scale,
+        "ekf_r_scale": 1.0,
+        "keyframe_dist": base.backend.keyframe_distance,
+    }
+    vec = []
+    for n in names:
+        t = TUNABLES[n]
+        v = min(max(current[n], t.lower), t.upper)
+        vec.append(math.log10(v) if t.log else v)
+    return np.array(vec)
+
+
+def _has_gt(data: str, base: FlockmapConfig) -> bool:
+    from app.datasets.registry import open_dataset
+
+    return open_dataset(data, base.dataset).info.gt_poses is not None

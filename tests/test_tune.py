@@ -1,0 +1,55 @@
+"""flockmap tune: parameter mapping, a tuned config that round-trips, a tiny end-to-end run."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from app.cli import main
+from app.config import load_config
+from app.simulator import simulate
+from app.tune import DEFAULT_PARAMS, TUNABLES, _default_vector, overrides_for
+
+
+def test_default_vector_maps_back_to_the_default_config():
+    base = load_config()
+    over = overrides_for(DEFAULT_PARAMS, _default_vector(DEFAULT_PARAMS, base), base)
+    assert over["backend"]["loop_min_fitness"] == pytest.approx(base.backend.loop_min_fitness)
+    assert over["backend"]["loop_info_scale"] == pytest.approx(base.backend.loop_info_scale)
+    assert over["backend"]["loop_kernel"] == base.backend.loop_kernel
+    assert over["ekf"]["q_scale"] == pytest.approx(base.ekf.q_scale)
+    assert over["ekf"]["r_trans_floor"] == pytest.approx(base.ekf.r_trans_floor)
+    assert over["backend"]["keyframe_distance"] == pytest.approx(base.backend.keyframe_distance)
+
+
+def test_log_parameters_are_searched_in_log_space():
+    t = TUNABLES["loop_info_scale"]
+    lo, hi = t.bounds
+    assert (lo, hi) == (-3.0, 0.0) and t.value(-2.0) == pytest.approx(0.01)
+
+
+def test_tune_cli_end_to_end_and_tuned_config_round_trips(tmp_path, capsys):
+    data = tmp_path / "sim"
+    simulate(load_config().simulator, data, max_frames=40, progress=False)
+    out = tmp_path / "tune"
+    assert main(["tune", str(data), "--params", "ekf_q_scale,keyframe_dist", "--particles", "2",
+                 "--iterations", "1", "--workers", "2", "--out", str(out), "--no-progress"]) == 0
+    report = json.loads((out / "tune.json").read_text())
+    assert set(report["params"]) == {"ekf_q_scale", "keyframe_dist"}
+    assert report["cost"] <= report["default_cost"] + 1e-12  # the default is one of the particles
+    assert report["evaluations"] == 2 * 2 + 1 and (out / "convergence.png").is_file()
+    tuned = load_config(out / "tuned.yaml")  # usable by `flockmap run --config`
+    assert tuned.ekf.q_scale == pytest.approx(report["params"]["ekf_q_scale"])
+    assert tuned.backend.keyframe_distance == pytest.approx(report["params"]["keyframe_dist"])
+    capsys.readouterr()
+    assert main(["run", str(data), "--config", str(out / "tuned.yaml"), "--out", str(tmp_path / "run"),
+                 "--no-progress", "--no-snapshot"]) == 0
+
+
+def test_unknown_tunable_is_a_clear_error(tmp_path, capsys):
+    data = tmp_path / "sim"
+    simulate(load_config().simulator, data, max_frames=5, progress=False)
+    assert main(["tune", str(data), "--params", "warp_factor", "--out", str(tmp_path / "t")]) == 1
+    assert "unknown tunable parameter(s) warp_factor" in capsys.readouterr().err
