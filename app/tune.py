@@ -109,7 +109,7 @@ def tune(data: str | Path, base: FlockmapConfig, names: tuple[str, ...] = DEFAUL
     data = str(data)
     bar = tqdm(total=particles * (iterations + 1) + 1, desc="tune", unit="run", disable=not progress)
 
-    with ProcessPoolExecutor(max_workers=max(1, workers)) as pool:
+    with ProcessPoolExecutor(max_workers=max(1, workers), initializer=_quiet_worker) as pool:
         def objective(x: np.ndarray) -> np.ndarray:
             configs = [_merge(base_dict, overrides_for(names, xi, base)) for xi in x]
             costs = []
@@ -135,6 +135,13 @@ def tune(data: str | Path, base: FlockmapConfig, names: tuple[str, ...] = DEFAUL
         "evaluations": result.evaluations + 1,
         "stopped_early": result.converged,
     }
+
+
+def _quiet_worker() -> None:
+    """Workers log warnings only: a run's loop-by-loop info would drown the progress bar."""
+    import logging
+
+    logging.getLogger().setLevel(logging.WARNING)
 
 
 def _default_vector(names: tuple[str, ...], base: FlockmapConfig) -> np.ndarray:
