@@ -15,6 +15,7 @@ five RANSAC-FPFH+ICP runs refined by a fine point-to-plane ICP, and reported wit
 from __future__ import annotations
 
 import time
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -39,23 +40,25 @@ class Pair:
     note: str = ""
 
 
-def load_pairs(data_root: Path | None) -> list[Pair]:
+def load_pairs(data_root: Path | None, datasets: tuple[str, ...] | None = None) -> list[Pair]:
+    """The benchmark's pairs found under ``data_root`` (only ``datasets``, when given)."""
     if data_root is None:
         return []
+    wanted = (lambda name: datasets is None or name in datasets)
     base = data_root / "registration_pairs"
     pairs: list[Pair] = []
     bunny = base / "stanford_bunny" / "bun_zipper_res3.ply"
-    if bunny.is_file():
+    if bunny.is_file() and wanted("bunny"):
         pts, _ = read_points(bunny)
         pairs.append(Pair("bunny", pts, pts, np.eye(4), True))
     frag = base / "open3d_feature_no_gt"
-    if (frag / "cloud_bin_0.pcd").is_file():
+    if (frag / "cloud_bin_0.pcd").is_file() and wanted("redwood-fragments"):
         src, _ = read_points(frag / "cloud_bin_0.pcd")
         tgt, _ = read_points(frag / "cloud_bin_1.pcd")
         T_ref, fit = redwood_reference(src, tgt)
         pairs.append(Pair("redwood-fragments", src, tgt, T_ref, False, f"computed reference, ICP fitness {fit:.3f}"))
     lidar = base / "lidar_small_gicp"
-    if (lidar / "T_target_source.txt").is_file():
+    if (lidar / "T_target_source.txt").is_file() and wanted("lidar-pair"):
         src, _ = read_points(lidar / "source.ply")
         tgt, _ = read_points(lidar / "target.ply")
         pairs.append(Pair("lidar-pair", src, tgt, np.loadtxt(lidar / "T_target_source.txt"), False,
@@ -87,14 +90,15 @@ def make_trial(pair: Pair, lo: float, hi: float, rng: np.random.Generator) -> tu
 
 def run_bench(data_root: Path | None, trials: int = 30, methods=METHODS, seed: int = 0, progress: bool = True,
               params: RegistrationParams = RegistrationParams(), datasets: tuple[str, ...] | None = None) -> dict:
-    pairs = [p for p in load_pairs(data_root) if datasets is None or p.name in datasets]
+    pairs = load_pairs(data_root, datasets)
     cases = []
     total = len(pairs) * len(BINS) * trials * len(methods)
     bar = tqdm(total=total, desc="bench", unit="reg", disable=not progress, leave=False)
     for pi, pair in enumerate(pairs):
         diag = diagonal(pair.target)
         for bi, (lo, hi) in enumerate(BINS):
-            rng = np.random.default_rng([seed, pi, bi])
+            rng = np.random.default_rng([seed, zlib.crc32(pair.name.encode()), bi])  # trials do not depend on
+            # which other pairs are present
             stats = {m: ([], []) for m in methods}
             for k in range(trials):
                 src, T_gt = make_trial(pair, lo, hi, rng)

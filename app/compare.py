@@ -63,6 +63,7 @@ def compare(data: str | Path, cfg: FlockmapConfig, out_dir: str | Path, progress
         "has_ground_truth": gt is not None,
         "systems": systems,
         "fps_ratio_flockmap_over_kiss": fps_f / fps_k if fps_f and fps_k else None,
+        "rpe_delta": cfg.evaluation.rpe_delta,
         "flockmap_report": report,
     }
     atomic_write_json(out_dir / "compare.json", summary)
@@ -98,7 +99,8 @@ def compare_markdown(summary: dict) -> str:
     if not summary["has_ground_truth"]:
         rows.append("No ground truth: accuracy columns are n/a.")
     else:
-        rows.append("ATE after SE(3) Umeyama alignment; RPE at a delta of 1 frame (evo's definitions).")
+        rows.append(f"ATE after SE(3) Umeyama alignment; RPE at a delta of {summary['rpe_delta']} frame(s) "
+                    "(evo's definitions).")
     return "\n".join(rows) + "\n"
 
 

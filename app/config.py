@@ -121,6 +121,7 @@ class BackendConfig(_Strict):
     loop_max_rmse: float
     loop_info_scale: float
     loop_kernel: Literal["cauchy", "huber"] | None
+    loop_kernel_scale: float
 
     @model_validator(mode="after")
     def _checks(self):

@@ -12,6 +12,7 @@ consistent 6-dof filter produces (it only informs the EKF's parameters).
 
 from __future__ import annotations
 
+import logging
 import math
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -22,6 +23,8 @@ from tqdm import tqdm
 
 from app.config import FlockmapConfig, build_config, config_to_dict
 from app.errors import ConfigError
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -42,7 +45,7 @@ class Tunable:
 TUNABLES = {
     "loop_threshold": Tunable("loop_threshold", 0.3, 0.8, False),  # backend.loop_min_fitness
     "loop_info_scale": Tunable("loop_info_scale", 1e-3, 1.0, True),
-    "robust_kernel": Tunable("robust_kernel", 0.0, 1.0, False),  # < 0.5 cauchy, else huber
+    "robust_kernel": Tunable("robust_kernel", 0.0, 1.0, False),  # < 1/3 none, < 2/3 cauchy, else huber
     "ekf_q_scale": Tunable("ekf_q_scale", 1.0, 30.0, True),
     "ekf_r_scale": Tunable("ekf_r_scale", 0.25, 4.0, True),  # multiplies both R floors
     "keyframe_dist": Tunable("keyframe_dist", 1.0, 4.0, False),
@@ -51,16 +54,21 @@ DEFAULT_PARAMS = ("loop_threshold", "loop_info_scale", "robust_kernel", "ekf_q_s
 
 
 def overrides_for(names: tuple[str, ...], values: np.ndarray, base: FlockmapConfig) -> dict:
-    """The config overrides a parameter vector (in search coordinates) stands for."""
+    """The config overrides a parameter vector (in search coordinates) stands for.
+
+    A coordinate equal to the base config's own yields the base value exactly (no log10 round trip).
+    """
     out: dict = {"backend": {}, "ekf": {}}
+    base_vec = dict(zip(names, _default_vector(names, base, quiet=True)))
+    base_val = _base_values(base)
     for name, u in zip(names, values):
-        v = TUNABLES[name].value(float(u))
+        v = base_val[name] if float(u) == base_vec[name] else TUNABLES[name].value(float(u))
         if name == "loop_threshold":
             out["backend"]["loop_min_fitness"] = v
         elif name == "loop_info_scale":
             out["backend"]["loop_info_scale"] = v
         elif name == "robust_kernel":
-            out["backend"]["loop_kernel"] = "cauchy" if v < 0.5 else "huber"
+            out["backend"]["loop_kernel"] = None if v < 1 / 3 else "cauchy" if v < 2 / 3 else "huber"
         elif name == "ekf_q_scale":
             out["ekf"]["q_scale"] = v
         elif name == "ekf_r_scale":
@@ -103,6 +111,14 @@ def tune(data: str | Path, base: FlockmapConfig, names: tuple[str, ...] = DEFAUL
         raise ConfigError(f"unknown tunable parameter(s) {', '.join(unknown)}; choose from {', '.join(TUNABLES)}")
     if particles < 2 or iterations < 1:
         raise ConfigError(f"need --particles >= 2 and --iterations >= 1, got {particles} and {iterations}")
+    if not _has_gt(data, base):
+        dropped = [n for n in names if not n.startswith("ekf_")]
+        if dropped:
+            log.warning("tune: no ground truth, so the cost is the NIS consistency, which only the EKF's "
+                        "parameters affect; not tuning %s", ", ".join(dropped))
+        names = tuple(n for n in names if n.startswith("ekf_"))
+        if not names:
+            raise ConfigError("without ground truth only ekf_q_scale and ekf_r_scale can be tuned")
     base_dict = config_to_dict(base)
     lower = np.array([TUNABLES[n].bounds[0] for n in names])
     upper = np.array([TUNABLES[n].bounds[1] for n in names])
@@ -144,19 +160,26 @@ def _quiet_worker() -> None:
     logging.getLogger().setLevel(logging.WARNING)
 
 
-def _default_vector(names: tuple[str, ...], base: FlockmapConfig) -> np.ndarray:
-    current = {
+def _base_values(base: FlockmapConfig) -> dict:
+    return {
         "loop_threshold": base.backend.loop_min_fitness,
         "loop_info_scale": base.backend.loop_info_scale,
-        "robust_kernel": 0.25 if base.backend.loop_kernel == "cauchy" else 0.75,
+        "robust_kernel": {None: 1 / 6, "cauchy": 0.5, "huber": 5 / 6}[base.backend.loop_kernel],
         "ekf_q_scale": base.ekf.q_scale,
         "ekf_r_scale": 1.0,
         "keyframe_dist": base.backend.keyframe_distance,
     }
+
+
+def _default_vector(names: tuple[str, ...], base: FlockmapConfig, quiet: bool = False) -> np.ndarray:
+    current = _base_values(base)
     vec = []
     for n in names:
         t = TUNABLES[n]
         v = min(max(current[n], t.lower), t.upper)
+        if v != current[n] and not quiet:
+            log.warning("tune: the base %s=%g lies outside the search range [%g, %g]; the swarm starts at %g",
+                        n, current[n], t.lower, t.upper, v)
         vec.append(math.log10(v) if t.log else v)
     return np.array(vec)
 

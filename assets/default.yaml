@@ -62,6 +62,7 @@ backend:
   loop_max_rmse: 0.2        # ... with at most this RMS distance (m)
   loop_info_scale: 0.01     # multiplies loop edges' information (thousands of correlated points are not that sure)
   loop_kernel: cauchy       # cauchy | huber | null
+  loop_kernel_scale: 3.0    # robust kernel scale in sigmas (a true loop's residual is ~2.4)
 
 evaluation:
   max_time_diff: 0.01       # s, TUM association (evo's default)

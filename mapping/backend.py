@@ -50,6 +50,8 @@ class BackendParams:
     loop_min_separation: int = 20  # keyframes between a candidate and the current one
     loop_radius: float = 8.0  # m
     loop_radius_per_m: float = 0.02  # m of extra radius per m travelled since the candidate
+    loop_max_rot_deg: float = 5.0  # a loop may correct the estimate's rotation by this much ...
+    loop_rot_per_m_deg: float = 0.02  # ... plus this per metre travelled since the candidate
     loop_sc_max_distance: float = 0.15  # Scan Context distance of a candidate
     loop_verify_distance: float = 0.3  # m, correspondence distance of the geometric check ...
     loop_min_fitness: float = 0.5  # ... the fraction of keyframe points within it ...
@@ -57,6 +59,7 @@ class BackendParams:
     loop_submap_half: int = 3  # keyframes each side of the candidate in its submap
     loop_info_scale: float = 0.01  # multiplies the loop edges' information
     loop_kernel: str | None = "cauchy"
+    loop_kernel_scale: float = 3.0  # in sigmas: a true loop's whitened residual is ~sqrt(6) = 2.4
     loop_cooldown: int = 3  # keyframes without new loop search after an accepted loop
     loop_retry_after: int = 5  # keyframes before a rejected candidate's neighbourhood is tried again
     rmse_floor: float = 0.03  # m, the smallest residual sigma a loop's information is scaled by
@@ -193,9 +196,11 @@ class LoopClosingBackend:
             T_c_k = res.T_target_source
             travelled = kf.travelled_m - self.keyframes[cand].travelled_m
             allowed = p.loop_radius + p.loop_radius_per_m * travelled
-            correction = float(np.linalg.norm(se3.relative(se3.relative(self.graph.pose(cand), self.graph.pose(kf.key)),
-                                                           T_c_k)[:3, 3]))
-            ok = res.converged and self._passes(check) and correction <= allowed
+            T_corr = se3.relative(se3.relative(self.graph.pose(cand), self.graph.pose(kf.key)), T_c_k)
+            correction = float(np.linalg.norm(T_corr[:3, 3]))
+            allowed_rot = p.loop_max_rot_deg + p.loop_rot_per_m_deg * travelled
+            ok = (res.converged and self._passes(check) and correction <= allowed
+                  and np.degrees(se3.rotation_angle(T_corr[:3, :3])) <= allowed_rot)
             if not ok:
                 self.stats.loops_rejected += 1
                 for k in range(cand - p.loop_submap_half, cand + p.loop_submap_half + 1):
@@ -204,7 +209,7 @@ class LoopClosingBackend:
                           check.fitness, check.inlier_rmse, correction)
                 continue
             info = res.information * (p.loop_info_scale / max(check.inlier_rmse, p.rmse_floor) ** 2)
-            self.graph.add_loop(cand, kf.key, T_c_k, info, kernel=p.loop_kernel)
+            self.graph.add_loop(cand, kf.key, T_c_k, info, kernel=p.loop_kernel, kernel_scale=p.loop_kernel_scale)
             self.stats.loops_accepted += 1
             self.stats.accepted_pairs.append((cand, kf.key))
             self.stats.accepted_T.append(T_c_k.copy())

@@ -48,3 +48,27 @@ def test_reanchoring_without_loops_reproduces_odometry():
             backend.add_keyframe(k, T, rng.uniform(-20, 20, (3000, 3)))
     backend.finish()
     np.testing.assert_allclose(backend.reanchor(np.array(poses)), np.array(poses), atol=1e-6)
+
+
+def test_a_loop_corrects_injected_drift(full_tour):
+    """Odometry with a growing yaw error (3 degrees over the tour): the closing loop removes most of it."""
+    from mapping.backend import LoopClosingBackend
+
+    cfg = load_config()
+    dataset = open_dataset(full_tour, cfg.dataset)
+    backend = LoopClosingBackend()
+    odom, truth = [], []
+    for k, frame in enumerate(dataset):
+        T_gt = frame.T_world_sensor_gt
+        T_odom = se3.from_yaw(1e-4 * k) @ T_gt  # drift: a world-frame yaw growing with time
+        odom.append(T_odom)
+        truth.append(T_gt)
+        if backend.is_keyframe(T_odom):
+            backend.add_keyframe(k, T_odom, frame.points)
+    backend.finish()
+    assert backend.stats.loops_accepted >= 1
+    opt = backend.reanchor(np.array(odom))
+    end_true = se3.relative(truth[0], truth[-1])
+    err_odom = se3.pose_error(end_true, se3.relative(odom[0], odom[-1]))[0]
+    err_opt = se3.pose_error(end_true, se3.relative(opt[0], opt[-1]))[0]
+    assert err_odom > 1.0 and err_opt < err_odom / 5, (err_odom, err_opt)
