@@ -8,15 +8,18 @@ writes the resolved tree (atomically) into a results folder.
 from __future__ import annotations
 
 import copy
+import dataclasses
+import typing
 from importlib import resources
 from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, ValidationError, create_model, model_validator
 
 from app.errors import ConfigError
 from app.io_utils import atomic_write_text
+from registration.odometry import OdometryParams
 
 
 class _Strict(BaseModel):
@@ -43,19 +46,15 @@ class PreprocessConfig(_Strict):
         return self
 
 
-class OdometryConfig(_Strict):
-    voxel_size: float
-    map_voxel_size: float
-    local_map_radius: float
-    normal_radius: float
-    normal_max_nn: int
-    icp_max_iterations: int
-    icp_relative_rmse: float
-    threshold_initial: float
-    threshold_min: float
-    threshold_max: float
-    threshold_sigma_scale: float
-    min_fitness: float
+def _fields_of(dataclass_type, exclude: tuple[str, ...] = ()) -> type[_Strict]:
+    """A strict model with the fields (and types) of a library dataclass: one list of fields."""
+    hints = typing.get_type_hints(dataclass_type)
+    fields = {f.name: (hints[f.name], ...) for f in dataclasses.fields(dataclass_type) if f.name not in exclude}
+    return create_model(f"_{dataclass_type.__name__}Fields", __base__=_Strict, **fields)
+
+
+class OdometryConfig(_fields_of(OdometryParams, exclude=("min_range", "max_range"))):
+    """``registration.odometry.OdometryParams`` less the range crop (``preprocess``)."""
 
     @model_validator(mode="after")
     def _checks(self):
