@@ -50,6 +50,12 @@ def test_odometry_recovers_a_known_transform_from_a_perturbed_start():
     assert trans < 0.06 and rot < 0.5, (trans, rot)
     assert trans < 0.1 * se3.pose_error(T_w_l1, guess)[0]
     assert np.all(np.linalg.eigvalsh(result.information) > 0)  # well-conditioned in this street
+    # the one-call facade (register, then map with the registered pose) gives the same answer
+    odom2 = LidarOdometry(odometry_params(cfg))
+    odom2.update_map(odom2.prepare(scen.scan(k0).points), T_w_l0)
+    facade = odom2.register_frame(scen.scan(k1).points, guess)
+    np.testing.assert_allclose(facade.T_target_source, result.T_target_source, atol=1e-6)
+    assert len(odom2.map) > len(odom.map)  # and it grew the map
 
 
 def test_empty_map_is_an_explicit_failure_not_identity():
