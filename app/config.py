@@ -19,6 +19,7 @@ from pydantic import BaseModel, ConfigDict, ValidationError, create_model, model
 
 from app.errors import ConfigError
 from app.io_utils import atomic_write_text
+from mapping.backend import BackendParams
 from registration.odometry import OdometryParams
 
 
@@ -106,21 +107,11 @@ class MapConfig(_Strict):
     keyframe_angle_deg: float
 
 
-class BackendConfig(_Strict):
+class BackendConfig(_fields_of(BackendParams)):
+    """``mapping.backend.BackendParams`` (every field) plus the on/off switch."""
+
     enabled: bool
-    keyframe_distance: float
-    keyframe_angle_deg: float
-    keyframe_voxel: float
-    loop_min_separation: int
-    loop_radius: float
-    loop_radius_per_m: float
-    loop_sc_max_distance: float
-    loop_verify_distance: float
-    loop_min_fitness: float
-    loop_max_rmse: float
-    loop_info_scale: float
     loop_kernel: Literal["cauchy", "huber"] | None
-    loop_kernel_scale: float
 
     @model_validator(mode="after")
     def _checks(self):

@@ -12,6 +12,7 @@ from app.io_utils import atomic_write_json
 from app.pipeline import RunResult
 from app.render import render_map
 from app.trajectory_io import Trajectory, write_kitti, write_tum
+from mapping.voxel_map import VoxelMap
 
 log = logging.getLogger(__name__)
 
@@ -55,12 +56,20 @@ def write_run(out_dir: Path, result: RunResult, cfg: FlockmapConfig, dataset_nam
     if result.backend is not None:
         st = result.backend.stats
         report["loops"] = {"accepted": st.loops_accepted, "rejected": st.loops_rejected,
-                           "keyframes": len(result.backend.keyframes)}
+                           "keyframes": len(result.backend.keyframes),
+                           "map_rebuilds": result.stats.map_rebuilds}
         ev_odom = evaluate_against_gt(result.gt, result.odometry, cfg)
         if ev_odom is not None:
             report["ate_before_loop_closure"] = ev_odom.to_json()["ate"]
     if snapshot:
         render_map(result.voxel_map.points, out_dir / "snapshot.png", result.trajectory.positions, view="top")
         report["snapshot"] = str(out_dir / "snapshot.png")
+        if result.backend is not None and result.odometry is not None and result.backend.keyframes:
+            # The same map before loop closure: every keyframe at the front end's pose.
+            before = VoxelMap(cfg.map.voxel_size)
+            before.integrate(result.backend.map_points(optimized=False))
+            path = out_dir / "snapshot_before_loop_closure.png"
+            render_map(before.points, path, result.odometry.positions, view="top")
+            report["snapshot_before_loop_closure"] = str(path)
     atomic_write_json(out_dir / "report.json", report)
     return report

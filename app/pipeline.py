@@ -37,6 +37,7 @@ class FrameStats:
     nis_rejections: int = 0
     reanchors: int = 0
     constant_velocity_predictions: int = 0
+    map_rebuilds: int = 0  # voxel map rebuilt from the graph during the run (the final one not counted)
     nis: list[float] = field(default_factory=list)
 
 
@@ -61,7 +62,7 @@ class RunResult:
 
 def backend_params(cfg: FlockmapConfig) -> BackendParams:
     b = cfg.backend
-    return BackendParams(**{k: getattr(b, k) for k in BackendParams.__dataclass_fields__ if hasattr(b, k)})
+    return BackendParams(**{k: getattr(b, k) for k in BackendParams.__dataclass_fields__})
 
 
 def odometry_params(cfg: FlockmapConfig) -> OdometryParams:
@@ -106,6 +107,14 @@ def _initialize(ekf: PoseEkf, info: DatasetInfo, t0: float, use_imu: bool) -> No
     else:
         R_world_imu, bg = aligned
         ekf.initialize(t0, se3.make_T(R_world_imu), v_world=np.zeros(3), bg=bg, sigma_v=0.05, sigma_bg=0.002)
+
+
+def _rebuild_map(cfg: FlockmapConfig, backend: LoopClosingBackend) -> VoxelMap:
+    """The voxel map from every keyframe at the graph's current poses."""
+    vmap = VoxelMap(cfg.map.voxel_size)
+    vmap.integrate(backend.map_points())
+    backend.mark_map_rebuilt()
+    return vmap
 
 
 def run_lidar(dataset: Dataset, cfg: FlockmapConfig, progress: bool = True, desc: str = "flockmap",
@@ -153,8 +162,12 @@ def run_lidar(dataset: Dataset, cfg: FlockmapConfig, progress: bool = True, desc
         T_world_sensor = ekf.T_world_imu @ T_imu_sensor
         odom.update_map(scan, T_world_sensor)
         if backend is not None:
-            if backend.is_keyframe(T_world_sensor):
-                backend.add_keyframe(len(poses), T_world_sensor, scan.points)
+            if backend.is_keyframe(T_world_sensor, scan.source_points):
+                if backend.add_keyframe(len(poses), T_world_sensor, scan.points) and backend.map_needs_rebuild:
+                    vmap = _rebuild_map(cfg, backend)
+                    stats.map_rebuilds += 1
+                else:
+                    vmap.integrate(backend.keyframe_points_world(len(backend.keyframes) - 1))
         elif map_keyframes.is_keyframe(T_world_sensor):
             vmap.integrate(se3.transform_points(T_world_sensor, scan.points))
         busy += time.perf_counter() - t_start
@@ -169,6 +182,6 @@ def run_lidar(dataset: Dataset, cfg: FlockmapConfig, progress: bool = True, desc
         t_start = time.perf_counter()
         backend.finish()
         odometry, traj = traj, Trajectory(backend.reanchor(traj.poses), traj.timestamps)
-        vmap.integrate(backend.map_points())
+        vmap = _rebuild_map(cfg, backend)
         busy += time.perf_counter() - t_start
     return RunResult(traj, gt_traj, busy, vmap, stats, odometry, backend)

@@ -50,19 +50,32 @@ map:
 
 backend:
   enabled: true             # keyframes, loop closure (ICP / PSO->ICP verified), gtsam pose graph
-  keyframe_distance: 2.0    # m
-  keyframe_angle_deg: 15.0
+  keyframe_distance: 2.0    # m: a keyframe after this much travel ...
+  keyframe_angle_deg: 15.0  # ... or this much rotation ...
+  keyframe_min_overlap: 0.5 # ... or when less than this fraction of the scan's voxels overlap the last keyframe's
+  keyframe_overlap_voxel: 1.0  # m, voxel size of that overlap test
   keyframe_voxel: 0.2       # m, stored keyframe scans (loop verification, map rebuild)
+  odom_sigma_trans_per_m: 0.01    # odometry edges: sigma grows with sqrt(distance) (m per sqrt m) ...
+  odom_sigma_rot_deg_per_m: 0.05  # ... (deg per sqrt m) ...
+  odom_sigma_trans_floor: 0.01    # ... from these floors (m)
+  odom_sigma_rot_floor_deg: 0.05  # (deg)
   loop_min_separation: 20   # keyframes between a loop's ends
   loop_radius: 8.0          # m, proximity search radius ...
   loop_radius_per_m: 0.02   # ... growing by this per metre travelled since the candidate
+  loop_max_rot_deg: 5.0     # a loop may correct the estimate's rotation by this much ...
+  loop_rot_per_m_deg: 0.02  # ... plus this per metre travelled since the candidate
   loop_sc_max_distance: 0.15 # Scan Context distance of a descriptor candidate
   loop_verify_distance: 0.3 # m, geometric check after PSO->ICP: points within this distance ...
   loop_min_fitness: 0.5     # ... must be at least this fraction of the keyframe ...
   loop_max_rmse: 0.2        # ... with at most this RMS distance (m)
+  loop_submap_half: 3       # keyframes each side of a candidate in its submap
   loop_info_scale: 0.01     # multiplies loop edges' information (thousands of correlated points are not that sure)
   loop_kernel: cauchy       # cauchy | huber | null
   loop_kernel_scale: 3.0    # robust kernel scale in sigmas (a true loop's residual is ~2.4)
+  loop_cooldown: 3          # keyframes without loop search after an accepted loop
+  loop_retry_after: 5       # keyframes before a rejected candidate's neighbourhood is tried again
+  rmse_floor: 0.03          # m, the smallest residual sigma a loop's information is scaled by
+  map_rebuild_distance: 0.1 # m: rebuild the voxel map when optimisation has moved a keyframe this far
 
 evaluation:
   max_time_diff: 0.01       # s, TUM association (evo's default)

@@ -14,7 +14,8 @@ from the current estimate (proximity) or the descriptor's yaw (Scan Context). It
 the registration's fitness and RMSE pass their thresholds and the correction it implies is
 within what the drift allows; accepted loops become robust (Cauchy) edges with the
 registration's information. Trigger: the graph is optimised (Levenberg-Marquardt) after each
-accepted loop, and at the end. Rejected candidates are counted.
+accepted loop, and at the end. Rejected candidates are counted. ``map_needs_rebuild`` tells the
+caller when an optimisation moved a keyframe far enough that a map built so far is stale.
 
 Every frame's optimised pose is its keyframe's optimised pose times the front end's motion since
 that keyframe (``reanchor``).
@@ -42,6 +43,8 @@ log = logging.getLogger(__name__)
 class BackendParams:
     keyframe_distance: float = 2.0  # m
     keyframe_angle_deg: float = 15.0
+    keyframe_min_overlap: float = 0.5  # a keyframe also when less of the scan's voxels are shared with the last
+    keyframe_overlap_voxel: float = 1.0  # m, voxels of that overlap test
     keyframe_voxel: float = 0.2  # m, stored keyframe scans (verification and map rebuild)
     odom_sigma_trans_per_m: float = 0.01  # odometry edge: sigma grows with sqrt(distance)...
     odom_sigma_rot_deg_per_m: float = 0.05
@@ -63,6 +66,7 @@ class BackendParams:
     loop_cooldown: int = 3  # keyframes without new loop search after an accepted loop
     loop_retry_after: int = 5  # keyframes before a rejected candidate's neighbourhood is tried again
     rmse_floor: float = 0.03  # m, the smallest residual sigma a loop's information is scaled by
+    map_rebuild_distance: float = 0.1  # m, rebuild the map when an optimisation moves a keyframe this far
 
 
 @dataclass
@@ -95,15 +99,34 @@ class LoopClosingBackend:
         self.graph = PoseGraph()
         self.scan_db = ScanContextDatabase()
         self.keyframes: list[Keyframe] = []
-        self._selector = KeyframeSelector(params.keyframe_distance, params.keyframe_angle_deg)
+        self._selector = KeyframeSelector(params.keyframe_distance, params.keyframe_angle_deg,
+                                          params.keyframe_min_overlap, params.keyframe_overlap_voxel)
         self.stats = BackendStats()
         self._cooldown = 0
+        self._mapped_at: list[np.ndarray] = []  # each keyframe's position when it last entered the map
 
     # -- keyframes -------------------------------------------------------------------------------
 
-    def is_keyframe(self, T_world_sensor: np.ndarray) -> bool:
-        """True for the first pose and each one far enough from the last keyframe (then add it)."""
-        return self._selector.is_keyframe(T_world_sensor)
+    def is_keyframe(self, T_world_sensor: np.ndarray, points_sensor: np.ndarray | None = None) -> bool:
+        """True for the first pose and each one far enough (or overlapping too little) from the last
+        keyframe; the caller then adds it."""
+        return self._selector.is_keyframe(T_world_sensor, points_sensor)
+
+    @property
+    def map_staleness_m(self) -> float:
+        """How far optimisation has moved some keyframe since it entered the map (or its last rebuild)."""
+        if not self._mapped_at:
+            return 0.0
+        now = np.array([self.graph.pose(k.key)[:3, 3] for k in self.keyframes])
+        return float(np.linalg.norm(now - np.array(self._mapped_at), axis=1).max())
+
+    @property
+    def map_needs_rebuild(self) -> bool:
+        """The graph changed substantially: a keyframe moved more than ``map_rebuild_distance``."""
+        return self.map_staleness_m > self.params.map_rebuild_distance
+
+    def mark_map_rebuilt(self) -> None:
+        self._mapped_at = [self.graph.pose(k.key)[:3, 3].copy() for k in self.keyframes]
 
     def add_keyframe(self, frame_index: int, T_world_sensor: np.ndarray, points_sensor: np.ndarray) -> bool:
         """Add a keyframe, search and verify loops for it; True when a loop was accepted."""
@@ -123,6 +146,7 @@ class LoopClosingBackend:
             self.graph.add_node(key, T_world_sensor)
         kf = Keyframe(key, frame_index, T_world_sensor.copy(), pts, travelled)
         self.keyframes.append(kf)
+        self._mapped_at.append(self.graph.pose(key)[:3, 3].copy())
         desc = scan_context(pts.astype(np.float64))
         accepted = False
         if self._cooldown > 0:
@@ -252,7 +276,14 @@ class LoopClosingBackend:
             out[f] = opt[kf.key] @ se3.relative(kf.T_world_kf_odom, poses_odom[f])
         return out
 
-    def map_points(self) -> np.ndarray:
-        """Every keyframe's points in the world at the optimised poses."""
-        opt = self.graph.poses()
-        return np.concatenate([se3.transform_points(opt[k.key], k.points.astype(np.float64)) for k in self.keyframes])
+    def keyframe_points_world(self, key: int, optimized: bool = True) -> np.ndarray:
+        kf = self.keyframes[key]
+        T = self.graph.pose(key) if optimized else kf.T_world_kf_odom
+        return se3.transform_points(T, kf.points.astype(np.float64))
+
+    def map_points(self, optimized: bool = True) -> np.ndarray:
+        """Every keyframe's points in the world, at the graph's current poses or (``optimized=False``)
+        at the front end's poses, i.e. the map before loop closure."""
+        if not self.keyframes:
+            return np.zeros((0, 3))
+        return np.concatenate([self.keyframe_points_world(k.key, optimized) for k in self.keyframes])

@@ -72,3 +72,38 @@ def test_a_loop_corrects_injected_drift(full_tour):
     err_odom = se3.pose_error(end_true, se3.relative(odom[0], odom[-1]))[0]
     err_opt = se3.pose_error(end_true, se3.relative(opt[0], opt[-1]))[0]
     assert err_odom > 1.0 and err_opt < err_odom / 5, (err_odom, err_opt)
+
+
+@pytest.mark.parametrize("wrong_frame", [250, 330, 420])
+def test_a_wrong_loop_candidate_is_rejected(full_tour, wrong_frame):
+    """Odometry claims the robot is back at keyframe 2, but the scan is from another street:
+    the proximity candidate is verified and rejected, and the graph keeps no loop edge."""
+    from mapping.backend import LoopClosingBackend
+
+    cfg = load_config()
+    frames = {f.index: f for f in open_dataset(full_tour, cfg.dataset) if f.index < 130 or f.index == wrong_frame}
+    backend = LoopClosingBackend()
+    kf_frames = [k for k in range(0, 130, 5)][:24]
+    for k in kf_frames:
+        backend.add_keyframe(k, frames[k].T_world_sensor_gt, frames[k].points)
+    lie = frames[kf_frames[2]].T_world_sensor_gt
+    wrong = frames[wrong_frame]
+    assert np.linalg.norm(wrong.T_world_sensor_gt[:3, 3] - lie[:3, 3]) > 10.0  # really elsewhere
+    accepted = backend.add_keyframe(wrong_frame, lie, wrong.points)
+    assert backend.stats.candidates >= 1
+    assert not accepted and backend.stats.loops_accepted == 0 and backend.stats.loops_rejected >= 1
+
+
+def test_keyframes_follow_overlap_as_well_as_distance():
+    from mapping.keyframes import KeyframeSelector
+
+    rng = np.random.default_rng(3)
+    scan_a = rng.uniform(-5, 5, (20000, 3))  # every 1 m voxel of a 10 m cube occupied
+    scan_b = rng.uniform(30, 40, (20000, 3))  # a different place in the same sensor pose
+    sel = KeyframeSelector(distance_m=2.0, angle_deg=15.0, min_overlap=0.5)
+    assert sel.is_keyframe(np.eye(4), scan_a)
+    assert not sel.is_keyframe(se3.from_yaw(0.0, [0.5, 0, 0]), scan_a)  # near, same view
+    assert sel.last_overlap > 0.8
+    assert sel.is_keyframe(se3.from_yaw(0.0, [0.5, 0, 0]), scan_b)  # near, but nothing in common
+    assert sel.last_overlap < 0.5
+    assert sel.is_keyframe(se3.from_yaw(0.0, [3.0, 0, 0]), scan_b)  # and distance still counts

@@ -69,3 +69,20 @@ def test_bench_pose_graph_cli(tmp_path, capsys):
     assert result["keyframes"] == 300 and result["loops"] == 15
     assert result["ate_after_m"] < 0.5 * result["ate_before_m"]  # the loops pull the drift back
     assert json.loads(capsys.readouterr().out)["optimize_s"] == result["optimize_s"]
+
+
+def test_adaptive_noise_experiment_runs_both_ways_on_the_same_data(tmp_path, capsys):
+    from app.config import load_config
+    from app.simulator import simulate
+
+    data = tmp_path / "sim"
+    simulate(load_config().simulator, data, max_frames=40, progress=False)
+    assert main(["experiment", "adaptive-noise", str(data), "--out", str(tmp_path / "out"), "--frames", "40"]) == 0
+    summary = json.loads((tmp_path / "out" / "adaptive_noise.json").read_text())
+    off, on = summary["runs"]
+    assert (off["adaptive_r"], on["adaptive_r"]) == (False, True)
+    for run in (off, on):
+        assert run["frames"] == 40 and 0 < run["rpe_trans_m"] < 0.05 and 0 < run["ate_m"] < 0.2
+    assert summary["rpe_ratio_on_off"] > 0
+    assert (tmp_path / "out" / "adaptive_noise.md").is_file() and (tmp_path / "out" / "config.yaml").is_file()
+    assert "adaptive R on" in capsys.readouterr().out
