@@ -55,6 +55,7 @@ def compare(data: str | Path, cfg: FlockmapConfig, out_dir: str | Path, progress
             "loops": result.backend.stats.loops_accepted,
             "loops_rejected": result.backend.stats.loops_rejected,
             "ate_before_loop_closure_m": before.ate.rmse if before else None,
+            "false_loops": report["loops"]["false"],
         })
     fps_f, fps_k = systems["flockmap"]["fps"], systems["kiss-icp"]["fps"]
     summary = {
@@ -92,8 +93,9 @@ def compare_markdown(summary: dict) -> str:
         )
     f = summary["systems"]["flockmap"]
     if "loops" in f:
-        rows += ["", f"flockmap loop closure: {f['loops']} loops accepted, {f['loops_rejected']} candidates rejected; "
-                 f"ATE {_fmt(f['ate_before_loop_closure_m'], '.3f')} m before, {_fmt(f['ate_rmse_m'], '.3f')} m after."]
+        judged = "" if f.get("false_loops") is None else f" ({f['false_loops']} false by the ground truth)"
+        rows += ["", f"flockmap loop closure: {f['loops']} loops accepted{judged}, {f['loops_rejected']} candidates "
+                 f"rejected; ATE {_fmt(f['ate_before_loop_closure_m'], '.3f')} m before, {_fmt(f['ate_rmse_m'], '.3f')} m after."]
     ratio = summary.get("fps_ratio_flockmap_over_kiss")
     rows += ["", f"Throughput ratio flockmap / kiss-icp: {_fmt(ratio, '.2f')} (same process, loading excluded)."]
     if not summary["has_ground_truth"]:

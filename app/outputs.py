@@ -13,6 +13,7 @@ from app.pipeline import RunResult
 from app.render import render_map
 from app.trajectory_io import Trajectory, write_kitti, write_tum
 from mapping.voxel_map import VoxelMap
+from registration import se3
 
 log = logging.getLogger(__name__)
 
@@ -25,6 +26,29 @@ def evaluate_against_gt(gt: Trajectory | None, est: Trajectory, cfg: FlockmapCon
 
 def _finite(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
+
+
+FALSE_LOOP_TRANS_M = 0.5  # a loop whose T_i_j is this far from the ground truth's is false ...
+FALSE_LOOP_ROT_DEG = 2.0  # ... or this far in rotation
+
+
+def loop_audit(result: RunResult) -> dict:
+    """Accepted loops, judged by the ground truth when the run has it: ``{"accepted", "rejected",
+    "keyframes", "map_rebuilds", "pairs": [{"keyframes", "frames", "gt_error_m", "gt_error_deg"}],
+    "false"}`` (``false`` and the errors are null without ground truth)."""
+    backend, st = result.backend, result.backend.stats
+    gt = result.gt.poses if result.gt is not None else None
+    pairs, false = [], 0 if gt is not None else None
+    for (i, j), T_i_j in zip(st.accepted_pairs, st.accepted_T):
+        fi, fj = backend.keyframes[i].frame_index, backend.keyframes[j].frame_index
+        entry = {"keyframes": [i, j], "frames": [fi, fj], "gt_error_m": None, "gt_error_deg": None}
+        if gt is not None:
+            trans, rot = se3.pose_error(se3.relative(gt[fi], gt[fj]), T_i_j)
+            entry.update(gt_error_m=trans, gt_error_deg=rot)
+            false += int(trans > FALSE_LOOP_TRANS_M or rot > FALSE_LOOP_ROT_DEG)
+        pairs.append(entry)
+    return {"accepted": st.loops_accepted, "rejected": st.loops_rejected, "keyframes": len(backend.keyframes),
+            "map_rebuilds": result.stats.map_rebuilds, "pairs": pairs, "false": false}
 
 
 def write_run(out_dir: Path, result: RunResult, cfg: FlockmapConfig, dataset_name: str,
@@ -54,10 +78,7 @@ def write_run(out_dir: Path, result: RunResult, cfg: FlockmapConfig, dataset_nam
         j = ev.to_json()
         report["ate"], report["rpe"], report["pairs"] = j["ate"], j["rpe"], j["pairs"]
     if result.backend is not None:
-        st = result.backend.stats
-        report["loops"] = {"accepted": st.loops_accepted, "rejected": st.loops_rejected,
-                           "keyframes": len(result.backend.keyframes),
-                           "map_rebuilds": result.stats.map_rebuilds}
+        report["loops"] = loop_audit(result)
         ev_odom = evaluate_against_gt(result.gt, result.odometry, cfg)
         if ev_odom is not None:
             report["ate_before_loop_closure"] = ev_odom.to_json()["ate"]

@@ -31,6 +31,11 @@ def test_accepted_loops_agree_with_ground_truth(full_tour):
         trans, rot = se3.pose_error(T_true, T_i_j)
         assert trans < 0.5 and rot < 2.0, (i, j, trans, rot)  # no false loop
     assert backend.stats.loops_rejected >= 1  # the repetitive street grid offers wrong candidates
+    from app.outputs import loop_audit
+
+    audit = loop_audit(result)  # what report.json says: the same judgement
+    assert audit["false"] == 0 and len(audit["pairs"]) == backend.stats.loops_accepted
+    assert all(p["gt_error_m"] < 0.5 for p in audit["pairs"])
     # the optimised trajectory stays as good as the front end's (loops here only remove centimetres)
     ate_odom = evaluate(result.gt, result.odometry).ate.rmse
     ate_loop = evaluate(result.gt, result.trajectory).ate.rmse
