@@ -24,13 +24,13 @@ that keyframe (``reanchor``).
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
 
+from mapping.keyframe_graph import BackendStats, Keyframe, KeyframeGraph  # noqa: F401 (re-exported)
 from mapping.keyframes import KeyframeSelector
-from mapping.pose_graph import PoseGraph
 from mapping.scan_context import ScanContextDatabase, scan_context
 from registration import se3
 from registration.registrars import RegistrationParams, register
@@ -69,41 +69,19 @@ class BackendParams:
     map_rebuild_distance: float = 0.1  # m, rebuild the map when an optimisation moves a keyframe this far
 
 
-@dataclass
-class Keyframe:
-    key: int
-    frame_index: int  # position in the run's frame sequence
-    T_world_kf_odom: np.ndarray  # the front end's pose when the keyframe was made
-    points: np.ndarray  # Nx3 float32, sensor frame, downsampled
-    travelled_m: float  # path length from the first keyframe
-
-
-@dataclass
-class BackendStats:
-    loops_accepted: int = 0
-    loops_rejected: int = 0
-    candidates: int = 0
-    accepted_pairs: list[tuple[int, int]] = field(default_factory=list)
-    accepted_T: list[np.ndarray] = field(default_factory=list)  # T_i_j of each accepted loop
-
-
-class LoopClosingBackend:
+class LoopClosingBackend(KeyframeGraph):
     def __init__(self, params: BackendParams = BackendParams(), registration: RegistrationParams | None = None):
-        self.params = params
+        super().__init__(params)
         # Verification: a keyframe against a submap, from a start that is usually close (the
         # current estimate joins the swarm), so two candidates and no restart suffice.
         self.registration = registration or RegistrationParams(
             icp_voxel=1.0 / 100, icp_candidates=2, unsure_restarts=0, icp_accept_fitness=params.loop_min_fitness)
         self._fine = RegistrationParams(icp_voxel=1.0 / 400, icp_max_correspondence=1.5, icp_iterations=50)
         self._rejected_until: dict[int, int] = {}  # candidate key -> keyframe key before which it is skipped
-        self.graph = PoseGraph()
         self.scan_db = ScanContextDatabase()
-        self.keyframes: list[Keyframe] = []
         self._selector = KeyframeSelector(params.keyframe_distance, params.keyframe_angle_deg,
                                           params.keyframe_min_overlap, params.keyframe_overlap_voxel)
-        self.stats = BackendStats()
         self._cooldown = 0
-        self._mapped_at: list[np.ndarray] = []  # each keyframe's position when it last entered the map
 
     # -- keyframes -------------------------------------------------------------------------------
 
@@ -112,55 +90,19 @@ class LoopClosingBackend:
         keyframe; the caller then adds it."""
         return self._selector.is_keyframe(T_world_sensor, points_sensor)
 
-    @property
-    def map_staleness_m(self) -> float:
-        """How far optimisation has moved some keyframe since it entered the map (or its last rebuild)."""
-        if not self._mapped_at:
-            return 0.0
-        now = np.array([self.graph.pose(k.key)[:3, 3] for k in self.keyframes])
-        return float(np.linalg.norm(now - np.array(self._mapped_at), axis=1).max())
-
-    @property
-    def map_needs_rebuild(self) -> bool:
-        """The graph changed substantially: a keyframe moved more than ``map_rebuild_distance``."""
-        return self.map_staleness_m > self.params.map_rebuild_distance
-
-    def mark_map_rebuilt(self) -> None:
-        self._mapped_at = [self.graph.pose(k.key)[:3, 3].copy() for k in self.keyframes]
-
     def add_keyframe(self, frame_index: int, T_world_sensor: np.ndarray, points_sensor: np.ndarray) -> bool:
         """Add a keyframe, search and verify loops for it; True when a loop was accepted."""
         p = self.params
-        key = len(self.keyframes)
         pts = downsample(points_sensor, p.keyframe_voxel).astype(np.float32)
-        travelled = 0.0
-        if self.keyframes:
-            prev = self.keyframes[-1]
-            T_prev_cur = se3.relative(prev.T_world_kf_odom, T_world_sensor)
-            step = float(np.linalg.norm(T_prev_cur[:3, 3]))
-            travelled = prev.travelled_m + step
-            guess = self.graph.pose(prev.key) @ T_prev_cur
-            self.graph.add_node(key, guess)
-            self.graph.add_odometry(prev.key, key, T_prev_cur, self._odometry_information(step))
-        else:
-            self.graph.add_node(key, T_world_sensor)
-        kf = Keyframe(key, frame_index, T_world_sensor.copy(), pts, travelled)
-        self.keyframes.append(kf)
-        self._mapped_at.append(self.graph.pose(key)[:3, 3].copy())
+        kf = self._add_keyframe_node(frame_index, T_world_sensor, pts)
         desc = scan_context(pts.astype(np.float64))
         accepted = False
         if self._cooldown > 0:
             self._cooldown -= 1
         else:
             accepted = self._close_loops(kf, desc)
-        self.scan_db.add(key, desc)
+        self.scan_db.add(kf.key, desc)
         return accepted
-
-    def _odometry_information(self, step_m: float) -> np.ndarray:
-        p = self.params
-        s_t = np.hypot(p.odom_sigma_trans_floor, p.odom_sigma_trans_per_m * np.sqrt(step_m))
-        s_r = np.radians(np.hypot(p.odom_sigma_rot_floor_deg, p.odom_sigma_rot_deg_per_m * np.sqrt(step_m)))
-        return np.diag(np.r_[[1.0 / s_r**2] * 3, [1.0 / s_t**2] * 3])
 
     # -- loops ---------------------------------------------------------------------------------
 
@@ -233,13 +175,9 @@ class LoopClosingBackend:
                           check.fitness, check.inlier_rmse, correction)
                 continue
             info = res.information * (p.loop_info_scale / max(check.inlier_rmse, p.rmse_floor) ** 2)
-            self.graph.add_loop(cand, kf.key, T_c_k, info, kernel=p.loop_kernel, kernel_scale=p.loop_kernel_scale)
-            self.stats.loops_accepted += 1
-            self.stats.accepted_pairs.append((cand, kf.key))
-            self.stats.accepted_T.append(T_c_k.copy())
+            self.add_loop(cand, kf.key, T_c_k, info)
             log.info("loop %d-%d accepted: fitness %.2f, rmse %.3f m, correction %.2f m", cand, kf.key,
                      check.fitness, check.inlier_rmse, correction)
-            self.graph.optimize("lm")
             self._cooldown = p.loop_cooldown
             accepted = True
             break
@@ -253,37 +191,3 @@ class LoopClosingBackend:
 
     def _passes(self, check) -> bool:
         return check.fitness >= self.params.loop_min_fitness and check.inlier_rmse <= self.params.loop_max_rmse
-
-    # -- results -------------------------------------------------------------------------------
-
-    def finish(self) -> dict[int, np.ndarray]:
-        if len(self.keyframes) > 1:
-            self.graph.optimize("lm")
-        return self.graph.poses()
-
-    def reanchor(self, poses_odom: np.ndarray) -> np.ndarray:
-        """(N,4,4) optimised ``T_world_sensor`` of every frame from the front end's poses."""
-        out = poses_odom.copy()
-        if not self.keyframes:
-            return out
-        idx = np.array([k.frame_index for k in self.keyframes])
-        opt = self.graph.poses()
-        for f in range(len(poses_odom)):
-            k = int(np.searchsorted(idx, f, side="right")) - 1
-            if k < 0:
-                continue
-            kf = self.keyframes[k]
-            out[f] = opt[kf.key] @ se3.relative(kf.T_world_kf_odom, poses_odom[f])
-        return out
-
-    def keyframe_points_world(self, key: int, optimized: bool = True) -> np.ndarray:
-        kf = self.keyframes[key]
-        T = self.graph.pose(key) if optimized else kf.T_world_kf_odom
-        return se3.transform_points(T, kf.points.astype(np.float64))
-
-    def map_points(self, optimized: bool = True) -> np.ndarray:
-        """Every keyframe's points in the world, at the graph's current poses or (``optimized=False``)
-        at the front end's poses, i.e. the map before loop closure."""
-        if not self.keyframes:
-            return np.zeros((0, 3))
-        return np.concatenate([self.keyframe_points_world(k.key, optimized) for k in self.keyframes])

@@ -1,0 +1,144 @@
+"""Keyframes in a gtsam pose graph: the part every back end (LiDAR, RGB-D) shares.
+
+Each keyframe is a ``Pose3`` node tied to the previous one by an odometry edge: the front end's
+relative motion ``T_prev_cur``, with a sigma that grows with the square root of the distance
+travelled from a floor. The first keyframe is the prior. Loop edges come from the subclasses
+(:mod:`mapping.backend` for LiDAR, :mod:`mapping.rgbd_backend` for RGB-D); :meth:`add_loop`
+adds one with its robust kernel and optimises (Levenberg-Marquardt) right away.
+
+Every frame's optimised pose is its keyframe's optimised pose times the front end's motion since
+that keyframe (:meth:`reanchor`). A map built from keyframes is stale once an optimisation moved
+some keyframe by more than ``map_rebuild_distance`` since it entered the map
+(:attr:`map_needs_rebuild`; the caller rebuilds and calls :meth:`mark_map_rebuilt`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from mapping.pose_graph import PoseGraph
+from registration import se3
+
+
+@dataclass
+class Keyframe:
+    key: int
+    frame_index: int  # position in the run's frame sequence
+    T_world_kf_odom: np.ndarray  # the front end's pose when the keyframe was made
+    points: np.ndarray  # Nx3 float32, sensor frame, downsampled
+    travelled_m: float  # path length from the first keyframe
+    place: Any = None  # the subclass's place descriptor (Scan Context, ORB features)
+
+
+@dataclass
+class BackendStats:
+    loops_accepted: int = 0
+    loops_rejected: int = 0
+    candidates: int = 0
+    accepted_pairs: list[tuple[int, int]] = field(default_factory=list)
+    accepted_T: list[np.ndarray] = field(default_factory=list)  # T_i_j of each accepted loop
+
+
+class KeyframeGraph:
+    """``params`` needs ``odom_sigma_trans_per_m``, ``odom_sigma_rot_deg_per_m``,
+    ``odom_sigma_trans_floor``, ``odom_sigma_rot_floor_deg``, ``loop_kernel``, ``loop_kernel_scale``
+    and ``map_rebuild_distance`` (see ``mapping.backend.BackendParams``)."""
+
+    def __init__(self, params):
+        self.params = params
+        self.graph = PoseGraph()
+        self.keyframes: list[Keyframe] = []
+        self.stats = BackendStats()
+        self._mapped_at: list[np.ndarray] = []  # each keyframe's position when it last entered the map
+
+    def _add_keyframe_node(self, frame_index: int, T_world_sensor: np.ndarray, points: np.ndarray,
+                           place: Any = None) -> Keyframe:
+        key = len(self.keyframes)
+        travelled = 0.0
+        if self.keyframes:
+            prev = self.keyframes[-1]
+            T_prev_cur = se3.relative(prev.T_world_kf_odom, T_world_sensor)
+            step = float(np.linalg.norm(T_prev_cur[:3, 3]))
+            travelled = prev.travelled_m + step
+            self.graph.add_node(key, self.graph.pose(prev.key) @ T_prev_cur)
+            self.graph.add_odometry(prev.key, key, T_prev_cur, self._odometry_information(step))
+        else:
+            self.graph.add_node(key, T_world_sensor)
+        kf = Keyframe(key, frame_index, T_world_sensor.copy(), points, travelled, place)
+        self.keyframes.append(kf)
+        self._mapped_at.append(self.graph.pose(key)[:3, 3].copy())
+        return kf
+
+    def _odometry_information(self, step_m: float) -> np.ndarray:
+        p = self.params
+        s_t = np.hypot(p.odom_sigma_trans_floor, p.odom_sigma_trans_per_m * np.sqrt(step_m))
+        s_r = np.radians(np.hypot(p.odom_sigma_rot_floor_deg, p.odom_sigma_rot_deg_per_m * np.sqrt(step_m)))
+        return np.diag(np.r_[[1.0 / s_r**2] * 3, [1.0 / s_t**2] * 3])
+
+    def add_loop(self, i: int, j: int, T_i_j: np.ndarray, information: np.ndarray) -> None:
+        """A verified loop ``T_i_j`` between keyframes i and j: a robust edge, then optimise."""
+        self.graph.add_loop(i, j, T_i_j, information, kernel=self.params.loop_kernel,
+                            kernel_scale=self.params.loop_kernel_scale)
+        self.stats.loops_accepted += 1
+        self.stats.accepted_pairs.append((i, j))
+        self.stats.accepted_T.append(T_i_j.copy())
+        self.graph.optimize("lm")
+
+    # -- the map ---------------------------------------------------------------------------------
+
+    @property
+    def map_staleness_m(self) -> float:
+        """How far optimisation has moved some keyframe since it entered the map (or its last rebuild)."""
+        if not self._mapped_at:
+            return 0.0
+        now = np.array([self.graph.pose(k.key)[:3, 3] for k in self.keyframes])
+        return float(np.linalg.norm(now - np.array(self._mapped_at), axis=1).max())
+
+    @property
+    def map_needs_rebuild(self) -> bool:
+        """The graph changed substantially: a keyframe moved more than ``map_rebuild_distance``."""
+        return self.map_staleness_m > self.params.map_rebuild_distance
+
+    def mark_map_rebuilt(self) -> None:
+        self._mapped_at = [self.graph.pose(k.key)[:3, 3].copy() for k in self.keyframes]
+
+    def keyframe_points_world(self, key: int, optimized: bool = True) -> np.ndarray:
+        kf = self.keyframes[key]
+        T = self.graph.pose(key) if optimized else kf.T_world_kf_odom
+        return se3.transform_points(T, kf.points.astype(np.float64))
+
+    def map_points(self, optimized: bool = True) -> np.ndarray:
+        """Every keyframe's points in the world, at the graph's current poses or (``optimized=False``)
+        at the front end's poses, i.e. the map before loop closure."""
+        if not self.keyframes:
+            return np.zeros((0, 3))
+        return np.concatenate([self.keyframe_points_world(k.key, optimized) for k in self.keyframes])
+
+    # -- results ---------------------------------------------------------------------------------
+
+    def finish(self) -> dict[int, np.ndarray]:
+        if len(self.keyframes) > 1:
+            self.graph.optimize("lm")
+        return self.graph.poses()
+
+    def keyframe_poses(self) -> dict[int, np.ndarray]:
+        """Optimised ``T_world_sensor`` of every keyframe, by key."""
+        return self.graph.poses()
+
+    def reanchor(self, poses_odom: np.ndarray) -> np.ndarray:
+        """(N,4,4) optimised ``T_world_sensor`` of every frame from the front end's poses."""
+        out = poses_odom.copy()
+        if not self.keyframes:
+            return out
+        idx = np.array([k.frame_index for k in self.keyframes])
+        opt = self.graph.poses()
+        for f in range(len(poses_odom)):
+            k = int(np.searchsorted(idx, f, side="right")) - 1
+            if k < 0:
+                continue
+            kf = self.keyframes[k]
+            out[f] = opt[kf.key] @ se3.relative(kf.T_world_kf_odom, poses_odom[f])
+        return out
