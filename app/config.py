@@ -20,6 +20,7 @@ from pydantic import BaseModel, ConfigDict, ValidationError, create_model, model
 from app.errors import ConfigError
 from app.io_utils import atomic_write_text
 from mapping.backend import BackendParams
+from registration.camera import CameraIntrinsics
 from registration.odometry import OdometryParams
 
 
@@ -28,12 +29,24 @@ class _Strict(BaseModel):
 
 
 class DatasetConfig(_Strict):
-    format: Literal["auto", "flockmap-sim", "kitti", "generic"]
+    format: Literal["auto", "flockmap-sim", "flockmap-sim-rgbd", "kitti", "generic", "icl", "tum"]
     skip_bad_frames: bool
     allow_imu_gaps: bool
     imu_gap_factor: float
     kitti_sequence: str | None
     default_rate_hz: float
+    depth_scale: float | None
+    depth_max: float
+    rgbd_rate_hz: float
+    rgbd_cloud_stride: int
+
+    @model_validator(mode="after")
+    def _rgbd(self):
+        if self.depth_scale is not None and self.depth_scale <= 0:
+            raise ValueError("depth_scale must be > 0 (depth PNG units per metre) or null")
+        if self.depth_max <= 0 or self.rgbd_rate_hz <= 0 or self.rgbd_cloud_stride < 1:
+            raise ValueError("need depth_max > 0, rgbd_rate_hz > 0 and rgbd_cloud_stride >= 1")
+        return self
 
 
 class PreprocessConfig(_Strict):
@@ -157,6 +170,36 @@ class SimImuConfig(_Strict):
     gyro_bias_initial_sigma: float
 
 
+class SimRgbdConfig(_fields_of(CameraIntrinsics)):
+    """The camera's ``registration.camera.CameraIntrinsics`` (every field), its rate, noise and motion."""
+
+    rate_hz: float
+    duration_s: float | None
+    speed_m_s: float
+    depth_scale: float
+    depth_min: float
+    depth_max: float
+    depth_sigma_a: float
+    depth_sigma_b: float
+    depth_sigma_c: float
+    edge_dropout: float
+    color_noise_sigma: float
+
+    @model_validator(mode="after")
+    def _checks(self):
+        if self.width < 8 or self.height < 8 or min(self.fx, self.fy, self.rate_hz, self.depth_scale) <= 0:
+            raise ValueError("need width, height >= 8 and fx, fy, rate_hz, depth_scale > 0")
+        if not 0.0 < self.depth_min < self.depth_max <= 65535 / self.depth_scale:
+            raise ValueError("need 0 < depth_min < depth_max <= 65535 / depth_scale (16-bit depth PNG)")
+        if not 0.1 <= self.speed_m_s <= 2.0:
+            raise ValueError("speed_m_s must be within [0.1, 2] m/s (handheld)")
+        if self.duration_s is not None and self.duration_s <= 0:
+            raise ValueError("duration_s must be > 0 or null (the whole loop)")
+        if min(self.depth_sigma_a, self.depth_sigma_b, self.color_noise_sigma) < 0 or not 0 <= self.edge_dropout <= 1:
+            raise ValueError("noise sigmas must be >= 0 and edge_dropout within [0, 1]")
+        return self
+
+
 class SimulatorConfig(_Strict):
     size: Literal[50, 100, 150]
     seed: int
@@ -165,11 +208,14 @@ class SimulatorConfig(_Strict):
     speed_m_s: float | None
     lidar: SimLidarConfig
     imu: SimImuConfig
+    rgbd: SimRgbdConfig
 
     @model_validator(mode="after")
     def _rates(self):
         if self.imu.rate_hz < 2 * self.rate_hz:
             raise ValueError("simulator.imu.rate_hz must be at least twice simulator.rate_hz")
+        if self.imu.rate_hz < 2 * self.rgbd.rate_hz:
+            raise ValueError("simulator.imu.rate_hz must be at least twice simulator.rgbd.rate_hz")
         if self.speed_m_s is not None and not 0.5 <= self.speed_m_s <= 15.0:
             raise ValueError("simulator.speed_m_s must be within [0.5, 15] m/s")
         return self

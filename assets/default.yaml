@@ -1,12 +1,16 @@
 # flockmap defaults: the single source of every default value. A user config is merged over
 # this file key by key, then validated by app.config.FlockmapConfig (unknown keys are errors).
 dataset:
-  format: auto              # auto | flockmap-sim | kitti | generic
+  format: auto              # auto | flockmap-sim | flockmap-sim-rgbd | kitti | generic | icl | tum
   skip_bad_frames: false    # true: skip unreadable/empty/non-finite scans with a warning each
   allow_imu_gaps: false     # true: run through IMU gaps, predicting with constant velocity
   imu_gap_factor: 10.0      # a gap is an IMU interval longer than this many nominal periods
   kitti_sequence: null      # pick a sequence when a KITTI root holds several
   default_rate_hz: 10.0     # generic folders with no timestamps at all
+  depth_scale: null         # RGB-D depth PNG units per metre; null: the format's (icl 1000, tum 5000, flockmap-sim-rgbd meta.yaml)
+  depth_max: 4.0            # m, RGB-D depth beyond this is invalid (0 in Frame.depth, not in Frame.points)
+  rgbd_rate_hz: 30.0        # icl: frame k at t = k / rgbd_rate_hz (the layout has no timestamps)
+  rgbd_cloud_stride: 4      # RGB-D Frame.points: every stride-th depth pixel in both directions, back-projected
 
 preprocess:
   min_range: 1.0            # m, drop returns closer than this (the vehicle itself)
@@ -103,3 +107,21 @@ simulator:
     gyro_bias_random_walk: 2.0e-5   # rad/s^2/sqrt(Hz)
     accel_bias_initial_sigma: 0.05  # m/s^2
     gyro_bias_initial_sigma: 0.003  # rad/s
+  rgbd:                     # flockmap simulate --sensor rgbd: a handheld RGB-D camera (+ the IMU above) in a room
+    width: 640              # px; the intrinsics below are for this size (--width/--height rescale them)
+    height: 480
+    fx: 525.0               # px, PrimeSense / Kinect v1
+    fy: 525.0
+    cx: 319.5
+    cy: 239.5
+    rate_hz: 30.0
+    duration_s: null        # s; null: the whole loop, back at rest at the start (a loop closure)
+    speed_m_s: 0.6          # nominal speed along the loop (the actual speed varies by about +-25%)
+    depth_scale: 5000.0     # depth PNG units per metre (TUM)
+    depth_min: 0.3          # m, nearer reads invalid (0)
+    depth_max: 6.0          # m, farther reads invalid (0)
+    depth_sigma_a: 0.0012   # m: axial depth noise sigma(z) = a + b (z - c)^2 (Nguyen et al. 2012, Kinect)
+    depth_sigma_b: 0.0019   # 1/m
+    depth_sigma_c: 0.4      # m
+    edge_dropout: 0.5       # probability that a pixel at a depth discontinuity reads invalid
+    color_noise_sigma: 2.0  # grey levels, Gaussian per channel

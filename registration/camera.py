@@ -85,6 +85,12 @@ class CameraIntrinsics:
             (self.cx + 0.5) * factor - 0.5, (self.cy + 0.5) * factor - 0.5,
         )
 
+    def resized(self, width: int, height: int) -> CameraIntrinsics:
+        """Intrinsics of the image resampled to ``width`` x ``height`` (each axis scaled on its own)."""
+        sx, sy = width / self.width, height / self.height
+        return CameraIntrinsics(int(width), int(height), self.fx * sx, self.fy * sy,
+                                (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5)
+
     def check_image(self, shape: tuple[int, ...], what: str) -> None:
         if tuple(shape[:2]) != (self.height, self.width):
             raise CameraError(

@@ -112,6 +112,46 @@ def to_quat_xyzw(R: np.ndarray) -> np.ndarray:
     return Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_quat()
 
 
+def interpolate(T_w_a: np.ndarray, T_w_b: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """Poses between ``T_w_a`` and ``T_w_b`` (each (N,4,4) or (4,4)) at fractions ``alpha`` (N,).
+
+    Translation is linear, rotation geodesic (``R_a exp(alpha log(R_a^T R_b))``); alpha = 0 gives
+    ``T_w_a`` and 1 gives ``T_w_b``. Returns (N,4,4).
+    """
+    alpha = np.atleast_1d(np.asarray(alpha, dtype=np.float64))
+    Ta = np.broadcast_to(T_w_a, (len(alpha), 4, 4))
+    Tb = np.broadcast_to(T_w_b, (len(alpha), 4, 4))
+    Ra = Rotation.from_matrix(Ta[:, :3, :3])
+    delta = (Ra.inv() * Rotation.from_matrix(Tb[:, :3, :3])).as_rotvec()
+    out = np.tile(np.eye(4), (len(alpha), 1, 1))
+    out[:, :3, :3] = (Ra * Rotation.from_rotvec(delta * alpha[:, None])).as_matrix()
+    out[:, :3, 3] = (1.0 - alpha)[:, None] * Ta[:, :3, 3] + alpha[:, None] * Tb[:, :3, 3]
+    return out
+
+
+def rotation_zyx(yaw: np.ndarray, pitch: np.ndarray, roll: np.ndarray) -> np.ndarray:
+    """(N,3,3) ``Rz(yaw) @ Ry(pitch) @ Rx(roll)`` (intrinsic z-y'-x'' Euler angles, radians)."""
+    cz, sz = np.cos(yaw), np.sin(yaw)
+    cy, sy = np.cos(pitch), np.sin(pitch)
+    cx, sx = np.cos(roll), np.sin(roll)
+    R = np.empty((np.size(yaw), 3, 3))
+    R[:, 0] = np.stack([cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx], axis=-1)
+    R[:, 1] = np.stack([sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx], axis=-1)
+    R[:, 2] = np.stack([-sy, cy * sx, cy * cx], axis=-1)
+    return R
+
+
+def zyx_body_rates(pitch: np.ndarray, roll: np.ndarray, yaw_rate: np.ndarray, pitch_rate: np.ndarray,
+                   roll_rate: np.ndarray) -> np.ndarray:
+    """(N,3) angular velocity in the rotated (body) frame of :func:`rotation_zyx` from the angle rates:
+    ``R^T dR/dt = skew(omega)``."""
+    cy, sy = np.cos(pitch), np.sin(pitch)
+    cx, sx = np.cos(roll), np.sin(roll)
+    return np.stack([roll_rate - yaw_rate * sy,
+                     pitch_rate * cx + yaw_rate * cy * sx,
+                     -pitch_rate * sx + yaw_rate * cy * cx], axis=-1)
+
+
 def from_yaw(yaw: float, t: np.ndarray | None = None) -> np.ndarray:
     c, s = np.cos(yaw), np.sin(yaw)
     return make_T(np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]), t)

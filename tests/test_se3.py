@@ -91,3 +91,26 @@ def test_pose_error_of_known_offset():
     E = se3.make_T(se3.so3_exp([0.0, np.radians(2.0), 0.0]), [0.0, 0.0, 0.5])
     trans, rot_deg = se3.pose_error(T, T @ E)
     assert trans == pytest.approx(0.5) and rot_deg == pytest.approx(2.0)
+
+
+def test_interpolate_endpoints_and_geodesic_midpoint():
+    rng = np.random.default_rng(11)
+    A, B = se3.random_T(rng, np.pi / 2, 2.0), se3.random_T(rng, np.pi / 2, 2.0)
+    out = se3.interpolate(A, B, np.array([0.0, 0.5, 1.0]))
+    assert np.allclose(out[0], A, atol=1e-12) and np.allclose(out[2], B, atol=1e-12)
+    half = se3.relative(A, out[1])[:3, :3]
+    assert np.allclose(half @ half, se3.relative(A, B)[:3, :3], atol=1e-9)  # half the rotation, twice
+    assert np.allclose(out[1][:3, 3], (A[:3, 3] + B[:3, 3]) / 2)
+
+
+def test_rotation_zyx_and_body_rates():
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(12)
+    ang, rate = rng.uniform(-1, 1, (6, 3)), rng.uniform(-1, 1, (6, 3))  # (yaw, pitch, roll) and their rates
+    R = se3.rotation_zyx(*ang.T)
+    assert np.allclose(R, Rotation.from_euler("ZYX", ang).as_matrix(), atol=1e-12)
+    h = 1e-6
+    lo, hi = se3.rotation_zyx(*(ang - h * rate).T), se3.rotation_zyx(*(ang + h * rate).T)
+    w = np.array([se3.so3_log(a.T @ b) for a, b in zip(lo, hi)]) / (2 * h)
+    assert np.allclose(w, se3.zyx_body_rates(ang[:, 1], ang[:, 2], *rate.T), atol=1e-8)

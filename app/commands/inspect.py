@@ -19,7 +19,7 @@ def add_parser(subparsers) -> None:
         "inspect",
         help="validate a dataset and summarise it",
         description="Read every frame of DATA (validating it) and print format, frame count, time span, "
-        "points per scan, IMU rate and gaps, and whether ground truth exists.",
+        "points per scan, camera and depth range (RGB-D), IMU rate and gaps, and whether ground truth exists.",
     )
     p.add_argument("data", metavar="DATA", type=Path, help="dataset folder")
     p.add_argument("--format", choices=["auto", *FORMATS], default=None, help="dataset format (default: auto)")
@@ -40,6 +40,27 @@ def _overrides(args: argparse.Namespace) -> dict:
     return {"dataset": ds} if ds else {}
 
 
+class _DepthStats:
+    """Valid fraction and range of the depth images seen (RGB-D frames)."""
+
+    def __init__(self) -> None:
+        self.pixels = self.valid = 0
+        self.lo, self.hi = np.inf, 0.0
+
+    def add(self, depth: np.ndarray | None) -> None:
+        if depth is None:
+            return
+        ok = depth[depth > 0]
+        self.pixels += depth.size
+        self.valid += ok.size
+        if ok.size:
+            self.lo, self.hi = min(self.lo, float(ok.min())), max(self.hi, float(ok.max()))
+
+    def summary(self) -> str:
+        span = f", {self.lo:.2f} .. {self.hi:.2f} m" if self.valid else ""
+        return f"{100.0 * self.valid / self.pixels:.1f}% of pixels valid{span}"
+
+
 def run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, _overrides(args))
     ds = open_dataset(args.data, cfg.dataset)
@@ -48,10 +69,12 @@ def run(args: argparse.Namespace) -> int:
     n_points: list[int] = []
     times: list[float] = []
     with_intensity = 0
+    depth = _DepthStats()
     for frame in ds:
         n_points.append(len(frame.points))
         times.append(frame.timestamp)
         with_intensity += frame.intensity is not None
+        depth.add(frame.depth)
     skipped = len(ds) - len(n_points)
 
     lines = [
@@ -66,6 +89,11 @@ def run(args: argparse.Namespace) -> int:
         pts = np.asarray(n_points)
         lines.append(("points/scan", f"min {pts.min()}, median {int(np.median(pts))}, max {pts.max()}"))
         lines.append(("intensity", "yes" if with_intensity == len(n_points) else "no" if not with_intensity else "some scans"))
+    if info.intrinsics is not None:
+        c = info.intrinsics
+        lines.append(("camera", f"{c.width}x{c.height}, fx {c.fx:g}, fy {c.fy:g}, cx {c.cx:g}, cy {c.cy:g}"))
+    if depth.pixels:
+        lines.append(("depth", depth.summary()))
     if info.has_imu:
         imu = info.imu
         dt = np.diff(imu.t)

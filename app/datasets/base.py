@@ -13,6 +13,7 @@ from typing import Iterator, Protocol
 import numpy as np
 
 from fusion.imu import ImuNoise, ImuSamples
+from registration.camera import CameraIntrinsics
 
 
 @dataclass
@@ -22,6 +23,11 @@ class Frame:
     ``points`` is Nx3 float64 in the sensor frame (metres); ``intensity`` is N float32 or None.
     ``imu`` holds the IMU samples with ``prev_timestamp < t <= timestamp`` (empty without an IMU).
     ``T_world_sensor_gt`` is the ground-truth pose when the dataset has one, else None.
+
+    RGB-D frames (formats ``icl``, ``tum``, ``flockmap-sim-rgbd``) also carry ``rgb`` (HxWx3 uint8,
+    RGB order), ``depth`` (HxW float32 metres, 0 = invalid) and ``intrinsics``; the sensor is the
+    camera (OpenCV frame: x right, y down, z forward), ``points`` is the depth back-projected with
+    ``dataset.rgbd_cloud_stride``, ``intensity`` is None and ``source`` is the depth image.
     """
 
     index: int
@@ -31,6 +37,9 @@ class Frame:
     imu: ImuSamples
     T_world_sensor_gt: np.ndarray | None
     source: Path
+    rgb: np.ndarray | None = None
+    depth: np.ndarray | None = None
+    intrinsics: CameraIntrinsics | None = None
 
 
 @dataclass
@@ -46,6 +55,8 @@ class DatasetInfo:
     T_imu_sensor: np.ndarray = field(default_factory=lambda: np.eye(4))
     imu_noise: ImuNoise | None = None  # densities from the dataset's metadata, if it has them
     imu_gaps: list[tuple[float, float]] = field(default_factory=list)  # (start_s, length_s)
+    intrinsics: CameraIntrinsics | None = None  # RGB-D: the camera's (T_imu_sensor is T_imu_camera)
+    frame_indexed: bool = False  # True when the ground truth is per frame index (Redwood .log), not timed
 
     @property
     def has_imu(self) -> bool:

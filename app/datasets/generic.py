@@ -178,6 +178,8 @@ class ScanSequence:
     read (CloudFileError) is logged and dropped; its IMU samples go to the next kept frame, so
     each frame's ``imu`` always spans ``(previous kept frame, this frame]``. ``len()`` counts the
     listed scans; ``skipped`` lists ``(path, reason)`` of the scans dropped by the last pass.
+    Other sensors (the RGB-D loaders) override :meth:`check_files` and :meth:`read_sensor`;
+    ``scans`` then holds each frame's main file (its ``Frame.source``).
     """
 
     info: DatasetInfo
@@ -191,8 +193,17 @@ class ScanSequence:
         self.skip_bad_frames = skip_bad_frames
         self.skipped: list[tuple[Path, str]] = []
         if not skip_bad_frames:
-            for p in self.scans:  # cheap (stat only): fail before the first frame, not at frame 4000
-                check_cloud_file(p)
+            self.check_files()
+
+    def check_files(self) -> None:
+        """Cheap checks (stat only) of every frame's files: fail before the first frame, not at frame 4000."""
+        for p in self.scans:
+            check_cloud_file(p)
+
+    def read_sensor(self, k: int) -> dict:
+        """The sensor fields of frame ``k`` as :class:`Frame` keywords; raises CloudFileError/DatasetError."""
+        points, intensity = read_points(self.scans[k])
+        return {"points": points, "intensity": intensity}
 
     def __len__(self) -> int:
         return len(self.scans)
@@ -205,7 +216,7 @@ class ScanSequence:
         for k, (path, index) in enumerate(zip(self.scans, self.indices)):
             t = float(info.timestamps[k])
             try:
-                points, intensity = read_points(path)
+                sensor = self.read_sensor(k)
             except (CloudFileError, DatasetError) as exc:
                 if not self.skip_bad_frames:
                     raise
@@ -215,10 +226,7 @@ class ScanSequence:
             frame_imu = imu.between(prev_t, t) if imu is not None else ImuSamples.empty()
             prev_t = t
             gt = info.gt_poses[k].copy() if info.gt_poses is not None else None
-            yield Frame(
-                index=index, timestamp=t, points=points, intensity=intensity,
-                imu=frame_imu, T_world_sensor_gt=gt, source=path,
-            )
+            yield Frame(index=index, timestamp=t, imu=frame_imu, T_world_sensor_gt=gt, source=path, **sensor)
 
 
 def require_folder(path: str | Path) -> Path:

@@ -11,15 +11,21 @@ from pathlib import Path
 from app.config import DatasetConfig, build_config
 from app.datasets.base import Dataset
 from app.datasets.generic import GenericDataset, require_folder, scan_folder
+from app.datasets.icl import IclDataset, is_icl
 from app.datasets.kitti import KittiDataset
 from app.datasets.sim import SimDataset, read_meta
+from app.datasets.sim_rgbd import SimRgbdDataset
+from app.datasets.tum import TumDataset, is_tum
 from app.errors import DatasetError
 from registration.cloud_io import CLOUD_EXTENSIONS
 
 FORMATS: dict[str, type] = {
     "flockmap-sim": SimDataset,
+    "flockmap-sim-rgbd": SimRgbdDataset,
     "kitti": KittiDataset,
     "generic": GenericDataset,
+    "icl": IclDataset,
+    "tum": TumDataset,
 }
 
 
@@ -36,10 +42,15 @@ def detect_format(path: str | Path) -> str:
         raise DatasetError(f"{meta}: unknown dataset format {fmt!r} (known: {', '.join(FORMATS)})")
     if (path / "velodyne").is_dir() or (path / "sequences").is_dir():
         return "kitti"
+    if is_tum(path):
+        return "tum"
+    if is_icl(path):
+        return "icl"
     if scan_folder(path) is not None:
         return "generic"
     raise DatasetError(
-        f"cannot detect the dataset format of {path}: no meta.yaml, no velodyne/ or sequences/ folder "
+        f"cannot detect the dataset format of {path}: no meta.yaml, no velodyne/ or sequences/ folder, "
+        f"no rgb.txt + depth.txt, no image/ + depth/ folders "
         f"and no point-cloud files ({', '.join(CLOUD_EXTENSIONS)}) here or in scans/; pass --format"
     )
 

@@ -50,7 +50,7 @@ def read_meta(path: Path) -> dict:
     return meta
 
 
-def _number(section: dict, key: str, path: Path, where: str) -> float:
+def meta_number(section: dict, key: str, path: Path, where: str) -> float:
     if key not in section:
         raise DatasetError(f"{path}: missing key {where}{key}")
     try:
@@ -62,25 +62,53 @@ def _number(section: dict, key: str, path: Path, where: str) -> float:
     return v
 
 
+def meta_transform(meta: dict, key: str, meta_path: Path) -> np.ndarray:
+    """The rigid 4x4 ``meta[key]`` (a nested list), checked."""
+    if key not in meta:
+        raise DatasetError(f"{meta_path}: missing key {key}")
+    try:
+        T = np.array(meta[key], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise DatasetError(f"{meta_path}: {key} must be a 4x4 nested list of numbers") from None
+    return check_rigid(T, f"{meta_path}: {key}")
+
+
+def meta_imu(meta: dict, meta_path: Path) -> tuple[ImuNoise, float]:
+    """The ``imu`` section: (noise densities, rate in Hz)."""
+    imu_meta = meta.get("imu")
+    if not isinstance(imu_meta, dict):
+        raise DatasetError(f"{meta_path}: missing section imu")
+    noise = ImuNoise(**{k: meta_number(imu_meta, k, meta_path, "imu.") for k in _NOISE_KEYS})
+    return noise, meta_number(imu_meta, "rate_hz", meta_path, "imu.")
+
+
+def load_sim_imu(imu_path: Path, cfg: DatasetConfig, t: np.ndarray, rate_hz: float):
+    """``imu.csv`` of a simulator folder (or (None, []) without one), its rate checked against meta.yaml."""
+    if not imu_path.exists():
+        return None, []
+    imu, gaps = load_imu(imu_path, cfg, t)
+    if len(imu) > 1 and rate_hz > 0:
+        measured = 1.0 / float(np.median(np.diff(imu.t)))
+        if abs(measured - rate_hz) > 0.1 * rate_hz:
+            log.warning("%s: IMU runs at %.1f Hz, meta.yaml says %.1f Hz", imu_path, measured, rate_hz)
+    return imu, gaps
+
+
+def read_sim_meta(root: Path, fmt: str) -> tuple[Path, dict]:
+    """``meta.yaml`` of a simulator folder whose ``format`` must be ``fmt``."""
+    meta_path = root / "meta.yaml"
+    meta = read_meta(meta_path)
+    if meta.get("format") != fmt:
+        raise DatasetError(f"{meta_path}: format is {meta.get('format')!r}, expected {fmt!r}")
+    return meta_path, meta
+
+
 class SimDataset(ScanSequence):
     def __init__(self, root: str | Path, cfg: DatasetConfig):
         root = require_folder(root)
-        meta_path = root / "meta.yaml"
-        meta = read_meta(meta_path)
-        if meta.get("format") != FORMAT:
-            raise DatasetError(f"{meta_path}: format is {meta.get('format')!r}, expected {FORMAT!r}")
-        if "T_imu_lidar" not in meta:
-            raise DatasetError(f"{meta_path}: missing key T_imu_lidar")
-        try:
-            T_imu_lidar = np.array(meta["T_imu_lidar"], dtype=np.float64)
-        except (TypeError, ValueError):
-            raise DatasetError(f"{meta_path}: T_imu_lidar must be a 4x4 nested list of numbers") from None
-        T_imu_lidar = check_rigid(T_imu_lidar, f"{meta_path}: T_imu_lidar")
-        imu_meta = meta.get("imu")
-        if not isinstance(imu_meta, dict):
-            raise DatasetError(f"{meta_path}: missing section imu")
-        noise = ImuNoise(**{k: _number(imu_meta, k, meta_path, "imu.") for k in _NOISE_KEYS})
-        rate_hz = _number(imu_meta, "rate_hz", meta_path, "imu.")
+        meta_path, meta = read_sim_meta(root, FORMAT)
+        T_imu_lidar = meta_transform(meta, "T_imu_lidar", meta_path)
+        noise, rate_hz = meta_imu(meta, meta_path)
 
         scans, stems, t = indexed_bin_scans(root / "scans", root / "times.txt")
 
@@ -92,15 +120,7 @@ class SimDataset(ScanSequence):
         else:
             log.warning("%s: no groundtruth.txt", root)
 
-        imu, gaps = None, []
-        imu_path = root / "imu.csv"
-        if imu_path.exists():
-            imu, gaps = load_imu(imu_path, cfg, t)
-            if len(imu) > 1 and rate_hz > 0:
-                measured = 1.0 / float(np.median(np.diff(imu.t)))
-                if abs(measured - rate_hz) > 0.1 * rate_hz:
-                    log.warning("%s: IMU runs at %.1f Hz, meta.yaml says %.1f Hz", imu_path, measured, rate_hz)
-
+        imu, gaps = load_sim_imu(root / "imu.csv", cfg, t, rate_hz)
         info = DatasetInfo(
             name=root.name, format=FORMAT, root=root, timestamps=t, gt_poses=gt_poses,
             imu=imu, T_imu_sensor=T_imu_lidar, imu_noise=noise, imu_gaps=gaps,

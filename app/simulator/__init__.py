@@ -9,6 +9,8 @@
 * :mod:`~app.simulator.imu`        ideal and noisy IMU readings
 * :mod:`~app.simulator.writer`     the output files
 
+The RGB-D simulator (a furnished room, a handheld camera) is :mod:`app.simulator.rgbd`.
+
 Randomness: the world draws from ``default_rng(seed)``; LiDAR scan k from
 ``default_rng([seed, 101, k])``; each IMU noise channel from its own ``default_rng([seed, 202, c])``.
 So the same config gives the same bytes, and a capped run (``max_frames``) is a prefix of the
@@ -28,21 +30,17 @@ from tqdm import tqdm
 
 from app.config import SimulatorConfig
 from app.simulator import writer
-from app.simulator.imu import ImuModel, sample_times
+from app.simulator.imu import ImuModel, imu_meta_entries, sample_times
 from app.simulator.lidar import T_IMU_LIDAR, LidarModel
+from app.simulator.outdir import SimulationError, prepare_out_dir, remove_stale_frames
 from app.simulator.trajectory import Trajectory, default_speed
 from app.simulator.world import World, generate_world
 from fusion.imu import GRAVITY_M_S2
-from registration.errors import FlockmapError
 
 log = logging.getLogger(__name__)
 
 MIN_CLEARANCE_M = 1.5  # the driven path keeps at least this far from every obstacle
 LIDAR_STREAM = 101  # scan k draws its range noise from default_rng([seed, 101, k])
-
-
-class SimulationError(FlockmapError):
-    """The simulator cannot run with these settings or into this folder."""
 
 
 @dataclass(frozen=True)
@@ -114,27 +112,6 @@ _OURS = set(writer.FILES.values())
 _SCAN_RE = re.compile(r"^\d{6}\.bin$")
 
 
-def _prepare_out_dir(out_dir: Path) -> None:
-    """Refuse a folder holding anything but a previous simulator output (or our temp files)."""
-    if out_dir.exists() and not out_dir.is_dir():
-        raise SimulationError(f"{out_dir}: exists and is not a folder")
-    if not out_dir.exists():
-        out_dir.mkdir(parents=True)
-        return
-    foreign = [p.name for p in out_dir.iterdir() if p.name not in _OURS and not p.name.startswith(".")]
-    if foreign:
-        raise SimulationError(
-            f"{out_dir}: folder holds files that are not simulator output ({', '.join(sorted(foreign)[:3])}"
-            f"{', ...' if len(foreign) > 3 else ''}); pick an empty or new folder"
-        )
-
-
-def _remove_stale_scans(scans_dir: Path, frames: int) -> None:
-    for p in scans_dir.iterdir():
-        if _SCAN_RE.match(p.name) and int(p.name[:6]) >= frames:
-            p.unlink()
-
-
 def _meta(sc: Scenario, frames: int, times: np.ndarray, imu_samples: int) -> list[tuple]:
     cfg, li, im = sc.cfg, sc.cfg.lidar, sc.cfg.imu
     f = writer.FILES
@@ -165,16 +142,7 @@ def _meta(sc: Scenario, frames: int, times: np.ndarray, imu_samples: int) -> lis
             ("mount_height", li.mount_height, "m above the ground"),
             ("intensity", "reflectivity * |cos(incidence)|", "in [0, 1]"),
         ]),
-        ("imu", [
-            ("rate_hz", im.rate_hz, "sample k at t = k / rate_hz, up to the last scan time"),
-            ("accel_noise_density", im.accel_noise_density, "m/s^2/sqrt(Hz)"),
-            ("gyro_noise_density", im.gyro_noise_density, "rad/s/sqrt(Hz)"),
-            ("accel_bias_random_walk", im.accel_bias_random_walk, "m/s^3/sqrt(Hz)"),
-            ("gyro_bias_random_walk", im.gyro_bias_random_walk, "rad/s^2/sqrt(Hz)"),
-            ("accel_bias_initial_sigma", im.accel_bias_initial_sigma, "m/s^2"),
-            ("gyro_bias_initial_sigma", im.gyro_bias_initial_sigma, "rad/s"),
-            ("samples", imu_samples),
-        ]),
+        ("imu", imu_meta_entries(im, imu_samples, "up to the last scan time")),
         ("T_imu_lidar", sc.T_imu_lidar.tolist(), "4x4, maps LiDAR-frame points into the IMU frame"),
         ("files", [
             ("scans", f["scans"] + "/", "NNNNNN.bin, float32 x y z intensity, LiDAR frame"),
@@ -197,7 +165,7 @@ def simulate(cfg: SimulatorConfig, out_dir: str | Path, max_frames: int | None =
     if max_frames is not None and max_frames < 1:
         raise SimulationError(f"max_frames must be >= 1, got {max_frames}")
     out_dir = Path(out_dir)
-    _prepare_out_dir(out_dir)
+    prepare_out_dir(out_dir, _OURS)
     sc = build_scenario(cfg)
     times = sc.scan_times(max_frames)
     frames = len(times)
@@ -213,7 +181,7 @@ def simulate(cfg: SimulatorConfig, out_dir: str | Path, max_frames: int | None =
         scan = sc.scan(k, poses[k])
         writer.write_scan(writer.scan_path(out_dir, k), scan.points, scan.intensity)
         total_points += len(scan.points)
-    _remove_stale_scans(scans_dir, frames)
+    remove_stale_frames(scans_dir, frames, _SCAN_RE)
 
     imu = sc.imu.measure(sc.trajectory, sample_times(cfg.imu.rate_hz, float(times[-1])), cfg.seed)
     writer.write_imu_csv(out_dir / writer.FILES["imu"], imu)

@@ -30,6 +30,20 @@ from fusion.imu import GRAVITY_M_S2, ImuNoise, ImuSamples
 G_WORLD = np.array([0.0, 0.0, -GRAVITY_M_S2])
 
 
+def imu_meta_entries(c: SimImuConfig, samples: int, until: str) -> list[tuple]:
+    """The ``imu`` section of a simulator's ``meta.yaml``; ``until`` says where the stream ends."""
+    return [
+        ("rate_hz", c.rate_hz, f"sample k at t = k / rate_hz, {until}"),
+        ("accel_noise_density", c.accel_noise_density, "m/s^2/sqrt(Hz)"),
+        ("gyro_noise_density", c.gyro_noise_density, "rad/s/sqrt(Hz)"),
+        ("accel_bias_random_walk", c.accel_bias_random_walk, "m/s^3/sqrt(Hz)"),
+        ("gyro_bias_random_walk", c.gyro_bias_random_walk, "rad/s^2/sqrt(Hz)"),
+        ("accel_bias_initial_sigma", c.accel_bias_initial_sigma, "m/s^2"),
+        ("gyro_bias_initial_sigma", c.gyro_bias_initial_sigma, "rad/s"),
+        ("samples", samples),
+    ]
+
+
 def sample_times(rate_hz: float, t_last: float) -> np.ndarray:
     """IMU sample times k / rate_hz from 0 to ``t_last`` inclusive."""
     n = int(np.floor(t_last * rate_hz + 1e-6)) + 1

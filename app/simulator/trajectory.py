@@ -262,13 +262,27 @@ def build_time_law(holds: list[tuple[float, float, float]], length: float, cruis
 
 
 @dataclass(frozen=True)
-class TrajectoryState:
-    """Body (= IMU) frame states at N times, world frame, from analytic derivatives."""
+class MotionState:
+    """Body (= IMU) frame states at N times, world frame, from analytic derivatives: what the IMU
+    model reads. Subclasses provide ``R_world_body`` (N,3,3) and ``angular_velocity_body`` (N,3)."""
 
     t: np.ndarray  # (N,)
     position: np.ndarray  # (N, 3) m
     velocity: np.ndarray  # (N, 3) m/s
     acceleration: np.ndarray  # (N, 3) m/s^2
+
+    @property
+    def T_world_body(self) -> np.ndarray:
+        T = np.tile(np.eye(4), (len(self.t), 1, 1))
+        T[:, :3, :3] = self.R_world_body
+        T[:, :3, 3] = self.position
+        return T
+
+
+@dataclass(frozen=True)
+class TrajectoryState(MotionState):
+    """The tour's states: yaw only (flat ground)."""
+
     yaw: np.ndarray  # (N,) rad
     yaw_rate: np.ndarray  # (N,) rad/s, also the body z angular velocity (flat ground)
     speed_along: np.ndarray  # (N,) m/s, ds/dt
@@ -286,13 +300,6 @@ class TrajectoryState:
         w = np.zeros((len(self.t), 3))
         w[:, 2] = self.yaw_rate
         return w
-
-    @property
-    def T_world_body(self) -> np.ndarray:
-        T = np.tile(np.eye(4), (len(self.t), 1, 1))
-        T[:, :3, :3] = self.R_world_body
-        T[:, :3, 3] = self.position
-        return T
 
 
 class Trajectory:

@@ -94,22 +94,17 @@ class RayHits:
     normal: np.ndarray  # (N, 3) float32, geometric normal of the hit triangle (either side)
 
 
-@dataclass
-class World:
-    size_m: int
-    seed: int
-    layout: WorldLayout
-    grid_x: np.ndarray  # street centre lines x = grid_x[i] (vertical streets)
-    grid_y: np.ndarray  # street centre lines y = grid_y[j] (horizontal streets)
-    objects: list[WorldObject]
-    _mesh: o3d.geometry.TriangleMesh | None = field(default=None, repr=False)
-    _tri_ids: np.ndarray | None = field(default=None, repr=False)
-    _scene: o3d.t.geometry.RaycastingScene | None = field(default=None, repr=False)
+class ObjectScene:
+    """Static objects merged into one mesh and one raycasting scene, shared by every sensor.
 
-    # -- geometry -------------------------------------------------------------------------------
-    def intersection(self, i: int, j: int) -> np.ndarray:
-        """xy of the intersection of vertical street ``i`` and horizontal street ``j``."""
-        return np.array([self.grid_x[i], self.grid_y[j]])
+    Subclasses hold ``objects`` (a list of :class:`WorldObject`, ids = list positions); the merged
+    mesh, the per-triangle object ids and the ``RaycastingScene`` are built once, on first use.
+    """
+
+    objects: list[WorldObject]
+    _mesh: o3d.geometry.TriangleMesh | None = None
+    _tri_ids: np.ndarray | None = None
+    _scene: o3d.t.geometry.RaycastingScene | None = None
 
     @property
     def obstacles(self) -> list[WorldObject]:
@@ -177,7 +172,10 @@ class World:
         return self._scene
 
     def raycast(self, origins: np.ndarray, directions: np.ndarray) -> RayHits:
-        """First hits of rays (Nx3 origins, Nx3 unit directions, world frame)."""
+        """First hits of rays (Nx3 origins, Nx3 directions, world frame).
+
+        ``t`` is in units of each direction's length: unit directions give distances, camera rays
+        ``(x/z, y/z, 1)`` give depth along the optical axis."""
         rays = np.empty((len(directions), 6), dtype=np.float32)
         rays[:, :3] = origins
         rays[:, 3:] = directions
@@ -188,6 +186,24 @@ class World:
         obj = np.full(len(t), -1, dtype=np.int32)
         obj[hit] = self.triangle_object_ids[prim[hit]]
         return RayHits(t=t, object_id=obj, normal=out["primitive_normals"].numpy())
+
+
+@dataclass
+class World(ObjectScene):
+    size_m: int
+    seed: int
+    layout: WorldLayout
+    grid_x: np.ndarray  # street centre lines x = grid_x[i] (vertical streets)
+    grid_y: np.ndarray  # street centre lines y = grid_y[j] (horizontal streets)
+    objects: list[WorldObject]
+    _mesh: o3d.geometry.TriangleMesh | None = field(default=None, repr=False)
+    _tri_ids: np.ndarray | None = field(default=None, repr=False)
+    _scene: o3d.t.geometry.RaycastingScene | None = field(default=None, repr=False)
+
+    # -- geometry -------------------------------------------------------------------------------
+    def intersection(self, i: int, j: int) -> np.ndarray:
+        """xy of the intersection of vertical street ``i`` and horizontal street ``j``."""
+        return np.array([self.grid_x[i], self.grid_y[j]])
 
 
 # -- generation -----------------------------------------------------------------------------------

@@ -112,6 +112,7 @@ def render_yaml(entries: list[tuple], indent: int = 0) -> list[str]:
     return lines
 
 
-def write_meta(path: Path, entries: list[tuple]) -> Path:
-    header = "# flockmap simulator output; see app/simulator/writer.py for the folder layout\n"
+def write_meta(path: Path, entries: list[tuple], layout: str = "app/simulator/writer.py") -> Path:
+    """``meta.yaml`` from :func:`render_yaml` entries; the header names the module documenting the layout."""
+    header = f"# flockmap simulator output; see {layout} for the folder layout\n"
     return atomic_write_text(path, header + "\n".join(render_yaml(entries)) + "\n")
