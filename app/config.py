@@ -203,6 +203,7 @@ class SimRgbdConfig(_fields_of(CameraIntrinsics)):
 class SimulatorConfig(_Strict):
     size: Literal[50, 100, 150]
     seed: int
+    repetitive: bool
     rate_hz: float
     stationary_s: float
     speed_m_s: float | None

@@ -88,6 +88,7 @@ evaluation:
 simulator:
   size: 50                  # m, world side: 50 | 100 | 150 (the paper's three map scales)
   seed: 0
+  repetitive: false         # true: identical blocks and street furniture on a regular grid (place-recognition stress test)
   rate_hz: 10.0
   stationary_s: 1.0         # the robot stands still first (IMU alignment), then accelerates
   speed_m_s: null           # null: 5, 7 or 9 m/s for the 50, 100 and 150 m worlds

@@ -369,3 +369,23 @@ def test_layouts_are_drivable():
     for size, layout in LAYOUTS.items():
         spacing = (size - 2 * layout.margin) / (layout.lines - 1) - 2 * layout.line_jitter
         assert spacing > 2 * layout.corner_setback + 1.0
+
+
+def test_repetitive_world_has_identical_blocks_and_keeps_the_default_world():
+    from app.simulator.world import generate_world
+
+    rep = generate_world(50, 3, repetitive=True)
+    step = np.diff(rep.grid_x)
+    assert np.allclose(step, step[0]) and np.allclose(rep.grid_x, rep.grid_y)  # a regular grid
+    blocks: dict[tuple[int, int], list[tuple[float, ...]]] = {}
+    for o in rep.objects:
+        if o.kind != "building":
+            continue
+        x0, y0, x1, y1 = o.footprint.params
+        i, j = int(np.searchsorted(rep.grid_x, x0)) - 1, int(np.searchsorted(rep.grid_y, y0)) - 1
+        ox, oy = rep.grid_x[i], rep.grid_y[j]
+        blocks.setdefault((i, j), []).append(tuple(np.round([x0 - ox, y0 - oy, x1 - ox, y1 - oy], 6)))
+    layouts = {tuple(sorted(v)) for v in blocks.values()}
+    assert len(blocks) == (rep.layout.lines - 1) ** 2 and len(layouts) == 1  # every block alike
+    plain = generate_world(50, 3)
+    assert not np.allclose(np.diff(plain.grid_x), np.diff(plain.grid_x)[0])  # the default stays jittered

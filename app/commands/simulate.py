@@ -47,6 +47,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--sensor", choices=["lidar", "rgbd"], default="lidar", help="what to simulate (default: lidar)")
     p.add_argument("--size", type=int, choices=[50, 100, 150], help="lidar: world side in metres (config: simulator.size)")
     p.add_argument("--seed", type=int, help="random seed of world and noise (config: simulator.seed)")
+    p.add_argument("--repetitive", action="store_true", default=None,
+                   help="lidar: identical blocks and street furniture on a regular grid (config: simulator.repetitive)")
     p.add_argument("--config", type=Path, help="YAML merged over the defaults")
     p.add_argument("--frames", type=_positive_int, help="stop after this many frames (short runs, tests)")
     p.add_argument("--duration", type=_positive_float, metavar="S",
@@ -73,10 +75,11 @@ def _rgbd_overrides(args: argparse.Namespace, base) -> dict:
 
 def run(args: argparse.Namespace) -> int:
     rgbd = args.sensor == "rgbd"
-    wrong = [f"--{k}" for k in (("size",) if rgbd else _RGBD_ONLY) if getattr(args, k) is not None]
+    wrong = [f"--{k}" for k in (("size", "repetitive") if rgbd else _RGBD_ONLY) if getattr(args, k) is not None]
     if wrong:
         raise SimulationError(f"{' and '.join(wrong)} do{'es' if len(wrong) == 1 else ''} not apply to --sensor {args.sensor}")
-    sim: dict = {k: v for k, v in (("size", args.size), ("seed", args.seed)) if v is not None}
+    sim: dict = {k: v for k, v in (("size", args.size), ("seed", args.seed), ("repetitive", args.repetitive))
+                 if v is not None}
     cfg = load_config(args.config, overrides={"simulator": sim} if sim else None)
     if rgbd:
         extra = _rgbd_overrides(args, cfg)

@@ -99,7 +99,7 @@ def build_scenario(cfg: SimulatorConfig) -> Scenario:
             f"that far above the IMU), got {cfg.lidar.mount_height}"
         )
     speed = cfg.speed_m_s if cfg.speed_m_s is not None else default_speed(cfg.size)
-    world = generate_world(cfg.size, cfg.seed)
+    world = generate_world(cfg.size, cfg.seed, repetitive=cfg.repetitive)
     trajectory = Trajectory(world, speed, cfg.stationary_s, body_height)
     clearance = float(world.clearance(trajectory.path_xy()).min())
     if clearance < MIN_CLEARANCE_M:  # a generator bug, not a user error
@@ -119,6 +119,7 @@ def _meta(sc: Scenario, frames: int, times: np.ndarray, imu_samples: int) -> lis
         ("format", writer.FORMAT),
         ("version", writer.VERSION),
         ("seed", cfg.seed),
+        *([("repetitive", True, "identical blocks and street furniture, no grid jitter")] if cfg.repetitive else []),
         ("size_m", cfg.size, "world side, metres"),
         ("rate_hz", cfg.rate_hz, "LiDAR scan rate; scan k at t = k / rate_hz, t0 = 0"),
         ("frames", frames),

@@ -238,10 +238,11 @@ class _Builder:
         self.add(kind, _box(x0, y0, 0.0, x1, y1, z1), refl, _grey(rng, 0.3, 0.8), Footprint("rect", (x0, y0, x1, y1)))
 
 
-def _grid_lines(layout: WorldLayout, size: float, rng: np.random.Generator) -> np.ndarray:
+def _grid_lines(layout: WorldLayout, size: float, rng: np.random.Generator, jitter: bool = True) -> np.ndarray:
     lo, hi = -size / 2.0 + layout.margin, size / 2.0 - layout.margin
     lines = np.linspace(lo, hi, layout.lines)
-    lines[1:-1] += rng.uniform(-layout.line_jitter, layout.line_jitter, size=layout.lines - 2)
+    if jitter:
+        lines[1:-1] += rng.uniform(-layout.line_jitter, layout.line_jitter, size=layout.lines - 2)
     return lines
 
 
@@ -301,8 +302,17 @@ def _furniture(b: _Builder, rng: np.random.Generator, layout: WorldLayout, along
                   _grey(rng, 0.1, 0.5), Footprint("circle", (cx, cy, radius)))
 
 
-def generate_world(size: int, seed: int) -> World:
-    """The world of one size and seed; the same arguments give the same world."""
+REPEAT_BLOCK_STREAM, REPEAT_STREET_STREAM = 404, 405
+
+
+def generate_world(size: int, seed: int, repetitive: bool = False) -> World:
+    """The world of one size and seed; the same arguments give the same world.
+
+    ``repetitive``: a regular street grid (no jitter) whose blocks are all alike and whose street
+    segments carry the same furniture (each block and segment draws from the same fresh
+    ``default_rng([seed, 404])`` / ``([seed, 405])``): the hard case for place recognition,
+    where many places look the same and only the perimeter tells them apart.
+    """
     if size not in LAYOUTS:
         raise ValueError(f"world size must be one of {sorted(LAYOUTS)}, got {size}")
     layout = LAYOUTS[size]
@@ -318,16 +328,23 @@ def generate_world(size: int, seed: int) -> World:
         b.add("wall", _box(x0, y0, 0.0, x1, y1, WALL_HEIGHT), 0.5, (0.6, 0.55, 0.5),
               Footprint("rect", (x0, y0, x1, y1)))
 
-    gx = _grid_lines(layout, size, rng)
-    gy = _grid_lines(layout, size, rng)
+    gx = _grid_lines(layout, size, rng, jitter=not repetitive)
+    gy = _grid_lines(layout, size, rng, jitter=not repetitive)
     h = layout.street_half_width
+
+    def block_rng() -> np.random.Generator:
+        return np.random.default_rng([seed, REPEAT_BLOCK_STREAM]) if repetitive else rng
+
+    def street_rng() -> np.random.Generator:
+        return np.random.default_rng([seed, REPEAT_STREET_STREAM]) if repetitive else rng
+
     for i in range(layout.lines - 1):
         for j in range(layout.lines - 1):
-            _buildings(b, rng, gx[i] + h, gy[j] + h, gx[i + 1] - h, gy[j + 1] - h)
+            _buildings(b, block_rng(), gx[i] + h, gy[j] + h, gx[i + 1] - h, gy[j + 1] - h)
     for j in range(layout.lines):  # horizontal streets y = gy[j]
         for i in range(layout.lines - 1):
-            _furniture(b, rng, layout, gx[i], gx[i + 1], gy[j], horizontal=True)
+            _furniture(b, street_rng(), layout, gx[i], gx[i + 1], gy[j], horizontal=True)
     for i in range(layout.lines):  # vertical streets x = gx[i]
         for j in range(layout.lines - 1):
-            _furniture(b, rng, layout, gy[j], gy[j + 1], gx[i], horizontal=False)
+            _furniture(b, street_rng(), layout, gy[j], gy[j + 1], gx[i], horizontal=False)
     return World(size_m=size, seed=seed, layout=layout, grid_x=gx, grid_y=gy, objects=b.objects)
