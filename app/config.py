@@ -20,8 +20,12 @@ from pydantic import BaseModel, ConfigDict, ValidationError, create_model, model
 from app.errors import ConfigError
 from app.io_utils import atomic_write_text
 from mapping.backend import BackendParams
+from mapping.rgbd_backend import RgbdBackendParams
+from mapping.tsdf import TsdfParams
 from registration.camera import CameraIntrinsics
+from registration.errors import FlockmapError
 from registration.odometry import OdometryParams
+from registration.visual_odometry import VoParams
 
 
 class _Strict(BaseModel):
@@ -222,6 +226,56 @@ class SimulatorConfig(_Strict):
         return self
 
 
+def _checked_by(dataclass_type):
+    """A strict model of a library dataclass whose own checks (``__post_init__``) validate it."""
+
+    class _Checked(_fields_of(dataclass_type)):
+        @model_validator(mode="after")
+        def _library_checks(self):
+            try:
+                dataclass_type(**{f.name: getattr(self, f.name) for f in dataclasses.fields(dataclass_type)})
+            except FlockmapError as exc:
+                raise ValueError(str(exc)) from None
+            return self
+
+    _Checked.__name__ = f"{dataclass_type.__name__}Config"
+    return _Checked
+
+
+class VoConfig(_checked_by(VoParams)):
+    """``registration.visual_odometry.VoParams``: ORB, matching, PnP, refinement, keyframes, fallback."""
+
+
+class TsdfConfig(_checked_by(TsdfParams)):
+    """``mapping.tsdf.TsdfParams``."""
+
+
+class RgbdBackendConfig(_checked_by(RgbdBackendParams)):
+    """``mapping.rgbd_backend.RgbdBackendParams`` plus the on/off switch."""
+
+    enabled: bool
+    loop_kernel: Literal["cauchy", "huber"] | None
+
+
+class RgbdFusionConfig(_Strict):
+    r_trans_floor: float
+    r_rot_floor_deg: float
+    r_scale: float
+
+    @model_validator(mode="after")
+    def _checks(self):
+        if min(self.r_trans_floor, self.r_rot_floor_deg, self.r_scale) <= 0:
+            raise ValueError("r_trans_floor, r_rot_floor_deg and r_scale must be > 0")
+        return self
+
+
+class RgbdConfig(_Strict):
+    vo: VoConfig
+    fusion: RgbdFusionConfig
+    backend: RgbdBackendConfig
+    tsdf: TsdfConfig
+
+
 class FlockmapConfig(_Strict):
     dataset: DatasetConfig
     preprocess: PreprocessConfig
@@ -229,6 +283,7 @@ class FlockmapConfig(_Strict):
     ekf: EkfConfig
     map: MapConfig
     backend: BackendConfig
+    rgbd: RgbdConfig
     evaluation: EvaluationConfig
     simulator: SimulatorConfig
 

@@ -6,12 +6,15 @@ import logging
 import math
 from pathlib import Path
 
+import numpy as np
+
 from app.config import FlockmapConfig, dump_config
 from app.evaluation import EvalResult, evaluate
 from app.io_utils import atomic_write_json
 from app.pipeline import RunResult
-from app.render import render_map
-from app.trajectory_io import Trajectory, write_kitti, write_tum
+from app.render import camera_up_vector, render_map, render_mesh
+from app.rgbd_pipeline import RgbdRunResult
+from app.trajectory_io import Trajectory, write_kitti, write_log, write_tum
 from mapping.voxel_map import VoxelMap
 from registration import se3
 
@@ -51,28 +54,14 @@ def loop_audit(result: RunResult) -> dict:
             "map_rebuilds": result.stats.map_rebuilds, "pairs": pairs, "false": false}
 
 
-def write_run(out_dir: Path, result: RunResult, cfg: FlockmapConfig, dataset_name: str,
-              snapshot: bool = True) -> dict:
-    """Write every file of a ``flockmap run`` into ``out_dir`` and return the report dict."""
+def _run_report(out_dir: Path, result, cfg: FlockmapConfig, dataset_name: str) -> dict:
+    """What every run writes: the resolved config, the trajectories, accuracy and loop closure."""
     out_dir.mkdir(parents=True, exist_ok=True)
     dump_config(cfg, out_dir / "config.yaml")
     write_tum(out_dir / "trajectory_tum.txt", result.trajectory)
     write_kitti(out_dir / "trajectory_kitti.txt", result.trajectory)
-    map_path = result.voxel_map.write_ply(out_dir / "map.ply")
-    report: dict = {
-        "dataset": dataset_name,
-        "frames": result.frames,
-        "runtime_s": result.runtime_s,
-        "fps": _finite(result.fps),
-        "map": {"points": len(result.voxel_map), "path": str(map_path)},
-        "odometry": {
-            "registered": result.stats.registered,
-            "registration_failures": result.stats.registration_failures,
-            "nis_rejections": result.stats.nis_rejections,
-            "reanchors": result.stats.reanchors,
-            "constant_velocity_predictions": result.stats.constant_velocity_predictions,
-        },
-    }
+    report: dict = {"dataset": dataset_name, "frames": result.frames, "runtime_s": result.runtime_s,
+                    "fps": _finite(result.fps)}
     ev = evaluate_against_gt(result.gt, result.trajectory, cfg)
     if ev is not None:
         j = ev.to_json()
@@ -82,6 +71,24 @@ def write_run(out_dir: Path, result: RunResult, cfg: FlockmapConfig, dataset_nam
         ev_odom = evaluate_against_gt(result.gt, result.odometry, cfg)
         if ev_odom is not None:
             report["ate_before_loop_closure"] = ev_odom.to_json()["ate"]
+    return report
+
+
+def write_run(out_dir: Path, result: RunResult, cfg: FlockmapConfig, dataset_name: str,
+              snapshot: bool = True) -> dict:
+    """Write every file of a ``flockmap run`` into ``out_dir`` and return the report dict."""
+    if isinstance(result, RgbdRunResult):
+        return write_rgbd_run(out_dir, result, cfg, dataset_name, snapshot)
+    report = _run_report(out_dir, result, cfg, dataset_name)
+    map_path = result.voxel_map.write_ply(out_dir / "map.ply")
+    report["map"] = {"points": len(result.voxel_map), "path": str(map_path)}
+    report["odometry"] = {
+        "registered": result.stats.registered,
+        "registration_failures": result.stats.registration_failures,
+        "nis_rejections": result.stats.nis_rejections,
+        "reanchors": result.stats.reanchors,
+        "constant_velocity_predictions": result.stats.constant_velocity_predictions,
+    }
     if snapshot:
         render_map(result.voxel_map.points, out_dir / "snapshot.png", result.trajectory.positions, view="top")
         report["snapshot"] = str(out_dir / "snapshot.png")
@@ -92,5 +99,37 @@ def write_run(out_dir: Path, result: RunResult, cfg: FlockmapConfig, dataset_nam
             path = out_dir / "snapshot_before_loop_closure.png"
             render_map(before.points, path, result.odometry.positions, view="top")
             report["snapshot_before_loop_closure"] = str(path)
+    atomic_write_json(out_dir / "report.json", report)
+    return report
+
+
+def write_rgbd_run(out_dir: Path, result: RgbdRunResult, cfg: FlockmapConfig, dataset_name: str,
+                   snapshot: bool = True) -> dict:
+    """An RGB-D run: also ``trajectory.log`` (frame-indexed datasets), the TSDF's ``mesh.ply``,
+    ``mesh.obj`` and ``map.ply``, and a snapshot of the mesh (before loop closure too)."""
+    report = _run_report(out_dir, result, cfg, dataset_name)
+    if result.frame_indexed:
+        write_log(out_dir / "trajectory.log", result.trajectory, result.frame_indices)
+        report["trajectory_log"] = str(out_dir / "trajectory.log")
+    st = result.stats
+    exported = result.tsdf.export(out_dir)
+    report["mesh"] = {"path": str(exported.paths["mesh.ply"]), "obj": str(exported.paths["mesh.obj"]),
+                      "triangles": exported.triangles, "vertices": exported.vertices}
+    report["map"] = {"points": exported.points, "path": str(exported.paths["map.ply"])}
+    report["odometry"] = {
+        "methods": dict(st.methods),
+        "keyframes": st.keyframes,
+        "nis_rejections": st.nis_rejections,
+        "reanchors": st.reanchors,
+        "constant_velocity_predictions": st.constant_velocity_predictions,
+        "tsdf_reintegrations": st.map_rebuilds,
+        "vo_ms_median": _finite(float(np.median(st.vo_ms))) if st.vo_ms else None,
+        "keyframe_map_ms_median": _finite(float(np.median(st.tsdf_ms))) if st.tsdf_ms else None,
+    }
+    if snapshot:
+        mesh = result.tsdf.extract_mesh()
+        up = (0.0, 0.0, 1.0) if result.gravity_aligned else camera_up_vector(result.trajectory.poses, mesh)
+        render_mesh(mesh, out_dir / "snapshot.png", result.trajectory.positions, up=up)
+        report["snapshot"] = str(out_dir / "snapshot.png")
     atomic_write_json(out_dir / "report.json", report)
     return report

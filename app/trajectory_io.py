@@ -248,10 +248,13 @@ def write_kitti(path: str | Path, traj: Trajectory) -> Path:
     return atomic_write_text(path, text)
 
 
-def write_log(path: str | Path, traj: Trajectory) -> Path:
-    """Write a Redwood/Open3D ``.log`` file (header ``i i i+1``, as Open3D does), atomically."""
+def write_log(path: str | Path, traj: Trajectory, frame_ids=None) -> Path:
+    """Write a Redwood/Open3D ``.log`` file (header ``i i i+1``, as Open3D does), atomically.
+
+    ``frame_ids`` are the dataset's frame indices of the poses (default 0, 1, 2, ...)."""
+    ids = range(len(traj)) if frame_ids is None else [int(i) for i in frame_ids]
     chunks = []
-    for i, T in enumerate(traj.poses):
+    for i, T in zip(ids, traj.poses):
         chunks.append(f"{i} {i} {i + 1}\n" + "".join(_fmt(row) + "\n" for row in T))
     return atomic_write_text(path, "".join(chunks))
 

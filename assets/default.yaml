@@ -81,6 +81,98 @@ backend:
   rmse_floor: 0.03          # m, the smallest residual sigma a loop's information is scaled by
   map_rebuild_distance: 0.1 # m: rebuild the voxel map when optimisation has moved a keyframe this far
 
+rgbd:                       # the RGB-D path: ORB visual odometry, EKF with the IMU, ORB loops, TSDF
+  vo:                       # registration/visual_odometry.py (VoParams documents every key)
+    nfeatures: 1000         # ORB keypoints per image (the paper's "ORB thresholds", with fast_threshold)
+    fast_threshold: 20      # FAST corner threshold (grey levels)
+    orb_scale_factor: 1.2
+    orb_levels: 8
+    grid: [1, 1]            # keypoint bucketing (rows, cols); [1, 1] = none
+    ratio: 0.8              # Lowe's ratio test
+    max_hamming: 80
+    guided_radius_px: 0.0   # > 0: match only near the predicted position
+    min_depth: 0.1          # m
+    max_depth: 4.0          # m
+    depth_edge: 0.03
+    pnp_reprojection_px: 2.0  # PnP RANSAC inlier threshold
+    pnp_iterations: 200
+    pnp_confidence: 0.999
+    min_inliers: 25         # fewer PnP inliers: Open3D RGB-D odometry fallback
+    refinement: joint       # joint | icp | pnp-lm | none | o3d-rgbd | o3d-icp
+    dense_stride: 8
+    map_stride: 2
+    dense_iterations: 6
+    dense_max_distance: 0.05
+    pixel_sigma_floor: 0.5
+    depth_sigma_floor: 0.001
+    information_scale: 100.0  # the measurement information is divided by this (correlated residuals)
+    kf_min_inliers: 120     # a new keyframe below this many inliers ...
+    kf_min_overlap: 0.7     # ... or this depth overlap with the keyframe ...
+    kf_max_translation: 0.3 # ... or this far (m) ...
+    kf_max_rotation_deg: 20.0  # ... or turned this much from it
+    fallback_scale: 0.5
+    fallback_iterations: [10, 5]
+    fallback_depth_diff: 0.03
+    fallback_min_overlap: 0.6
+    fallback_max_rmse: 0.02
+    fallback_icp_iterations: 15
+    fallback_first_gate: 0.2
+    fallback_prior_m: 0.01
+    fallback_prior_deg: 0.5
+    reloc_stride: 8         # relocalization (PSO->ICP against the map) when tracking is lost
+    reloc_voxel: 0.02
+    reloc_min_fitness: 0.85
+    reloc_attempts: 3
+    reloc_radius: 6.0
+    reloc_rotation_bound: 3.141592653589793
+    reloc_translation_bound: 0.3
+    restart_after_lost: 5
+    motion_model: constant-velocity
+    seed: 0
+  fusion:                   # the odometry's pose as an EKF update (with an IMU)
+    r_trans_floor: 0.002    # m, smallest standard deviation of a visual position update
+    r_rot_floor_deg: 0.1    # deg
+    r_scale: 1.0            # R = floor^2 + r_scale * inv(information)
+  backend:                  # mapping/rgbd_backend.py: ORB place recognition, PnP + ICP verification
+    enabled: true
+    keyframe_voxel: 0.02    # m, stored depth cloud of a keyframe
+    keyframe_max_depth: 4.0
+    odom_sigma_trans_per_m: 0.01
+    odom_sigma_rot_deg_per_m: 0.3
+    odom_sigma_trans_floor: 0.002
+    odom_sigma_rot_floor_deg: 0.1
+    nfeatures: 1000         # ORB keypoints of a keyframe's place descriptor
+    fast_threshold: 20
+    ratio: 0.75
+    min_separation: 10      # keyframes between a loop's ends
+    top_k: 3                # candidates verified per keyframe
+    min_matches: 40         # descriptor matches for a candidate
+    pnp_reprojection_px: 3.0
+    min_inliers: 30
+    min_inlier_ratio: 0.25
+    icp_distance: 0.05      # m, refining ICP
+    verify_distance: 0.02   # m, geometric check: fraction within ...
+    min_fitness: 0.5        # ... at least this ...
+    max_rmse: 0.012         # ... RMS at most this (m)
+    max_correction_m: 0.3   # a loop may move the estimate this far ...
+    correction_per_m: 0.05  # ... plus this per metre travelled
+    max_correction_deg: 10.0
+    info_scale: 0.01
+    rmse_floor: 0.003
+    loop_kernel: cauchy
+    loop_kernel_scale: 3.0
+    cooldown: 2
+    map_rebuild_distance: 0.02  # m: re-integrate the TSDF when a keyframe moved this far
+  tsdf:                     # mapping/tsdf.py (Open3D VoxelBlockGrid)
+    voxel_length: 0.01      # m
+    sdf_trunc: 0.04         # m
+    depth_max: 4.0          # m
+    block_resolution: 8
+    initial_blocks: 8192
+    min_observations: 1
+    keyframe_codec: compressed  # compressed (PNG depth + JPEG colour) | raw
+    jpeg_quality: 95
+
 evaluation:
   max_time_diff: 0.01       # s, TUM association (evo's default)
   rpe_delta: 1              # frames

@@ -9,7 +9,7 @@ from app.commands.common import add_dataset_args, add_progress_arg, config_from_
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("run", help="map a dataset: EKF-fused scan-to-map odometry, voxel map, report",
+    p = subparsers.add_parser("run", help="map a dataset: EKF-fused odometry (LiDAR scan-to-map or RGB-D ORB), loop closure, map, report",
                               description=__doc__.splitlines()[0])
     add_dataset_args(p)
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="results folder")
@@ -21,13 +21,15 @@ def add_parser(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     from app.datasets.registry import open_dataset
     from app.outputs import write_run
-    from app.pipeline import run_lidar
+    from app.runner import run_dataset
 
     cfg = config_from_args(args)
     dataset = open_dataset(args.data, cfg.dataset)
-    result = run_lidar(dataset, cfg, progress=not args.no_progress)
+    result = run_dataset(dataset, cfg, progress=not args.no_progress)
     report = write_run(args.out, result, cfg, dataset.info.name, snapshot=not args.no_snapshot)
     line = f"{report['frames']} frames at {report['fps']:.1f} fps, map {report['map']['points']} points"
+    if "mesh" in report:
+        line += f", mesh {report['mesh']['triangles']} triangles"
     if "ate" in report:
         line += f", ATE {report['ate']['rmse']:.3f} m, RPE {report['rpe']['trans_rmse']:.4f} m"
     print(f"{line} -> {args.out}")

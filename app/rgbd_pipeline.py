@@ -1,0 +1,195 @@
+"""The RGB-D(-inertial) pipeline: ORB visual odometry -> EKF with the IMU -> keyframe graph -> TSDF.
+
+Per frame (timing counts this work, not image loading):
+
+1. With an IMU, the EKF (:mod:`fusion.ekf`, the same filter as the LiDAR path) predicts the
+   camera pose; the prediction is the visual odometry's prior (guided matching, PnP start).
+2. :class:`registration.visual_odometry.RgbdOdometry` tracks the frame against its keyframe:
+   ``T_keyframe_camera`` and its information.
+3. With an IMU, that measurement (``T_world_keyframe @ T_keyframe_camera``, the keyframe at its
+   fused pose) updates the EKF with ``R = inv(information) * r_scale + floors``, gated by NIS;
+   without one, the odometry's pose is the estimate.
+4. A new keyframe takes the fused pose (:meth:`RgbdOdometry.set_keyframe_pose`), joins the
+   RGB-D back end (:mod:`mapping.rgbd_backend`: ORB place recognition, PnP + ICP verified loops,
+   the gtsam graph) and is integrated into the TSDF (:mod:`mapping.tsdf`) at its graph pose.
+   When a loop moves a keyframe by more than ``rgbd.backend.map_rebuild_distance`` the TSDF is
+   re-integrated from every keyframe at its optimised pose; at the end it always is.
+
+Every frame's final pose is its keyframe's optimised pose times the odometry's motion since it.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from itertools import islice
+
+import numpy as np
+from tqdm import tqdm
+
+from app.config import FlockmapConfig
+from app.datasets.base import Dataset
+from app.errors import DatasetError
+from app.pipeline import _imu_period, _initialize, ekf_params
+from app.trajectory_io import Trajectory
+from fusion.ekf import PoseEkf
+from fusion.measurement import pose_measurement_covariance
+from mapping.rgbd_backend import RgbdBackendParams, RgbdLoopBackend
+from mapping.tsdf import TsdfMap, TsdfParams
+from registration import se3
+from registration.visual_odometry import RgbdOdometry, VoParams
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class RgbdStats:
+    methods: Counter = field(default_factory=Counter)  # frames per odometry method
+    keyframes: int = 0
+    nis: list[float] = field(default_factory=list)
+    nis_rejections: int = 0
+    reanchors: int = 0
+    constant_velocity_predictions: int = 0
+    map_rebuilds: int = 0  # TSDF re-integrations during the run (the final one not counted)
+    vo_ms: list[float] = field(default_factory=list)  # per-frame odometry time
+    tsdf_ms: list[float] = field(default_factory=list)  # per-keyframe integration time
+
+
+@dataclass
+class RgbdRunResult:
+    trajectory: Trajectory  # T_world_camera per frame (after loop closure when the back end runs)
+    gt: Trajectory | None
+    runtime_s: float  # per-frame work: odometry, fusion, back end, TSDF (loading excluded)
+    stats: RgbdStats
+    tsdf: TsdfMap
+    frame_indices: np.ndarray  # the dataset's frame index of each pose (for the Redwood .log)
+    frame_indexed: bool  # the dataset is frame-indexed (ICL): a Redwood trajectory.log is written
+    gravity_aligned: bool  # the world's z is up (the EKF aligned it with gravity); else the first camera's
+    odometry: Trajectory | None = None  # the front end's poses, when the back end re-anchored them
+    backend: RgbdLoopBackend | None = None
+
+    @property
+    def frames(self) -> int:
+        return len(self.trajectory)
+
+    @property
+    def fps(self) -> float:
+        return self.frames / self.runtime_s if self.runtime_s > 0 else float("nan")
+
+
+def _dataclass_from(cls, section):
+    return cls(**{k: getattr(section, k) for k in cls.__dataclass_fields__})
+
+
+def vo_params(cfg: FlockmapConfig) -> VoParams:
+    return _dataclass_from(VoParams, cfg.rgbd.vo)
+
+
+def tsdf_params(cfg: FlockmapConfig) -> TsdfParams:
+    return _dataclass_from(TsdfParams, cfg.rgbd.tsdf)
+
+
+def rgbd_backend_params(cfg: FlockmapConfig) -> RgbdBackendParams:
+    return _dataclass_from(RgbdBackendParams, cfg.rgbd.backend)
+
+
+def run_rgbd(dataset: Dataset, cfg: FlockmapConfig, progress: bool = True, desc: str = "flockmap",
+             max_frames: int | None = None) -> RgbdRunResult:
+    info = dataset.info
+    cam = info.intrinsics
+    if cam is None:
+        raise DatasetError(f"{info.root}: not an RGB-D dataset (no camera intrinsics)")
+    use_imu = cfg.ekf.use_imu and info.has_imu
+    T_imu_cam = info.T_imu_sensor if use_imu else np.eye(4)
+    T_cam_imu = se3.inv(T_imu_cam)
+    fc = cfg.rgbd.fusion
+    vo = RgbdOdometry(vo_params(cfg), cam)
+    ekf = PoseEkf(ekf_params(cfg, info), use_imu=use_imu) if use_imu else None
+    backend = RgbdLoopBackend(rgbd_backend_params(cfg), cam) if cfg.rgbd.backend.enabled else None
+    tsdf = TsdfMap(tsdf_params(cfg), cam)
+    if backend is not None:
+        vo.set_relocalization_map(backend.map_points)
+    max_gap = cfg.dataset.imu_gap_factor * _imu_period(info) if use_imu else np.inf
+    rot_floor = np.radians(fc.r_rot_floor_deg)
+    stats = RgbdStats()
+    stamps, poses, gt, indices = [], [], [], []
+    T_world_kf: dict[int, np.ndarray] = {}  # each odometry keyframe at its fused pose
+    busy = 0.0
+    n = len(dataset) if max_frames is None else min(len(dataset), max_frames)
+    for frame in tqdm(islice(dataset, n), total=n, desc=desc, unit="frame", disable=not progress, leave=False):
+        t_start = time.perf_counter()
+        prior = None
+        if ekf is not None:
+            if not poses:
+                _initialize(ekf, info, frame.timestamp, use_imu)
+                vo.reset(ekf.T_world_imu @ T_imu_cam)
+            else:
+                pred = ekf.predict(frame.imu, frame.timestamp, max_imu_gap=max_gap)
+                stats.constant_velocity_predictions += int(pred.constant_velocity)
+                prior = pred.T_world_imu @ T_imu_cam
+        res = vo.track(frame.rgb, frame.depth, frame.timestamp, prior)
+        stats.vo_ms.append(1000 * (time.perf_counter() - t_start))
+        stats.methods[res.method] += 1
+        if res.method in ("init", "lost"):
+            T_world_cam = res.T_world_camera
+        elif res.method == "relocalized" or res.keyframe_id not in T_world_kf:
+            T_world_cam = res.T_world_camera
+        else:
+            T_world_cam = T_world_kf[res.keyframe_id] @ res.T_keyframe_camera
+        if ekf is not None and res.method not in ("init", "lost"):
+            R = pose_measurement_covariance(res.information, 1.0, ekf.T_world_imu, T_imu_cam,
+                                            trans_floor=fc.r_trans_floor, rot_floor_rad=rot_floor,
+                                            rmse_scale=fc.r_scale)
+            outcome = ekf.update(T_world_cam @ T_cam_imu, R)
+            stats.nis.append(outcome.nis)
+            stats.nis_rejections += int(not outcome.accepted)
+            stats.reanchors += int(outcome.reanchored)
+            T_world_cam = ekf.T_world_imu @ T_imu_cam
+        if res.new_keyframe:
+            T_world_kf[res.new_keyframe_id] = T_world_cam.copy()
+            if vo.keyframe_id == res.new_keyframe_id:
+                vo.set_keyframe_pose(T_world_cam)
+            stats.keyframes += 1
+            t_map = time.perf_counter()
+            _add_keyframe(len(poses), frame, T_world_cam, backend, tsdf, stats)
+            stats.tsdf_ms.append(1000 * (time.perf_counter() - t_map))
+        busy += time.perf_counter() - t_start
+        stamps.append(frame.timestamp)
+        poses.append(T_world_cam)
+        indices.append(frame.index)
+        if frame.T_world_sensor_gt is not None:
+            gt.append(frame.T_world_sensor_gt)
+    traj = Trajectory(np.array(poses).reshape(-1, 4, 4), np.array(stamps))
+    gt_traj = Trajectory(np.array(gt), np.array(stamps)) if gt and len(gt) == len(poses) else None
+    odometry = None
+    if backend is not None and backend.keyframes:
+        t_start = time.perf_counter()
+        backend.finish()
+        odometry, traj = traj, Trajectory(backend.reanchor(traj.poses), traj.timestamps)
+        tsdf.reintegrate(_tsdf_poses(backend))
+        backend.mark_map_rebuilt()
+        busy += time.perf_counter() - t_start
+    return RgbdRunResult(traj, gt_traj, busy, stats, tsdf, np.array(indices), bool(info.frame_indexed),
+                         ekf is not None, odometry, backend)
+
+
+def _tsdf_poses(backend: RgbdLoopBackend) -> dict[int, np.ndarray]:
+    opt = backend.keyframe_poses()
+    return {k.key: opt[k.key] for k in backend.keyframes}
+
+
+def _add_keyframe(frame_pos: int, frame, T_world_cam: np.ndarray, backend: RgbdLoopBackend | None,
+                  tsdf: TsdfMap, stats: RgbdStats) -> None:
+    """The back end first (it may close a loop), then the TSDF at the keyframe's graph pose."""
+    if backend is None:
+        tsdf.integrate(frame.rgb, frame.depth, T_world_cam, keyframe_id=len(tsdf.keyframe_ids))
+        return
+    closed = backend.add_keyframe(frame_pos, T_world_cam, frame.rgb, frame.depth)
+    key = len(backend.keyframes) - 1
+    tsdf.integrate(frame.rgb, frame.depth, backend.graph.pose(key), keyframe_id=key)
+    if closed and backend.map_needs_rebuild:
+        tsdf.reintegrate(_tsdf_poses(backend))
+        backend.mark_map_rebuilt()
+        stats.map_rebuilds += 1

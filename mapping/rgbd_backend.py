@@ -1,0 +1,176 @@
+"""The RGB-D back end: ORB place recognition over keyframes, PnP + ICP verification, one pose graph.
+
+The visual odometry decides the keyframes; each joins the shared keyframe graph
+(:mod:`mapping.keyframe_graph`) with its depth cloud (camera frame, downsampled) and its place
+descriptor: the ORB keypoints and descriptors of its colour image with the 3-D point under each.
+
+Place recognition is keyframe descriptor matching: the new keyframe's descriptors are matched
+(Hamming, ratio test) against every keyframe at least ``min_separation`` older; the ``top_k``
+with the most matches (at least ``min_matches``) are verified in order of that count:
+
+1. PnP RANSAC of the candidate's 3-D points onto the new keyframe's pixels gives
+   ``T_candidate_current`` (at least ``min_inliers`` inliers and ``min_inlier_ratio`` of the
+   matches);
+2. a point-to-plane ICP of the two depth clouds refines it (Open3D, via ``registration.registrars``);
+3. a geometric check at ``verify_distance`` (fitness and RMSE), and a bound on how far the loop
+   would move the current estimate (``max_correction_m`` plus ``correction_per_m`` per metre
+   travelled since the candidate, and ``max_correction_deg``).
+
+An accepted loop becomes a robust edge (the shared ``loop_kernel``) with the ICP's information
+scaled by ``info_scale / rmse^2``, and the graph is optimised at once. Rejected candidates are
+counted.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import open3d as o3d
+
+from mapping.keyframe_graph import Keyframe, KeyframeGraph
+from registration import se3
+from registration.camera import CameraIntrinsics
+from registration.orb_features import Features, OrbDetector, match
+from registration.registrars import RegistrationParams, diagonal, register
+from registration.voxel import downsample, to_o3d
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class RgbdBackendParams:
+    keyframe_voxel: float = 0.02  # m, the stored depth cloud of a keyframe
+    keyframe_max_depth: float = 4.0  # m, depth beyond this is not stored
+    odom_sigma_trans_per_m: float = 0.01  # odometry edges: sigma grows with sqrt(distance) ...
+    odom_sigma_rot_deg_per_m: float = 0.3
+    odom_sigma_trans_floor: float = 0.002  # ... from these floors (m, deg)
+    odom_sigma_rot_floor_deg: float = 0.1
+    nfeatures: int = 1000  # ORB keypoints of a keyframe's place descriptor
+    fast_threshold: int = 20
+    ratio: float = 0.75  # Lowe's ratio test of place matching
+    min_separation: int = 10  # keyframes between a loop's ends
+    top_k: int = 3  # candidates verified per keyframe, most matches first
+    min_matches: int = 40  # descriptor matches for a keyframe to be a candidate
+    pnp_reprojection_px: float = 3.0
+    min_inliers: int = 30
+    min_inlier_ratio: float = 0.25
+    icp_distance: float = 0.05  # m, correspondence distance of the refining ICP
+    verify_distance: float = 0.02  # m, the geometric check: points within this distance ...
+    min_fitness: float = 0.5  # ... must be this fraction of the keyframe's depth cloud ...
+    max_rmse: float = 0.012  # ... at this RMS distance (m) at most
+    max_correction_m: float = 0.3  # a loop may move the estimate this far ...
+    correction_per_m: float = 0.05  # ... plus this per metre travelled since the candidate
+    max_correction_deg: float = 10.0
+    info_scale: float = 0.01  # multiplies the loop edges' information
+    rmse_floor: float = 0.003  # m, the smallest residual sigma the information is scaled by
+    loop_kernel: str | None = "cauchy"
+    loop_kernel_scale: float = 3.0
+    cooldown: int = 2  # keyframes without loop search after an accepted loop
+    map_rebuild_distance: float = 0.02  # m: the TSDF is re-integrated when a keyframe moved this far
+
+
+@dataclass(frozen=True)
+class RgbdPlace:
+    features: Features
+    points_camera: np.ndarray  # Nx3, the 3-D point under each keypoint (NaN where depth is invalid)
+
+
+class RgbdLoopBackend(KeyframeGraph):
+    def __init__(self, params: RgbdBackendParams, intrinsics: CameraIntrinsics):
+        super().__init__(params)
+        self.cam = intrinsics
+        self._detector = OrbDetector(params.nfeatures, params.fast_threshold)
+        self._cooldown = 0
+
+    def place(self, rgb: np.ndarray, depth_m: np.ndarray) -> RgbdPlace:
+        """The place descriptor of an RGB-D image: ORB features with the 3-D point under each."""
+        feats = self._detector.detect(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY))
+        pts = np.full((len(feats), 3), np.nan)
+        if len(feats):
+            u = np.clip(np.round(feats.uv[:, 0]).astype(int), 0, self.cam.width - 1)
+            v = np.clip(np.round(feats.uv[:, 1]).astype(int), 0, self.cam.height - 1)
+            z = depth_m[v, u].astype(np.float64)
+            ok = np.isfinite(z) & (z > 0) & (z <= self.params.keyframe_max_depth)
+            pts[ok] = np.column_stack(((feats.uv[ok, 0] - self.cam.cx) * z[ok] / self.cam.fx,
+                                       (feats.uv[ok, 1] - self.cam.cy) * z[ok] / self.cam.fy, z[ok]))
+        return RgbdPlace(feats, pts)
+
+    def add_keyframe(self, frame_index: int, T_world_camera: np.ndarray, rgb: np.ndarray, depth_m: np.ndarray) -> bool:
+        """Add a keyframe (the odometry's pose), search and verify loops for it; True when one was accepted."""
+        cloud, _ = self.cam.backproject(depth_m, stride=2, max_depth=self.params.keyframe_max_depth)
+        pts = downsample(cloud, self.params.keyframe_voxel).astype(np.float32) if len(cloud) else cloud.astype(np.float32)
+        kf = self._add_keyframe_node(frame_index, T_world_camera, pts, self.place(rgb, depth_m))
+        if self._cooldown > 0:
+            self._cooldown -= 1
+            return False
+        return self._close_loops(kf)
+
+    # -- loops ---------------------------------------------------------------------------------
+
+    def _candidates(self, kf: Keyframe) -> list[tuple[int, np.ndarray]]:
+        """(candidate key, its matches with ``kf``) for the ``top_k`` keyframes with the most matches."""
+        p = self.params
+        q = kf.place.features.descriptors
+        scored = []
+        for c in self.keyframes[: max(0, kf.key - p.min_separation + 1)]:
+            m = match(q, c.place.features.descriptors, ratio=p.ratio)
+            if len(m) >= p.min_matches:
+                scored.append((len(m), c.key, m))
+        scored.sort(key=lambda s: -s[0])
+        return [(key, m) for _, key, m in scored[: p.top_k]]
+
+    def _pnp(self, kf: Keyframe, cand: Keyframe, pairs: np.ndarray) -> np.ndarray | None:
+        """T_candidate_current from the candidate's 3-D points and the current pixels, or None."""
+        p = self.params
+        obj = cand.place.points_camera[pairs[:, 1]]
+        ok = np.all(np.isfinite(obj), axis=1)
+        if ok.sum() < p.min_inliers:
+            return None
+        img = kf.place.features.uv[pairs[ok, 0]]
+        found, rvec, tvec, inliers = cv2.solvePnPRansac(
+            obj[ok].astype(np.float64), img.astype(np.float64), self.cam.K, None,
+            reprojectionError=p.pnp_reprojection_px, iterationsCount=200, confidence=0.999,
+            flags=cv2.SOLVEPNP_SQPNP)
+        n = 0 if inliers is None else len(inliers)
+        if not found or n < p.min_inliers or n < p.min_inlier_ratio * len(pairs):
+            return None
+        T_cur_cand = se3.make_T(cv2.Rodrigues(rvec)[0], tvec.ravel())
+        return se3.inv(T_cur_cand)
+
+    def _close_loops(self, kf: Keyframe) -> bool:
+        p = self.params
+        for cand_key, pairs in self._candidates(kf):
+            cand = self.keyframes[cand_key]
+            self.stats.candidates += 1
+            T_init = self._pnp(kf, cand, pairs)
+            reason = "PnP failed"
+            if T_init is not None:
+                source, target = kf.points.astype(np.float64), cand.points.astype(np.float64)
+                diag = max(diagonal(target), 1e-6)  # registrars' lengths are fractions of it
+                icp = RegistrationParams(icp_voxel=p.keyframe_voxel / diag, icp_iterations=30,
+                                         icp_max_correspondence=p.icp_distance / p.keyframe_voxel)
+                res = register("icp", source, target, icp, T_init=T_init)
+                check = o3d.pipelines.registration.evaluate_registration(
+                    to_o3d(source), to_o3d(target), p.verify_distance, res.T_target_source)
+                T_c_k = res.T_target_source
+                T_corr = se3.relative(se3.relative(self.graph.pose(cand_key), self.graph.pose(kf.key)), T_c_k)
+                travelled = kf.travelled_m - cand.travelled_m
+                correction = float(np.linalg.norm(T_corr[:3, 3]))
+                rot = float(np.degrees(se3.rotation_angle(T_corr[:3, :3])))
+                if not (res.converged and check.fitness >= p.min_fitness and check.inlier_rmse <= p.max_rmse):
+                    reason = f"geometric check: fitness {check.fitness:.2f}, rmse {1000 * check.inlier_rmse:.1f} mm"
+                elif correction > p.max_correction_m + p.correction_per_m * travelled or rot > p.max_correction_deg:
+                    reason = f"correction {correction:.2f} m / {rot:.1f} deg beyond what the drift allows"
+                else:
+                    info = res.information * (p.info_scale / max(check.inlier_rmse, p.rmse_floor) ** 2)
+                    self.add_loop(cand_key, kf.key, T_c_k, info)
+                    log.info("rgbd loop %d-%d accepted: %d matches, fitness %.2f, rmse %.1f mm, correction %.3f m",
+                             cand_key, kf.key, len(pairs), check.fitness, 1000 * check.inlier_rmse, correction)
+                    self._cooldown = p.cooldown
+                    return True
+            self.stats.loops_rejected += 1
+            log.debug("rgbd loop %d-%d rejected: %s", cand_key, kf.key, reason)
+        return False
