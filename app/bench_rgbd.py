@@ -129,6 +129,22 @@ def _timing(times_s: list[float]) -> dict:
             "fps_mean": float(len(t) / t.sum())}
 
 
+def _pipeline_row(root: Path, n: int, estimate, gt, progress: bool) -> dict:
+    """The whole RGB-D pipeline (odometry, back end, TSDF on keyframes) on the same frames, in this process."""
+    from app.config import load_config
+    from app.datasets.registry import open_dataset
+    from app.rgbd_pipeline import run_rgbd
+
+    cfg = load_config(None, {"dataset": {"format": "icl"}})
+    res = run_rgbd(open_dataset(root, cfg.dataset), cfg, progress=progress, desc="pipeline", max_frames=n)
+    row = {"system": "flockmap-pipeline", "frames": n, **_timing([ms / 1000 for ms in res.stats.frame_ms]),
+           **_accuracy(res.trajectory.poses, estimate, gt)}
+    row.update(methods=dict(res.stats.methods), keyframes=res.stats.keyframes,
+               loops=res.backend.stats.loops_accepted if res.backend else 0,
+               note="VO + back end + TSDF integration of keyframes; image decode not included")
+    return row
+
+
 def run_bench(root: Path, frames: int | None = None, refinements: tuple[str, ...] = ("joint",),
               progress: bool = True, out: Path | None = None) -> dict:
     if not (root / "image").is_dir() or not (root / "depth").is_dir():
@@ -186,6 +202,7 @@ def run_bench(root: Path, frames: int | None = None, refinements: tuple[str, ...
         if out is not None:
             write_log(out / f"trajectory_{s}.log", Trajectory(P))
     fl, o3 = rows[0], rows[-1]
+    rows.append(_pipeline_row(root, n, estimate, gt, progress))
     return {
         "dataset": str(root),
         "frames": n,

@@ -6,11 +6,12 @@ Per frame (timing counts this work, not image loading):
    camera pose; the prediction is the visual odometry's prior (guided matching, PnP start).
 2. :class:`registration.visual_odometry.RgbdOdometry` tracks the frame against its keyframe:
    ``T_keyframe_camera`` and its information.
-3. With an IMU, that measurement (``T_world_keyframe @ T_keyframe_camera``, the keyframe at its
-   fused pose) updates the EKF with ``R = inv(information) * r_scale + floors``, gated by NIS;
-   without one, the odometry's pose is the estimate.
-4. A new keyframe takes the fused pose (:meth:`RgbdOdometry.set_keyframe_pose`), joins the
-   RGB-D back end (:mod:`mapping.rgbd_backend`: ORB place recognition, PnP + ICP verified loops,
+3. With an IMU, the odometry's pose (its own keyframe chain, so the filter adds no drift of its
+   own: loosely coupled) updates the EKF with ``R = inv(information) * r_scale + floors``, gated
+   by NIS; without one, the odometry's pose is the estimate. (Setting each new keyframe to the
+   fused pose instead was measured to be worse: on the simulated room the loop's drift grew from
+   3 mm to 7 cm, because every keyframe froze the filter's momentary lag into the chain.)
+4. A new keyframe at its fused pose joins the RGB-D back end (:mod:`mapping.rgbd_backend`: ORB place recognition, PnP + ICP verified loops,
    the gtsam graph) and is integrated into the TSDF (:mod:`mapping.tsdf`) at its graph pose.
    When a loop moves a keyframe by more than ``rgbd.backend.map_rebuild_distance`` the TSDF is
    re-integrated from every keyframe at its optimised pose; at the end it always is.
@@ -54,6 +55,7 @@ class RgbdStats:
     constant_velocity_predictions: int = 0
     map_rebuilds: int = 0  # TSDF re-integrations during the run (the final one not counted)
     vo_ms: list[float] = field(default_factory=list)  # per-frame odometry time
+    frame_ms: list[float] = field(default_factory=list)  # per-frame work: odometry, fusion, back end, TSDF
     tsdf_ms: list[float] = field(default_factory=list)  # per-keyframe integration time
 
 
@@ -115,7 +117,6 @@ def run_rgbd(dataset: Dataset, cfg: FlockmapConfig, progress: bool = True, desc:
     rot_floor = np.radians(fc.r_rot_floor_deg)
     stats = RgbdStats()
     stamps, poses, gt, indices = [], [], [], []
-    T_world_kf: dict[int, np.ndarray] = {}  # each odometry keyframe at its fused pose
     busy = 0.0
     n = len(dataset) if max_frames is None else min(len(dataset), max_frames)
     for frame in tqdm(islice(dataset, n), total=n, desc=desc, unit="frame", disable=not progress, leave=False):
@@ -132,12 +133,7 @@ def run_rgbd(dataset: Dataset, cfg: FlockmapConfig, progress: bool = True, desc:
         res = vo.track(frame.rgb, frame.depth, frame.timestamp, prior)
         stats.vo_ms.append(1000 * (time.perf_counter() - t_start))
         stats.methods[res.method] += 1
-        if res.method in ("init", "lost"):
-            T_world_cam = res.T_world_camera
-        elif res.method == "relocalized" or res.keyframe_id not in T_world_kf:
-            T_world_cam = res.T_world_camera
-        else:
-            T_world_cam = T_world_kf[res.keyframe_id] @ res.T_keyframe_camera
+        T_world_cam = res.T_world_camera  # the odometry's own keyframe chain (its drift only)
         if ekf is not None and res.method not in ("init", "lost"):
             R = pose_measurement_covariance(res.information, 1.0, ekf.T_world_imu, T_imu_cam,
                                             trans_floor=fc.r_trans_floor, rot_floor_rad=rot_floor,
@@ -148,13 +144,11 @@ def run_rgbd(dataset: Dataset, cfg: FlockmapConfig, progress: bool = True, desc:
             stats.reanchors += int(outcome.reanchored)
             T_world_cam = ekf.T_world_imu @ T_imu_cam
         if res.new_keyframe:
-            T_world_kf[res.new_keyframe_id] = T_world_cam.copy()
-            if vo.keyframe_id == res.new_keyframe_id:
-                vo.set_keyframe_pose(T_world_cam)
             stats.keyframes += 1
             t_map = time.perf_counter()
             _add_keyframe(len(poses), frame, T_world_cam, backend, tsdf, stats)
             stats.tsdf_ms.append(1000 * (time.perf_counter() - t_map))
+        stats.frame_ms.append(1000 * (time.perf_counter() - t_start))
         busy += time.perf_counter() - t_start
         stamps.append(frame.timestamp)
         poses.append(T_world_cam)

@@ -1,0 +1,105 @@
+"""The RGB-D pipeline end to end: VO (+IMU) against simulator ground truth, the mesh against the
+world mesh, the real ICL-NUIM frames, and the CLI's outputs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+from app.cli import main
+from app.config import load_config
+from app.datasets.registry import open_dataset
+from app.evaluation import evaluate
+from app.rgbd_pipeline import run_rgbd
+from app.simulator.rgbd import resized_camera, simulate_rgbd
+from app.trajectory_io import read_log
+from registration import se3
+
+from conftest import require
+from test_simulator import mesh_distance, mesh_scene
+
+SIZE = (320, 240)
+
+
+@pytest.fixture(scope="module")
+def sim_rgbd(tmp_path_factory) -> Path:
+    base = load_config().simulator.rgbd
+    rgbd = {**resized_camera(base, *SIZE), "duration_s": 5.0}
+    cfg = load_config(overrides={"simulator": {"seed": 1, "rgbd": rgbd}}).simulator
+    out = tmp_path_factory.mktemp("rgbd") / "sim"
+    simulate_rgbd(cfg, out, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def runs(sim_rgbd):
+    """The same frames with the IMU fused and with visual odometry alone."""
+    out = {}
+    for use_imu in (True, False):
+        cfg = load_config(overrides={"ekf": {"use_imu": use_imu}})
+        out[use_imu] = run_rgbd(open_dataset(sim_rgbd, cfg.dataset), cfg, progress=False)
+    return out
+
+
+def test_visual_odometry_tracks_the_simulated_camera(runs):
+    res = runs[False]
+    assert res.stats.methods["orb-pnp"] >= 0.95 * res.frames  # the feature path carries it
+    ev = evaluate(res.gt, res.trajectory)
+    assert ev.ate.rmse < 0.01 and ev.rpe_trans_rmse < 0.004, (ev.ate.rmse, ev.rpe_trans_rmse)
+
+
+def test_imu_fusion_suppresses_jitter(runs):
+    """The paper's claim, on the simulator: fused RPE at least 30% below visual odometry alone."""
+    fused, vo = (evaluate(runs[k].gt, runs[k].trajectory) for k in (True, False))
+    assert fused.rpe_trans_rmse < 0.7 * vo.rpe_trans_rmse, (fused.rpe_trans_rmse, vo.rpe_trans_rmse)
+    assert fused.ate.rmse < 0.01
+    assert runs[True].gravity_aligned and not runs[False].gravity_aligned
+
+
+def test_mesh_lies_on_the_world_mesh(runs, sim_rgbd):
+    res = runs[True]
+    mesh = res.tsdf.extract_mesh()
+    assert len(mesh.triangles) > 10_000
+    T_gt_est = evaluate(res.gt, res.trajectory).T_ref_est  # the estimate's world onto the simulator's
+    verts = se3.transform_points(T_gt_est, np.asarray(mesh.vertices))
+    d = mesh_distance(mesh_scene(sim_rgbd / "world.ply"), verts)
+    assert np.mean(d) < 0.01 and np.percentile(d, 95) < 0.03, (np.mean(d), np.percentile(d, 95))
+
+
+def test_cli_run_writes_mesh_map_trajectories_and_report(sim_rgbd, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["run", str(sim_rgbd), "--out", str(out), "--no-progress"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["fps"] > 0 and report["mesh"]["triangles"] > 10_000
+    assert report["ate"]["rmse"] < 0.01
+    mesh = o3d.io.read_triangle_mesh(str(out / "mesh.ply"))
+    assert len(mesh.triangles) == report["mesh"]["triangles"] and mesh.has_vertex_colors()
+    assert len(o3d.io.read_triangle_mesh(str(out / "mesh.obj")).triangles) == report["mesh"]["triangles"]
+    assert o3d.io.read_point_cloud(str(out / "map.ply")).has_colors()
+    for name in ("trajectory_tum.txt", "trajectory_kitti.txt", "snapshot.png", "config.yaml"):
+        assert (out / name).stat().st_size > 0
+    assert not (out / "trajectory.log").exists()  # a timed dataset, not frame-indexed
+    assert "mesh" in capsys.readouterr().out
+
+
+def test_icl_frames_against_ground_truth_and_redwood_log(shared_data, tmp_path):
+    root = require(shared_data / "icl_nuim_livingroom1_clean_micro")
+    cfg = load_config()
+    res = run_rgbd(open_dataset(root, cfg.dataset), cfg, progress=False, max_frames=30)
+    assert res.frame_indexed and not res.gravity_aligned
+    gt = read_log(root / "gt_frames_0-4" / "trajectory.log")
+    from app.outputs import write_run
+    from app.trajectory_io import Trajectory
+
+    write_run(tmp_path, res, cfg, "icl", snapshot=False)
+    log = read_log(tmp_path / "trajectory.log")
+    assert len(log) == 30
+    np.testing.assert_allclose(log.poses, res.trajectory.poses, atol=1e-9)
+    ate = evaluate(gt, Trajectory(log.poses[:5])).ate.rmse
+    assert ate < 0.005, ate  # the issue's bound on frames 0-4
+    ref = read_log(root / "estimated_open3d" / "test_scene" / "trajectory.log")
+    assert evaluate(Trajectory(ref.poses[:30]), log).ate.rmse < 0.01
