@@ -12,16 +12,30 @@ from app.datasets.base import Dataset
 from app.trajectory_io import Trajectory
 
 
-def run_kiss_icp(dataset: Dataset, progress: bool = True, max_frames: int | None = None) -> tuple[Trajectory, float]:
+def kiss_config(max_range: float | None = None):
+    """kiss-icp's own default config (``load_config(None)``: a ``KISSConfig()`` built directly leaves
+    the voxel size unset), with ``max_range`` (and the voxel size kiss-icp derives from it,
+    ``max_range / 100``) changed when given: 4 m depth clouds need 4 cm voxels, not 1 m."""
+    from kiss_icp.config import load_config
+
+    cfg = load_config(None)
+    if max_range is not None:
+        cfg.data.max_range = float(max_range)
+        cfg.data.min_range = 0.0
+        cfg.mapping.voxel_size = float(max_range) / 100.0
+    return cfg
+
+
+def run_kiss_icp(dataset: Dataset, progress: bool = True, max_frames: int | None = None,
+                 max_range: float | None = None) -> tuple[Trajectory, float]:
     """Poses ``T_world_sensor`` (world = first scan, kiss-icp's convention) and the busy time (s).
 
-    ``load_config(None)`` is kiss-icp's own default (a ``KISSConfig()`` built directly leaves the
-    voxel size unset). Scans carry no per-point timestamps, so none are passed.
+    Scans carry no per-point timestamps, so none are passed. RGB-D frames give kiss-icp their
+    depth clouds (``Frame.points``), as kiss-icp's own TUM loader does.
     """
-    from kiss_icp.config import load_config
     from kiss_icp.kiss_icp import KissICP
 
-    kiss = KissICP(load_config(None))
+    kiss = KissICP(kiss_config(max_range))
     no_stamps = np.zeros(0)
     stamps, poses = [], []
     busy = 0.0

@@ -13,8 +13,8 @@ from app.datasets.registry import open_dataset
 from app.evaluation import evaluate
 from app.io_utils import atomic_path, atomic_write_json, atomic_write_text
 from app.outputs import evaluate_against_gt, write_run
-from app.pipeline import run_lidar
-from app.trajectory_io import Trajectory, write_tum
+from app.runner import is_rgbd, run_dataset
+from app.trajectory_io import Trajectory, read_trajectory, write_tum
 
 log = logging.getLogger(__name__)
 SYSTEMS = ("flockmap", "kiss-icp")
@@ -33,18 +33,25 @@ def _system_entry(traj: Trajectory, busy_s: float, gt: Trajectory | None, cfg: F
     }
 
 
-def compare(data: str | Path, cfg: FlockmapConfig, out_dir: str | Path, progress: bool = True) -> dict:
-    """Run both systems on ``data``; write flockmap's run files plus compare.{json,md} and trajectories.png."""
+def compare(data: str | Path, cfg: FlockmapConfig, out_dir: str | Path, progress: bool = True,
+            reference: str | Path | None = None) -> dict:
+    """Run both systems on ``data``; write flockmap's run files plus compare.{json,md} and trajectories.png.
+
+    ``reference``: a trajectory file (TUM, KITTI or Redwood ``.log``) to measure both against when
+    the dataset has no ground truth of its own (e.g. ICL-NUIM micro against Open3D's estimate)."""
     out_dir = Path(out_dir)
     dataset = open_dataset(data, cfg.dataset)
     # Warm both systems up (imports, thread pools, allocator) so neither pays it in its timing.
-    run_lidar(open_dataset(data, cfg.dataset), cfg, progress=False, max_frames=WARMUP_FRAMES)
-    run_kiss_icp(open_dataset(data, cfg.dataset), progress=False, max_frames=WARMUP_FRAMES)
-    result = run_lidar(dataset, cfg, progress=progress)
+    kiss_range = cfg.dataset.depth_max if is_rgbd(dataset) else None  # depth clouds: kiss-icp at room scale
+    run_dataset(open_dataset(data, cfg.dataset), cfg, progress=False, max_frames=WARMUP_FRAMES)
+    run_kiss_icp(open_dataset(data, cfg.dataset), progress=False, max_frames=WARMUP_FRAMES, max_range=kiss_range)
+    result = run_dataset(dataset, cfg, progress=progress)
     report = write_run(out_dir, result, cfg, dataset.info.name)
-    kiss_traj, kiss_busy = run_kiss_icp(open_dataset(data, cfg.dataset), progress=progress)
+    kiss_traj, kiss_busy = run_kiss_icp(open_dataset(data, cfg.dataset), progress=progress, max_range=kiss_range)
     write_tum(out_dir / "kiss_icp_tum.txt", kiss_traj)
     gt = result.gt
+    if gt is None and reference is not None:
+        gt = read_trajectory(reference)
     systems = {
         "flockmap": _system_entry(result.trajectory, result.runtime_s, gt, cfg),
         "kiss-icp": _system_entry(kiss_traj, kiss_busy, gt, cfg),
@@ -62,9 +69,11 @@ def compare(data: str | Path, cfg: FlockmapConfig, out_dir: str | Path, progress
         "dataset": dataset.info.name,
         "format": dataset.info.format,
         "has_ground_truth": gt is not None,
+        "reference": None if reference is None or result.gt is not None else str(reference),
         "systems": systems,
         "fps_ratio_flockmap_over_kiss": fps_f / fps_k if fps_f and fps_k else None,
         "rpe_delta": cfg.evaluation.rpe_delta,
+        "kiss_icp_max_range_m": kiss_range,
         "flockmap_report": report,
     }
     atomic_write_json(out_dir / "compare.json", summary)
@@ -96,6 +105,11 @@ def compare_markdown(summary: dict) -> str:
         judged = "" if f.get("false_loops") is None else f" ({f['false_loops']} false by the ground truth)"
         rows += ["", f"flockmap loop closure: {f['loops']} loops accepted{judged}, {f['loops_rejected']} candidates "
                  f"rejected; ATE {_fmt(f['ate_before_loop_closure_m'], '.3f')} m before, {_fmt(f['ate_rmse_m'], '.3f')} m after."]
+    if summary.get("reference"):
+        rows += ["", f"Accuracy is against the reference trajectory `{summary['reference']}` (not ground truth)."]
+    if summary.get("kiss_icp_max_range_m"):
+        rows += ["", f"kiss-icp ran on the depth clouds (as its TUM loader does) with max_range "
+                     f"{summary['kiss_icp_max_range_m']:g} m and its derived voxel size (max_range / 100)."]
     ratio = summary.get("fps_ratio_flockmap_over_kiss")
     rows += ["", f"Throughput ratio flockmap / kiss-icp: {_fmt(ratio, '.2f')} (same process, loading excluded)."]
     if not summary["has_ground_truth"]:

@@ -13,6 +13,8 @@ def add_parser(subparsers) -> None:
                               description=__doc__.splitlines()[0])
     add_dataset_args(p)
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="results folder")
+    p.add_argument("--reference", type=Path, default=None, metavar="FILE",
+                   help="trajectory (TUM, KITTI or .log) to measure both systems against when the data has no ground truth")
     add_progress_arg(p)
     p.set_defaults(func=run)
 
@@ -20,6 +22,7 @@ def add_parser(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     from app.compare import compare, compare_markdown
 
-    summary = compare(args.data, config_from_args(args), args.out, progress=not args.no_progress)
+    summary = compare(args.data, config_from_args(args), args.out, progress=not args.no_progress,
+                      reference=args.reference)
     print(compare_markdown(summary), end="")
     return 0
