@@ -86,3 +86,17 @@ def test_adaptive_noise_experiment_runs_both_ways_on_the_same_data(tmp_path, cap
     assert summary["rpe_ratio_on_off"] > 0
     assert (tmp_path / "out" / "adaptive_noise.md").is_file() and (tmp_path / "out" / "config.yaml").is_file()
     assert "adaptive R on" in capsys.readouterr().out
+
+
+def test_imu_fusion_experiment_reports_both_runs(tmp_path, capsys):
+    from app.config import load_config
+    from app.simulator import simulate
+
+    data = tmp_path / "sim"
+    simulate(load_config().simulator, data, max_frames=40, progress=False)
+    assert main(["experiment", "imu-fusion", str(data), "--out", str(tmp_path / "out")]) == 0
+    summary = json.loads((tmp_path / "out" / "imu_fusion.json").read_text())
+    off, on = summary["runs"]
+    assert (off["use_imu"], on["use_imu"]) == (False, True)
+    assert on["rpe_trans_m"] < off["rpe_trans_m"]  # the IMU smooths the frame-to-frame jitter
+    assert "RPE on / off" in capsys.readouterr().out

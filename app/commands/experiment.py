@@ -7,7 +7,7 @@ from pathlib import Path
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("experiment", help="reproduce the paper's experiments (fig3, adaptive-noise)",
+    p = subparsers.add_parser("experiment", help="reproduce the paper's experiments (fig3, adaptive-noise, imu-fusion)",
                               description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="experiment", required=True, metavar="NAME")
     f3 = sub.add_parser("fig3", help="Fig. 3: PSO registration of a displaced cloud and its MSE curve")
@@ -16,13 +16,15 @@ def add_parser(subparsers) -> None:
     f3.add_argument("--data", type=Path, default=None, metavar="DIR",
                     help="shared data root (default: $FLOCKMAP_DATA or ../shared/data); a generated shape without it")
     f3.set_defaults(func=run_fig3_command)
-    ad = sub.add_parser("adaptive-noise", help="the EKF's adaptive R off and on, on the same data in one run")
-    ad.add_argument("data", type=Path, metavar="DATA", help="dataset folder (with ground truth for ATE/RPE)")
-    ad.add_argument("--out", type=Path, required=True, metavar="DIR")
-    ad.add_argument("--config", type=Path, help="YAML merged over the defaults")
-    ad.add_argument("--format", default=None, help="dataset format (default: config, auto)")
-    ad.add_argument("--frames", type=int, default=None, help="stop after this many frames")
-    ad.set_defaults(func=run_adaptive_command)
+    for name, text in (("adaptive-noise", "the EKF's adaptive R off and on, on the same data in one run"),
+                       ("imu-fusion", "the odometry alone and fused with the IMU, on the same data in one run")):
+        ad = sub.add_parser(name, help=text)
+        ad.add_argument("data", type=Path, metavar="DATA", help="dataset folder (with ground truth for ATE/RPE)")
+        ad.add_argument("--out", type=Path, required=True, metavar="DIR")
+        ad.add_argument("--config", type=Path, help="YAML merged over the defaults")
+        ad.add_argument("--format", default=None, help="dataset format (default: config, auto)")
+        ad.add_argument("--frames", type=int, default=None, help="stop after this many frames")
+        ad.set_defaults(func=run_ablation_command)
 
 
 def run_fig3_command(args: argparse.Namespace) -> int:
@@ -42,18 +44,20 @@ def run_fig3_command(args: argparse.Namespace) -> int:
     return 0
 
 
-def run_adaptive_command(args: argparse.Namespace) -> int:
+def run_ablation_command(args: argparse.Namespace) -> int:
     from app.config import load_config
-    from app.experiments.adaptive_noise import run_adaptive_noise
+    from app.experiments.ablation import run_ablation
 
     overrides = {"dataset": {"format": args.format}} if args.format else None
     cfg = load_config(args.config, overrides)
-    s = run_adaptive_noise(args.data, cfg, args.out, max_frames=args.frames,
-                           progress=not getattr(args, "quiet", False))
+    s = run_ablation(args.experiment, args.data, cfg, args.out, max_frames=args.frames,
+                     progress=not getattr(args, "quiet", False))
+    key = s["switch"].split(".")[1]
     for r in s["runs"]:
         ate = "n/a" if r["ate_m"] is None else f"{r['ate_m']:.4f} m"
         rpe = "n/a" if r["rpe_trans_m"] is None else f"{r['rpe_trans_m']:.4f} m"
-        print(f"adaptive R {'on ' if r['adaptive_r'] else 'off'}: ATE {ate}, RPE {rpe}, "
-              f"NIS median {r['nis_median'] if r['nis_median'] is None else round(r['nis_median'], 2)}, {r['fps']:.1f} fps")
-    print(f"-> {args.out}")
+        nis = "n/a" if r["nis_median"] is None else f"{r['nis_median']:.2f}"
+        print(f"{s['label']} {'on ' if r[key] else 'off'}: ATE {ate}, RPE {rpe}, NIS median {nis}, {r['fps']:.1f} fps")
+    if "rpe_ratio_on_off" in s:
+        print(f"RPE on / off: {s['rpe_ratio_on_off']:.3f} -> {args.out}")
     return 0
