@@ -49,8 +49,12 @@ TUNABLES = {
     "ekf_q_scale": Tunable("ekf_q_scale", 1.0, 30.0, True),
     "ekf_r_scale": Tunable("ekf_r_scale", 0.25, 4.0, True),  # multiplies both R floors
     "keyframe_dist": Tunable("keyframe_dist", 1.0, 4.0, False),
+    # RGB-D: the paper's "ORB thresholds" (rounded to integers)
+    "orb_nfeatures": Tunable("orb_nfeatures", 300.0, 3000.0, True),  # rgbd.vo.nfeatures
+    "orb_fast_threshold": Tunable("orb_fast_threshold", 5.0, 40.0, False),  # rgbd.vo.fast_threshold
 }
 DEFAULT_PARAMS = ("loop_threshold", "loop_info_scale", "robust_kernel", "ekf_q_scale", "ekf_r_scale", "keyframe_dist")
+RGBD_DEFAULT_PARAMS = ("ekf_q_scale", "ekf_r_scale", "orb_nfeatures", "orb_fast_threshold")
 
 
 def overrides_for(names: tuple[str, ...], values: np.ndarray, base: FlockmapConfig) -> dict:
@@ -58,7 +62,7 @@ def overrides_for(names: tuple[str, ...], values: np.ndarray, base: FlockmapConf
 
     A coordinate equal to the base config's own yields the base value exactly (no log10 round trip).
     """
-    out: dict = {"backend": {}, "ekf": {}}
+    out: dict = {"backend": {}, "ekf": {}, "rgbd": {}}
     base_vec = dict(zip(names, _default_vector(names, base, quiet=True)))
     base_val = _base_values(base)
     for name, u in zip(names, values):
@@ -71,11 +75,16 @@ def overrides_for(names: tuple[str, ...], values: np.ndarray, base: FlockmapConf
             out["backend"]["loop_kernel"] = None if v < 1 / 3 else "cauchy" if v < 2 / 3 else "huber"
         elif name == "ekf_q_scale":
             out["ekf"]["q_scale"] = v
-        elif name == "ekf_r_scale":
+        elif name == "ekf_r_scale":  # the LiDAR and the visual update floors alike
             out["ekf"]["r_trans_floor"] = base.ekf.r_trans_floor * v
             out["ekf"]["r_rot_floor_deg"] = base.ekf.r_rot_floor_deg * v
+            out["rgbd"]["fusion"] = {"r_trans_floor": base.rgbd.fusion.r_trans_floor * v,
+                                     "r_rot_floor_deg": base.rgbd.fusion.r_rot_floor_deg * v}
         elif name == "keyframe_dist":
             out["backend"]["keyframe_distance"] = v
+        elif name in ("orb_nfeatures", "orb_fast_threshold"):
+            key = "nfeatures" if name == "orb_nfeatures" else "fast_threshold"
+            out["rgbd"].setdefault("vo", {})[key] = int(round(v))
     return {k: v for k, v in out.items() if v}
 
 
@@ -90,10 +99,10 @@ def evaluate_config(data: str, config: dict) -> float:
     """One pipeline run; its cost (see the module docstring). Runs in a worker process."""
     from app.datasets.registry import open_dataset
     from app.outputs import evaluate_against_gt
-    from app.pipeline import run_lidar
+    from app.runner import run_dataset
 
     cfg = build_config(config, "tune")
-    result = run_lidar(open_dataset(data, cfg.dataset), cfg, progress=False)
+    result = run_dataset(open_dataset(data, cfg.dataset), cfg, progress=False)
     ev = evaluate_against_gt(result.gt, result.trajectory, cfg)
     if ev is not None:
         return float(ev.ate.rmse)
@@ -168,6 +177,8 @@ def _base_values(base: FlockmapConfig) -> dict:
         "ekf_q_scale": base.ekf.q_scale,
         "ekf_r_scale": 1.0,
         "keyframe_dist": base.backend.keyframe_distance,
+        "orb_nfeatures": float(base.rgbd.vo.nfeatures),
+        "orb_fast_threshold": float(base.rgbd.vo.fast_threshold),
     }
 
 

@@ -14,7 +14,8 @@ def add_parser(subparsers) -> None:
     add_dataset_args(p)
     p.add_argument("--params", default=None,
                    help="comma list from loop_threshold,loop_info_scale,robust_kernel,ekf_q_scale,ekf_r_scale,"
-                        "keyframe_dist (default: all)")
+                        "keyframe_dist,orb_nfeatures,orb_fast_threshold (default: the first six for LiDAR data; "
+                        "ekf_q_scale,ekf_r_scale,orb_nfeatures,orb_fast_threshold for RGB-D data)")
     p.add_argument("--particles", type=int, default=8)
     p.add_argument("--iterations", type=int, default=6)
     p.add_argument("--workers", type=int, default=2, help="parallel pipeline runs (worker processes)")
@@ -27,10 +28,15 @@ def add_parser(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     from app.config import build_config, dump_config
     from app.io_utils import atomic_path, atomic_write_json
-    from app.tune import DEFAULT_PARAMS, tune
+    from app.datasets.registry import open_dataset
+    from app.runner import is_rgbd
+    from app.tune import DEFAULT_PARAMS, RGBD_DEFAULT_PARAMS, tune
 
     base = config_from_args(args)
-    names = tuple(n.strip() for n in args.params.split(",")) if args.params else DEFAULT_PARAMS
+    if args.params:
+        names = tuple(n.strip() for n in args.params.split(","))
+    else:  # the LiDAR back end's and the EKF's; for RGB-D the EKF's and the ORB thresholds
+        names = RGBD_DEFAULT_PARAMS if is_rgbd(open_dataset(args.data, base.dataset)) else DEFAULT_PARAMS
     out = tune(args.data, base, names, args.particles, args.iterations, args.seed, args.workers,
                progress=not args.no_progress)
     args.out.mkdir(parents=True, exist_ok=True)
