@@ -291,5 +291,5 @@ def test_icl_bench_smoke(shared_data, tmp_path):
     import json
 
     bench = json.loads((tmp_path / "bench_rgbd.json").read_text())
-    assert {r["system"] for r in bench["systems"]} == {"flockmap", "open3d"}
+    assert {r["system"] for r in bench["systems"]} == {"flockmap", "open3d", "flockmap-pipeline"}
     assert (tmp_path / "bench_rgbd.md").read_text().startswith("# RGB-D odometry")
