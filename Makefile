@@ -47,8 +47,10 @@ demo: install
 test: install
 	$(PY) -m pytest -q
 
-# Heavy comparisons, not part of the test suite: the 100 m world and the real KITTI scans.
+# Heavy comparisons, not part of the test suite: the 100 m world (plain and repetitive), the real
+# KITTI scans, the simulated RGB-D room (with and without the IMU) and the real ICL-NUIM frames.
 DATA ?= ../shared/data
+ICL  := $(DATA)/icl_nuim_livingroom1_clean_micro
 bench: install
 	$(VENV)/bin/flockmap experiment fig3 --out results/bench/fig3
 	$(VENV)/bin/flockmap bench registration --trials 30 --out results/bench/registration
@@ -58,6 +60,15 @@ bench: install
 	@if [ -d $(DATA)/kitti_odometry_00_scans_1-10 ]; then \
 	  $(VENV)/bin/flockmap compare $(DATA)/kitti_odometry_00_scans_1-10 --format kitti --out results/bench/kitti; \
 	else echo "skipping KITTI: $(DATA)/kitti_odometry_00_scans_1-10 not found"; fi
+	$(VENV)/bin/flockmap simulate --size 100 --seed 7 --repetitive --out results/bench/sim100_rep --no-progress
+	$(VENV)/bin/flockmap compare results/bench/sim100_rep --out results/bench/compare100_rep
+	$(VENV)/bin/flockmap simulate --sensor rgbd --seed 0 --out results/bench/rgbd --no-progress
+	$(VENV)/bin/flockmap compare results/bench/rgbd --out results/bench/compare_rgbd
+	$(VENV)/bin/flockmap experiment imu-fusion results/bench/rgbd --out results/bench/imu_fusion_rgbd
+	@if [ -d $(ICL) ]; then \
+	  $(VENV)/bin/flockmap compare $(ICL) --reference $(ICL)/estimated_open3d/test_scene/trajectory.log --out results/bench/icl; \
+	  $(PY) -m app.bench_rgbd --data $(ICL) --out results/bench/rgbd_odometry; \
+	else echo "skipping ICL-NUIM: $(ICL) not found"; fi
 
 clean:
 	rm -rf $(VENV) results build *.egg-info
