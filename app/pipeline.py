@@ -41,15 +41,8 @@ class FrameStats:
     nis: list[float] = field(default_factory=list)
 
 
-@dataclass
-class RunResult:
-    trajectory: Trajectory  # T_world_sensor per processed frame (after loop closure, with a back end)
-    gt: Trajectory | None  # ground truth of the same frames, when the dataset has it
-    runtime_s: float  # per-frame work only
-    voxel_map: VoxelMap
-    stats: FrameStats
-    odometry: Trajectory | None = None  # the front end's poses, when a back end re-anchored them
-    backend: "LoopClosingBackend | None" = None
+class Throughput:
+    """``frames`` and ``fps`` of a run result with ``trajectory`` and ``runtime_s`` (per-frame work)."""
 
     @property
     def frames(self) -> int:
@@ -58,6 +51,17 @@ class RunResult:
     @property
     def fps(self) -> float:
         return self.frames / self.runtime_s if self.runtime_s > 0 else float("nan")
+
+
+@dataclass
+class RunResult(Throughput):
+    trajectory: Trajectory  # T_world_sensor per processed frame (after loop closure, with a back end)
+    gt: Trajectory | None  # ground truth of the same frames, when the dataset has it
+    runtime_s: float  # per-frame work only
+    voxel_map: VoxelMap
+    stats: FrameStats
+    odometry: Trajectory | None = None  # the front end's poses, when a back end re-anchored them
+    backend: "LoopClosingBackend | None" = None
 
 
 def backend_params(cfg: FlockmapConfig) -> BackendParams:

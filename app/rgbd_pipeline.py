@@ -33,7 +33,7 @@ from tqdm import tqdm
 from app.config import FlockmapConfig
 from app.datasets.base import Dataset
 from app.errors import DatasetError
-from app.pipeline import _imu_period, _initialize, ekf_params
+from app.pipeline import Throughput, _imu_period, _initialize, ekf_params
 from app.trajectory_io import Trajectory
 from fusion.ekf import PoseEkf
 from fusion.measurement import pose_measurement_covariance
@@ -60,7 +60,7 @@ class RgbdStats:
 
 
 @dataclass
-class RgbdRunResult:
+class RgbdRunResult(Throughput):
     trajectory: Trajectory  # T_world_camera per frame (after loop closure when the back end runs)
     gt: Trajectory | None
     runtime_s: float  # per-frame work: odometry, fusion, back end, TSDF (loading excluded)
@@ -71,14 +71,6 @@ class RgbdRunResult:
     gravity_aligned: bool  # the world's z is up (the EKF aligned it with gravity); else the first camera's
     odometry: Trajectory | None = None  # the front end's poses, when the back end re-anchored them
     backend: RgbdLoopBackend | None = None
-
-    @property
-    def frames(self) -> int:
-        return len(self.trajectory)
-
-    @property
-    def fps(self) -> float:
-        return self.frames / self.runtime_s if self.runtime_s > 0 else float("nan")
 
 
 def _dataclass_from(cls, section):
