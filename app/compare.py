@@ -41,6 +41,10 @@ def compare(data: str | Path, cfg: FlockmapConfig, out_dir: str | Path, progress
     the dataset has no ground truth of its own (e.g. ICL-NUIM micro against Open3D's estimate)."""
     out_dir = Path(out_dir)
     dataset = open_dataset(data, cfg.dataset)
+    ref_traj = read_trajectory(reference) if reference is not None else None  # fail before the runs
+    if ref_traj is not None and dataset.info.gt_poses is not None:
+        log.warning("%s: the data has ground truth; --reference %s is not used", data, reference)
+        ref_traj = reference = None
     # Warm both systems up (imports, thread pools, allocator) so neither pays it in its timing.
     kiss_range = cfg.dataset.depth_max if is_rgbd(dataset) else None  # depth clouds: kiss-icp at room scale
     run_dataset(open_dataset(data, cfg.dataset), cfg, progress=False, max_frames=WARMUP_FRAMES)
@@ -50,8 +54,8 @@ def compare(data: str | Path, cfg: FlockmapConfig, out_dir: str | Path, progress
     kiss_traj, kiss_busy = run_kiss_icp(open_dataset(data, cfg.dataset), progress=progress, max_range=kiss_range)
     write_tum(out_dir / "kiss_icp_tum.txt", kiss_traj)
     gt = result.gt
-    if gt is None and reference is not None:
-        gt = read_trajectory(reference)
+    if gt is None and ref_traj is not None:
+        gt = ref_traj
     systems = {
         "flockmap": _system_entry(result.trajectory, result.runtime_s, gt, cfg),
         "kiss-icp": _system_entry(kiss_traj, kiss_busy, gt, cfg),
@@ -69,7 +73,7 @@ def compare(data: str | Path, cfg: FlockmapConfig, out_dir: str | Path, progress
         "dataset": dataset.info.name,
         "format": dataset.info.format,
         "has_ground_truth": gt is not None,
-        "reference": None if reference is None or result.gt is not None else str(reference),
+        "reference": None if reference is None else str(reference),
         "systems": systems,
         "fps_ratio_flockmap_over_kiss": fps_f / fps_k if fps_f and fps_k else None,
         "rpe_delta": cfg.evaluation.rpe_delta,

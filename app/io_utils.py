@@ -5,6 +5,8 @@ The temp-then-rename primitive itself lives in ``registration.atomic`` (the bott
 
 from __future__ import annotations
 
+import math
+
 from pathlib import Path
 
 from registration.atomic import atomic_path
@@ -38,3 +40,8 @@ def _json_default(value):
     if isinstance(value, np.ndarray):
         return value.tolist()
     raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
+def finite_or_none(x: float) -> float | None:
+    """``x`` as a float, or None when it is NaN or infinite (JSON has neither)."""
+    return float(x) if math.isfinite(x) else None

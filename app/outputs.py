@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import logging
-import math
 from pathlib import Path
 
 import numpy as np
 
 from app.config import FlockmapConfig, dump_config
 from app.evaluation import EvalResult, evaluate
-from app.io_utils import atomic_write_json
+from app.io_utils import atomic_write_json, finite_or_none
 from app.pipeline import RunResult
 from app.render import camera_up_vector, render_map, render_mesh
 from app.rgbd_pipeline import RgbdRunResult
@@ -27,19 +26,18 @@ def evaluate_against_gt(gt: Trajectory | None, est: Trajectory, cfg: FlockmapCon
     return evaluate(gt, est, align="se3", delta=cfg.evaluation.rpe_delta, max_time_diff=cfg.evaluation.max_time_diff)
 
 
-def _finite(x: float) -> float | None:
-    return float(x) if math.isfinite(x) else None
 
-
-FALSE_LOOP_TRANS_M = 0.5  # a loop whose T_i_j is this far from the ground truth's is false ...
-FALSE_LOOP_ROT_DEG = 2.0  # ... or this far in rotation
+#: A loop whose T_i_j is this far from the ground truth's (m, deg) is false: city scale for LiDAR,
+#: room scale for RGB-D.
+FALSE_LOOP_BOUNDS = {"lidar": (0.5, 2.0), "rgbd": (0.05, 2.0)}
 
 
 def loop_audit(result: RunResult) -> dict:
     """Accepted loops, judged by the ground truth when the run has it: ``{"accepted", "rejected",
     "keyframes", "map_rebuilds", "pairs": [{"keyframes", "frames", "gt_error_m", "gt_error_deg"}],
-    "false"}`` (``false`` and the errors are null without ground truth)."""
+    "false"}`` (``false`` and the errors are null without ground truth; see FALSE_LOOP_BOUNDS)."""
     backend, st = result.backend, result.backend.stats
+    max_m, max_deg = FALSE_LOOP_BOUNDS["rgbd" if isinstance(result, RgbdRunResult) else "lidar"]
     gt = result.gt.poses if result.gt is not None else None
     pairs, false = [], 0 if gt is not None else None
     for (i, j), T_i_j in zip(st.accepted_pairs, st.accepted_T):
@@ -48,7 +46,7 @@ def loop_audit(result: RunResult) -> dict:
         if gt is not None:
             trans, rot = se3.pose_error(se3.relative(gt[fi], gt[fj]), T_i_j)
             entry.update(gt_error_m=trans, gt_error_deg=rot)
-            false += int(trans > FALSE_LOOP_TRANS_M or rot > FALSE_LOOP_ROT_DEG)
+            false += int(trans > max_m or rot > max_deg)
         pairs.append(entry)
     return {"accepted": st.loops_accepted, "rejected": st.loops_rejected, "keyframes": len(backend.keyframes),
             "map_rebuilds": result.stats.map_rebuilds, "pairs": pairs, "false": false}
@@ -61,7 +59,7 @@ def _run_report(out_dir: Path, result, cfg: FlockmapConfig, dataset_name: str) -
     write_tum(out_dir / "trajectory_tum.txt", result.trajectory)
     write_kitti(out_dir / "trajectory_kitti.txt", result.trajectory)
     report: dict = {"dataset": dataset_name, "frames": result.frames, "runtime_s": result.runtime_s,
-                    "fps": _finite(result.fps)}
+                    "fps": finite_or_none(result.fps)}
     ev = evaluate_against_gt(result.gt, result.trajectory, cfg)
     if ev is not None:
         j = ev.to_json()
@@ -106,7 +104,7 @@ def write_run(out_dir: Path, result: RunResult, cfg: FlockmapConfig, dataset_nam
 def write_rgbd_run(out_dir: Path, result: RgbdRunResult, cfg: FlockmapConfig, dataset_name: str,
                    snapshot: bool = True) -> dict:
     """An RGB-D run: also ``trajectory.log`` (frame-indexed datasets), the TSDF's ``mesh.ply``,
-    ``mesh.obj`` and ``map.ply``, and a snapshot of the mesh (before loop closure too)."""
+    ``mesh.obj`` and ``map.ply``, and a snapshot of the mesh."""
     report = _run_report(out_dir, result, cfg, dataset_name)
     if result.frame_indexed:
         write_log(out_dir / "trajectory.log", result.trajectory, result.frame_indices)
@@ -123,8 +121,8 @@ def write_rgbd_run(out_dir: Path, result: RgbdRunResult, cfg: FlockmapConfig, da
         "reanchors": st.reanchors,
         "constant_velocity_predictions": st.constant_velocity_predictions,
         "tsdf_reintegrations": st.map_rebuilds,
-        "vo_ms_median": _finite(float(np.median(st.vo_ms))) if st.vo_ms else None,
-        "keyframe_map_ms_median": _finite(float(np.median(st.tsdf_ms))) if st.tsdf_ms else None,
+        "vo_ms_median": finite_or_none(float(np.median(st.vo_ms))) if st.vo_ms else None,
+        "keyframe_map_ms_median": finite_or_none(float(np.median(st.tsdf_ms))) if st.tsdf_ms else None,
     }
     if snapshot:
         mesh = result.tsdf.extract_mesh()

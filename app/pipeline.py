@@ -167,11 +167,13 @@ def run_lidar(dataset: Dataset, cfg: FlockmapConfig, progress: bool = True, desc
         odom.update_map(scan, T_world_sensor)
         if backend is not None:
             if backend.is_keyframe(T_world_sensor, scan.source_points):
-                if backend.add_keyframe(len(poses), T_world_sensor, scan.points) and backend.map_needs_rebuild:
+                closed = backend.add_keyframe(len(poses), T_world_sensor, scan.points)
+                key = len(backend.keyframes) - 1
+                vmap.integrate(backend.keyframe_points_world(key))
+                backend.mark_keyframe_mapped(key)
+                if closed and backend.map_needs_rebuild:
                     vmap = _rebuild_map(cfg, backend)
                     stats.map_rebuilds += 1
-                else:
-                    vmap.integrate(backend.keyframe_points_world(len(backend.keyframes) - 1))
         elif map_keyframes.is_keyframe(T_world_sensor):
             vmap.integrate(se3.transform_points(T_world_sensor, scan.points))
         busy += time.perf_counter() - t_start

@@ -21,14 +21,13 @@ few points, all points in one spot, a bad ``--init`` matrix) raise a one-line
 from __future__ import annotations
 
 import logging
-import math
 import time
 import warnings
 from pathlib import Path
 
 import numpy as np
 
-from app.io_utils import atomic_path, atomic_write_json
+from app.io_utils import atomic_path, atomic_write_json, finite_or_none
 from registration import se3
 from registration.cloud_io import read_points, write_points_ply
 from registration.errors import CloudFileError, FlockmapError, RegistrationError
@@ -123,8 +122,8 @@ def run_registration(src_path: str | Path, tgt_path: str | Path, method: str, ou
     T = np.asarray(result.T_target_source, dtype=np.float64)
     summary = {
         "method": method,
-        "fitness": _finite(result.fitness),
-        "inlier_rmse": _finite(result.inlier_rmse),
+        "fitness": finite_or_none(result.fitness),
+        "inlier_rmse": finite_or_none(result.inlier_rmse),
         "time_s": time_s,
         "iterations": int(result.iterations),
         "converged": bool(result.converged),
@@ -146,10 +145,6 @@ def run_registration(src_path: str | Path, tgt_path: str | Path, method: str, ou
     atomic_write_json(out_dir / "result.json", summary)
     return summary
 
-
-def _finite(x: float) -> float | None:
-    x = float(x)
-    return x if math.isfinite(x) else None
 
 
 def plot_convergence(result: RegistrationResult, method: str, out_png: str | Path) -> Path:

@@ -35,6 +35,7 @@ from app.datasets.base import Dataset
 from app.errors import DatasetError
 from app.pipeline import Throughput, _imu_period, _initialize, ekf_params
 from app.trajectory_io import Trajectory
+from fusion.adaptive import WindowedNoiseAdapter
 from fusion.ekf import PoseEkf
 from fusion.measurement import pose_measurement_covariance
 from mapping.rgbd_backend import RgbdBackendParams, RgbdLoopBackend
@@ -100,11 +101,13 @@ def run_rgbd(dataset: Dataset, cfg: FlockmapConfig, progress: bool = True, desc:
     T_cam_imu = se3.inv(T_imu_cam)
     fc = cfg.rgbd.fusion
     vo = RgbdOdometry(vo_params(cfg), cam)
-    ekf = PoseEkf(ekf_params(cfg, info), use_imu=use_imu) if use_imu else None
+    adapter = WindowedNoiseAdapter(cfg.ekf.adaptive_window) if cfg.ekf.adaptive_r else None
+    ekf = PoseEkf(ekf_params(cfg, info), use_imu=use_imu, adapter=adapter) if use_imu else None
     backend = RgbdLoopBackend(rgbd_backend_params(cfg), cam) if cfg.rgbd.backend.enabled else None
     tsdf = TsdfMap(tsdf_params(cfg), cam)
     if backend is not None:
-        vo.set_relocalization_map(backend.map_points)
+        # the front end's frame: relocalizing onto the optimised map would apply loop corrections twice
+        vo.set_relocalization_map(lambda: backend.map_points(optimized=False))
     max_gap = cfg.dataset.imu_gap_factor * _imu_period(info) if use_imu else np.inf
     rot_floor = np.radians(fc.r_rot_floor_deg)
     stats = RgbdStats()
@@ -138,7 +141,8 @@ def run_rgbd(dataset: Dataset, cfg: FlockmapConfig, progress: bool = True, desc:
         if res.new_keyframe:
             stats.keyframes += 1
             t_map = time.perf_counter()
-            _add_keyframe(len(poses), frame, T_world_cam, backend, tsdf, stats)
+            _add_keyframe(len(poses), frame, T_world_cam, backend, tsdf, stats,
+                          measured=res.method not in ("lost",))
             stats.tsdf_ms.append(1000 * (time.perf_counter() - t_map))
         stats.frame_ms.append(1000 * (time.perf_counter() - t_start))
         busy += time.perf_counter() - t_start
@@ -154,28 +158,25 @@ def run_rgbd(dataset: Dataset, cfg: FlockmapConfig, progress: bool = True, desc:
         t_start = time.perf_counter()
         backend.finish()
         odometry, traj = traj, Trajectory(backend.reanchor(traj.poses), traj.timestamps)
-        tsdf.reintegrate(_tsdf_poses(backend))
+        tsdf.reintegrate(backend.keyframe_poses())
         backend.mark_map_rebuilt()
         busy += time.perf_counter() - t_start
     return RgbdRunResult(traj, gt_traj, busy, stats, tsdf, np.array(indices), bool(info.frame_indexed),
                          ekf is not None, odometry, backend)
 
 
-def _tsdf_poses(backend: RgbdLoopBackend) -> dict[int, np.ndarray]:
-    opt = backend.keyframe_poses()
-    return {k.key: opt[k.key] for k in backend.keyframes}
-
-
 def _add_keyframe(frame_pos: int, frame, T_world_cam: np.ndarray, backend: RgbdLoopBackend | None,
-                  tsdf: TsdfMap, stats: RgbdStats) -> None:
-    """The back end first (it may close a loop), then the TSDF at the keyframe's graph pose."""
+                  tsdf: TsdfMap, stats: RgbdStats, measured: bool = True) -> None:
+    """The back end first (it may close a loop), then the TSDF at the keyframe's graph pose.
+    ``measured=False``: the odometry was lost and guessed this keyframe's pose (a loose edge)."""
     if backend is None:
         tsdf.integrate(frame.rgb, frame.depth, T_world_cam, keyframe_id=len(tsdf.keyframe_ids))
         return
-    closed = backend.add_keyframe(frame_pos, T_world_cam, frame.rgb, frame.depth)
+    closed = backend.add_keyframe(frame_pos, T_world_cam, frame.rgb, frame.depth, measured=measured)
     key = len(backend.keyframes) - 1
     tsdf.integrate(frame.rgb, frame.depth, backend.graph.pose(key), keyframe_id=key)
+    backend.mark_keyframe_mapped(key)
     if closed and backend.map_needs_rebuild:
-        tsdf.reintegrate(_tsdf_poses(backend))
+        tsdf.reintegrate(backend.keyframe_poses())
         backend.mark_map_rebuilt()
         stats.map_rebuilds += 1

@@ -67,12 +67,17 @@ def overrides_for(names: tuple[str, ...], values: np.ndarray, base: FlockmapConf
     base_val = _base_values(base)
     for name, u in zip(names, values):
         v = base_val[name] if float(u) == base_vec[name] else TUNABLES[name].value(float(u))
+        # the loop parameters go to both back ends (LiDAR: backend, RGB-D: rgbd.backend)
         if name == "loop_threshold":
             out["backend"]["loop_min_fitness"] = v
+            out["rgbd"].setdefault("backend", {})["min_fitness"] = v
         elif name == "loop_info_scale":
             out["backend"]["loop_info_scale"] = v
+            out["rgbd"].setdefault("backend", {})["info_scale"] = v
         elif name == "robust_kernel":
-            out["backend"]["loop_kernel"] = None if v < 1 / 3 else "cauchy" if v < 2 / 3 else "huber"
+            kernel = None if v < 1 / 3 else "cauchy" if v < 2 / 3 else "huber"
+            out["backend"]["loop_kernel"] = kernel
+            out["rgbd"].setdefault("backend", {})["loop_kernel"] = kernel
         elif name == "ekf_q_scale":
             out["ekf"]["q_scale"] = v
         elif name == "ekf_r_scale":  # the LiDAR and the visual update floors alike
@@ -120,7 +125,24 @@ def tune(data: str | Path, base: FlockmapConfig, names: tuple[str, ...] = DEFAUL
         raise ConfigError(f"unknown tunable parameter(s) {', '.join(unknown)}; choose from {', '.join(TUNABLES)}")
     if particles < 2 or iterations < 1:
         raise ConfigError(f"need --particles >= 2 and --iterations >= 1, got {particles} and {iterations}")
-    if not _has_gt(data, base):
+    info = _info(data, base)
+    rgbd = info.intrinsics is not None
+    if rgbd:
+        lidar_only = [n for n in names if n == "keyframe_dist"]
+        if lidar_only:
+            raise ConfigError(f"{', '.join(lidar_only)} is a LiDAR back-end parameter; the RGB-D odometry "
+                              "chooses its own keyframes")
+    no_ekf = rgbd and not (base.ekf.use_imu and info.has_imu)  # the RGB-D path runs the EKF only with an IMU
+    if no_ekf:
+        ekf_only = [n for n in names if n.startswith("ekf_")]
+        if ekf_only:
+            log.warning("tune: %s: no IMU fused, so no EKF runs; not tuning %s", data, ", ".join(ekf_only))
+        names = tuple(n for n in names if not n.startswith("ekf_"))
+        if info.gt_poses is None:
+            raise ConfigError(f"{data}: no ground truth and no IMU (so no EKF and no NIS): nothing to tune against")
+    if not names:
+        raise ConfigError("no parameter left to tune for this data")
+    if info.gt_poses is None:
         dropped = [n for n in names if not n.startswith("ekf_")]
         if dropped:
             log.warning("tune: no ground truth, so the cost is the NIS consistency, which only the EKF's "
@@ -195,7 +217,11 @@ def _default_vector(names: tuple[str, ...], base: FlockmapConfig, quiet: bool = 
     return np.array(vec)
 
 
-def _has_gt(data: str, base: FlockmapConfig) -> bool:
+def _info(data: str, base: FlockmapConfig):
     from app.datasets.registry import open_dataset
 
-    return open_dataset(data, base.dataset).info.gt_poses is not None
+    return open_dataset(data, base.dataset).info
+
+
+def _has_gt(data: str, base: FlockmapConfig) -> bool:
+    return _info(data, base).gt_poses is not None

@@ -157,12 +157,13 @@ rgbd:                       # the RGB-D path: ORB visual odometry, EKF with the 
     max_correction_m: 0.3   # a loop may move the estimate this far ...
     correction_per_m: 0.05  # ... plus this per metre travelled
     max_correction_deg: 10.0
-    info_scale: 0.01
+    info_scale: 0.1         # multiplies loop edges' information (0.01 left 1.4 of 3 deg drift on ICL; 0.1: 0.2)
     rmse_floor: 0.003
     loop_kernel: cauchy
     loop_kernel_scale: 3.0
     cooldown: 2
     map_rebuild_distance: 0.02  # m: re-integrate the TSDF when a keyframe moved this far
+    min_cloud_points: 100   # keyframes with a smaller stored depth cloud take no part in loops
   tsdf:                     # mapping/tsdf.py (Open3D VoxelBlockGrid)
     voxel_length: 0.01      # m
     sdf_trunc: 0.04         # m

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
-from mapping.keyframe_graph import BackendStats, Keyframe, KeyframeGraph  # noqa: F401 (re-exported)
+from mapping.keyframe_graph import Keyframe, KeyframeGraph
 from mapping.keyframes import KeyframeSelector
 from mapping.scan_context import ScanContextDatabase, scan_context
 from registration import se3

@@ -54,8 +54,11 @@ class KeyframeGraph:
         self.stats = BackendStats()
         self._mapped_at: list[np.ndarray] = []  # each keyframe's position when it last entered the map
 
+    #: An odometry edge the front end could not measure (it was lost and guessed): this loose.
+    WEAK_EDGE_SIGMAS = (np.radians(30.0), 0.5)  # rad, m
+
     def _add_keyframe_node(self, frame_index: int, T_world_sensor: np.ndarray, points: np.ndarray,
-                           place: Any = None) -> Keyframe:
+                           place: Any = None, measured: bool = True) -> Keyframe:
         key = len(self.keyframes)
         travelled = 0.0
         if self.keyframes:
@@ -64,7 +67,9 @@ class KeyframeGraph:
             step = float(np.linalg.norm(T_prev_cur[:3, 3]))
             travelled = prev.travelled_m + step
             self.graph.add_node(key, self.graph.pose(prev.key) @ T_prev_cur)
-            self.graph.add_odometry(prev.key, key, T_prev_cur, self._odometry_information(step))
+            info = self._odometry_information(step) if measured else np.diag(
+                np.r_[[self.WEAK_EDGE_SIGMAS[0] ** -2] * 3, [self.WEAK_EDGE_SIGMAS[1] ** -2] * 3])
+            self.graph.add_odometry(prev.key, key, T_prev_cur, info)
         else:
             self.graph.add_node(key, T_world_sensor)
         kf = Keyframe(key, frame_index, T_world_sensor.copy(), points, travelled, place)
@@ -101,6 +106,10 @@ class KeyframeGraph:
     def map_needs_rebuild(self) -> bool:
         """The graph changed substantially: a keyframe moved more than ``map_rebuild_distance``."""
         return self.map_staleness_m > self.params.map_rebuild_distance
+
+    def mark_keyframe_mapped(self, key: int) -> None:
+        """Keyframe ``key`` entered the map at its current graph pose (after its own loop search)."""
+        self._mapped_at[key] = self.graph.pose(key)[:3, 3].copy()
 
     def mark_map_rebuilt(self) -> None:
         self._mapped_at = [self.graph.pose(k.key)[:3, 3].copy() for k in self.keyframes]

@@ -30,9 +30,11 @@ import cv2
 import numpy as np
 import open3d as o3d
 
+from mapping.errors import MappingError
 from mapping.keyframe_graph import Keyframe, KeyframeGraph
 from registration import se3
 from registration.camera import CameraIntrinsics
+from registration.errors import FlockmapError
 from registration.orb_features import Features, OrbDetector, match
 from registration.registrars import RegistrationParams, diagonal, register
 from registration.voxel import downsample, to_o3d
@@ -64,12 +66,27 @@ class RgbdBackendParams:
     max_correction_m: float = 0.3  # a loop may move the estimate this far ...
     correction_per_m: float = 0.05  # ... plus this per metre travelled since the candidate
     max_correction_deg: float = 10.0
-    info_scale: float = 0.01  # multiplies the loop edges' information
+    info_scale: float = 0.1  # multiplies the loop edges. information
     rmse_floor: float = 0.003  # m, the smallest residual sigma the information is scaled by
     loop_kernel: str | None = "cauchy"
     loop_kernel_scale: float = 3.0
     cooldown: int = 2  # keyframes without loop search after an accepted loop
     map_rebuild_distance: float = 0.02  # m: the TSDF is re-integrated when a keyframe moved this far
+    min_cloud_points: int = 100  # a keyframe with a smaller depth cloud takes no part in loops
+
+    def __post_init__(self) -> None:
+        positive = ("keyframe_voxel", "keyframe_max_depth", "icp_distance", "verify_distance", "max_rmse",
+                    "info_scale", "rmse_floor", "loop_kernel_scale", "map_rebuild_distance",
+                    "odom_sigma_trans_floor", "odom_sigma_rot_floor_deg")
+        bad = [k for k in positive if not getattr(self, k) > 0]
+        if bad:
+            raise MappingError(f"rgbd back end: {', '.join(bad)} must be > 0")
+        if self.min_separation < 1 or self.top_k < 1 or self.min_inliers < 4 or self.cooldown < 0:
+            raise MappingError("rgbd back end: need min_separation >= 1, top_k >= 1, min_inliers >= 4, cooldown >= 0")
+        if not (0 < self.ratio <= 1 and 0 < self.min_fitness <= 1 and 0 <= self.min_inlier_ratio <= 1):
+            raise MappingError("rgbd back end: ratio, min_fitness and min_inlier_ratio are fractions in (0, 1]")
+        if self.loop_kernel not in ("cauchy", "huber", None):
+            raise MappingError(f"rgbd back end: loop_kernel must be cauchy, huber or null, got {self.loop_kernel!r}")
 
 
 @dataclass(frozen=True)
@@ -98,11 +115,16 @@ class RgbdLoopBackend(KeyframeGraph):
                                        (feats.uv[ok, 1] - self.cam.cy) * z[ok] / self.cam.fy, z[ok]))
         return RgbdPlace(feats, pts)
 
-    def add_keyframe(self, frame_index: int, T_world_camera: np.ndarray, rgb: np.ndarray, depth_m: np.ndarray) -> bool:
-        """Add a keyframe (the odometry's pose), search and verify loops for it; True when one was accepted."""
+    def add_keyframe(self, frame_index: int, T_world_camera: np.ndarray, rgb: np.ndarray, depth_m: np.ndarray,
+                     measured: bool = True) -> bool:
+        """Add a keyframe (the odometry's pose), search and verify loops for it; True when one was accepted.
+
+        ``measured=False``: the odometry guessed this pose (it was lost), so its edge is loose."""
         cloud, _ = self.cam.backproject(depth_m, stride=2, max_depth=self.params.keyframe_max_depth)
         pts = downsample(cloud, self.params.keyframe_voxel).astype(np.float32) if len(cloud) else cloud.astype(np.float32)
-        kf = self._add_keyframe_node(frame_index, T_world_camera, pts, self.place(rgb, depth_m))
+        kf = self._add_keyframe_node(frame_index, T_world_camera, pts, self.place(rgb, depth_m), measured)
+        if len(kf.points) < self.params.min_cloud_points:
+            return False  # no depth to verify a loop with
         if self._cooldown > 0:
             self._cooldown -= 1
             return False
@@ -116,6 +138,8 @@ class RgbdLoopBackend(KeyframeGraph):
         q = kf.place.features.descriptors
         scored = []
         for c in self.keyframes[: max(0, kf.key - p.min_separation + 1)]:
+            if len(c.points) < p.min_cloud_points:
+                continue
             m = match(q, c.place.features.descriptors, ratio=p.ratio)
             if len(m) >= p.min_matches:
                 scored.append((len(m), c.key, m))
@@ -152,7 +176,12 @@ class RgbdLoopBackend(KeyframeGraph):
                 diag = max(diagonal(target), 1e-6)  # registrars' lengths are fractions of it
                 icp = RegistrationParams(icp_voxel=p.keyframe_voxel / diag, icp_iterations=30,
                                          icp_max_correspondence=p.icp_distance / p.keyframe_voxel)
-                res = register("icp", source, target, icp, T_init=T_init)
+                try:
+                    res = register("icp", source, target, icp, T_init=T_init)
+                except FlockmapError as exc:  # a degenerate cloud: this candidate cannot be verified
+                    self.stats.loops_rejected += 1
+                    log.debug("rgbd loop %d-%d rejected: %s", cand_key, kf.key, exc)
+                    continue
                 check = o3d.pipelines.registration.evaluate_registration(
                     to_o3d(source), to_o3d(target), p.verify_distance, res.T_target_source)
                 T_c_k = res.T_target_source

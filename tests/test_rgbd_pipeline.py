@@ -103,3 +103,58 @@ def test_icl_frames_against_ground_truth_and_redwood_log(shared_data, tmp_path):
     assert ate < 0.005, ate  # the issue's bound on frames 0-4
     ref = read_log(root / "estimated_open3d" / "test_scene" / "trajectory.log")
     assert evaluate(Trajectory(ref.poses[:30]), log).ate.rmse < 0.01
+
+
+def _icl_frame(root: Path, i: int):
+    import cv2
+
+    rgb = cv2.cvtColor(cv2.imread(str(root / "image" / f"{i:05d}.jpg")), cv2.COLOR_BGR2RGB)
+    depth = cv2.imread(str(root / "depth" / f"{i:05d}.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000.0
+    return rgb, depth
+
+
+def test_rgbd_loops_agree_with_the_reference_and_remove_injected_drift(shared_data):
+    """Keyframes every 6th ICL frame at Open3D's poses with a growing yaw error: the ORB loops found
+    match the reference's relative poses, and the optimised graph undoes most of the drift."""
+    from mapping.rgbd_backend import RgbdBackendParams, RgbdLoopBackend
+    from registration.camera import CameraIntrinsics
+
+    root = require(shared_data / "icl_nuim_livingroom1_clean_micro")
+    ref = read_log(root / "estimated_open3d" / "test_scene" / "trajectory.log").poses
+    backend = RgbdLoopBackend(RgbdBackendParams(), CameraIntrinsics.primesense())
+    frames = list(range(0, 211, 6))
+    drifted = {i: se3.from_yaw(np.radians(0.05) * i) @ ref[i] for i in frames}  # 5 deg by frame 100
+    for i in frames:
+        backend.add_keyframe(i, drifted[i], *_icl_frame(root, i))
+    backend.finish()
+    st = backend.stats
+    assert st.loops_accepted >= 1
+    for (a, b), T in zip(st.accepted_pairs, st.accepted_T):
+        fa, fb = backend.keyframes[a].frame_index, backend.keyframes[b].frame_index
+        trans, rot = se3.pose_error(se3.relative(ref[fa], ref[fb]), T)
+        assert trans < 0.03 and rot < 1.0, (fa, fb, trans, rot)  # no false loop
+    opt = backend.keyframe_poses()
+    a, b = st.accepted_pairs[0]
+    fa, fb = backend.keyframes[a].frame_index, backend.keyframes[b].frame_index
+    err_before = se3.pose_error(se3.relative(ref[fa], ref[fb]), se3.relative(drifted[fa], drifted[fb]))[1]
+    err_after = se3.pose_error(se3.relative(ref[fa], ref[fb]), se3.relative(opt[a], opt[b]))[1]
+    assert err_before > 2.0 and err_after < err_before / 3, (err_before, err_after)
+
+
+def test_a_keyframe_without_depth_takes_no_part_in_loops(shared_data):
+    from mapping.rgbd_backend import RgbdBackendParams, RgbdLoopBackend
+    from registration.camera import CameraIntrinsics
+
+    root = require(shared_data / "icl_nuim_livingroom1_clean_micro")
+    backend = RgbdLoopBackend(RgbdBackendParams(min_separation=1), CameraIntrinsics.primesense())
+    rgb, depth = _icl_frame(root, 0)
+    backend.add_keyframe(0, np.eye(4), rgb, depth)
+    assert not backend.add_keyframe(1, np.eye(4), rgb, np.zeros_like(depth))  # same image, no depth
+    assert backend.stats.candidates == 0 and len(backend.keyframes) == 2
+
+
+def test_tune_refuses_data_with_neither_ground_truth_nor_imu(shared_data, tmp_path, capsys):
+    root = require(shared_data / "icl_nuim_livingroom1_clean_micro")
+    assert main(["tune", str(root), "--out", str(tmp_path), "--no-progress"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no ground truth and no IMU" in err[0]

@@ -7,7 +7,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import open3d as o3d
 import pytest
 import yaml
 

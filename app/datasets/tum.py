@@ -27,7 +27,7 @@ import numpy as np
 
 from app.config import DatasetConfig
 from app.datasets.base import DatasetInfo
-from app.datasets.generic import GT_MAX_TIME_DIFF, _data_lines, associate, check_increasing, read_tum, require_folder
+from app.datasets.generic import _data_lines, associate, check_increasing, read_tum, require_folder
 from app.datasets.rgbd import RgbdSequence, find_intrinsics
 from app.errors import DatasetError
 from registration import se3

@@ -16,7 +16,8 @@ import numpy as np
 
 from app.config import FlockmapConfig, dump_config
 from app.datasets.registry import open_dataset
-from app.io_utils import atomic_write_json, atomic_write_text
+from app.errors import ConfigError
+from app.io_utils import atomic_write_json, atomic_write_text, finite_or_none
 from app.outputs import evaluate_against_gt
 from app.runner import run_dataset
 
@@ -38,7 +39,7 @@ def _one(data: Path, cfg: FlockmapConfig, section: str, key: str, value: bool, l
     return {
         key: value,
         "frames": res.frames,
-        "fps": res.fps,
+        "fps": finite_or_none(res.fps),
         "ate_m": None if ev is None else ev.ate.rmse,
         "rpe_trans_m": None if ev is None else ev.rpe_trans_rmse,
         "rpe_rot_deg": None if ev is None else ev.rpe_rot_rmse_deg,
@@ -50,6 +51,11 @@ def _one(data: Path, cfg: FlockmapConfig, section: str, key: str, value: bool, l
 def run_ablation(name: str, data: Path, cfg: FlockmapConfig, out_dir: Path, max_frames: int | None = None,
                  progress: bool = True) -> dict:
     section, key, label = SWITCHES[name]
+    info = open_dataset(data, cfg.dataset).info
+    if not info.has_imu and (name == "imu-fusion" or info.intrinsics is not None):
+        raise ConfigError(f"{data}: the data has no IMU, so {label} off and on would be the same run")
+    if max_frames is not None and max_frames < 1:
+        raise ConfigError(f"--frames must be >= 1, got {max_frames}")
     rows = [_one(data, cfg, section, key, v, label, max_frames, progress) for v in (False, True)]
     off, on = rows
     summary = {"experiment": name, "switch": f"{section}.{key}", "label": label, "dataset": str(data), "runs": rows}
@@ -75,7 +81,7 @@ def to_markdown(summary: dict) -> str:
     for r in summary["runs"]:
         lines.append(f"| {'on' if r[key] else 'off'} | {_cell(r['ate_m'], '.4f')} | "
                      f"{_cell(r['rpe_trans_m'], '.4f')} | {_cell(r['rpe_rot_deg'], '.3f')} | "
-                     f"{_cell(r['nis_median'], '.2f')} | {r['nis_rejections']} | {r['fps']:.1f} |")
+                     f"{_cell(r['nis_median'], '.2f')} | {r['nis_rejections']} | {_cell(r['fps'], '.1f')} |")
     if "rpe_ratio_on_off" in summary:
         lines += ["", f"RPE on / off: {summary['rpe_ratio_on_off']:.3f}"]
     return "\n".join(lines) + "\n"
