@@ -79,7 +79,7 @@ backend:
   loop_cooldown: 3          # keyframes without loop search after an accepted loop
   loop_retry_after: 5       # keyframes before a rejected candidate's neighbourhood is tried again
   rmse_floor: 0.03          # m, the smallest residual sigma a loop's information is scaled by
-  map_rebuild_distance: 0.1 # m: rebuild the voxel map when optimisation has moved a keyframe this far
+  map_rebuild_distance: 0.2 # m: rebuild the voxel map when optimisation has moved a keyframe this far (one map voxel: less cannot show)
 
 rgbd:                       # the RGB-D path: ORB visual odometry, EKF with the IMU, ORB loops, TSDF
   vo:                       # registration/visual_odometry.py (VoParams documents every key)

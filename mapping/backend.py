@@ -66,7 +66,7 @@ class BackendParams:
     loop_cooldown: int = 3  # keyframes without new loop search after an accepted loop
     loop_retry_after: int = 5  # keyframes before a rejected candidate's neighbourhood is tried again
     rmse_floor: float = 0.03  # m, the smallest residual sigma a loop's information is scaled by
-    map_rebuild_distance: float = 0.1  # m, rebuild the map when an optimisation moves a keyframe this far
+    map_rebuild_distance: float = 0.2  # m, rebuild the map when optimisation moved a keyframe this far (one map voxel)
 
 
 class LoopClosingBackend(KeyframeGraph):
@@ -128,13 +128,16 @@ class LoopClosingBackend(KeyframeGraph):
         return [(k, T, src) for k, (T, src) in out.items()]
 
     def _submap(self, center: int) -> np.ndarray:
-        """Points of the keyframes around ``center``, in ``center``'s frame (current estimates)."""
+        """Points of the keyframes around ``center``, in ``center``'s frame (current estimates), one per
+        ``keyframe_voxel``."""
         T_w_c = self.graph.pose(center)
         lo = max(0, center - self.params.loop_submap_half)
         hi = min(len(self.keyframes) - self.params.loop_min_separation, center + self.params.loop_submap_half + 1)
         parts = [se3.transform_points(se3.relative(T_w_c, self.graph.pose(k)), self.keyframes[k].points.astype(np.float64))
                  for k in range(lo, max(hi, center + 1))]
-        return np.concatenate(parts)
+        # neighbouring keyframes see the same surfaces: one point per stored voxel keeps the submap
+        # at the stored resolution at a third of the size (faster ICP, distance field and check)
+        return downsample(np.concatenate(parts), self.params.keyframe_voxel)
 
     def _close_loops(self, kf: Keyframe, desc: np.ndarray) -> bool:
         p = self.params

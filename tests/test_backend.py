@@ -112,3 +112,20 @@ def test_keyframes_follow_overlap_as_well_as_distance():
     assert sel.is_keyframe(se3.from_yaw(0.0, [0.5, 0, 0]), scan_b)  # near, but nothing in common
     assert sel.last_overlap < 0.5
     assert sel.is_keyframe(se3.from_yaw(0.0, [3.0, 0, 0]), scan_b)  # and distance still counts
+
+
+def test_the_map_is_stale_once_a_loop_moves_keyframes_more_than_the_threshold():
+    from mapping.backend import BackendParams
+    from mapping.keyframe_graph import KeyframeGraph
+
+    graph = KeyframeGraph(BackendParams(map_rebuild_distance=0.2, loop_kernel=None))
+    # a square of 40 keyframes whose odometry runs 1 m long on the way back: the loop pulls it in
+    for k in range(40):
+        side, t = divmod(k, 10)
+        xy = [(t, 0), (10, t), (10 - t * 1.1, 10), (-1, 10 - t)][side]
+        graph._add_keyframe_node(k, se3.from_yaw(0.0, [xy[0], xy[1], 0.0]), np.zeros((0, 3), np.float32))
+    assert graph.map_staleness_m == 0.0 and not graph.map_needs_rebuild
+    graph.add_loop(0, 39, se3.from_yaw(0.0, [0.0, 1.0, 0.0]), np.eye(6) * 1e4)
+    assert graph.map_staleness_m > 0.2 and graph.map_needs_rebuild
+    graph.mark_map_rebuilt()
+    assert graph.map_staleness_m == 0.0 and not graph.map_needs_rebuild
