@@ -127,17 +127,19 @@ class LoopClosingBackend(KeyframeGraph):
                 out[key] = (se3.from_yaw(yaw), "scan-context")
         return [(k, T, src) for k, (T, src) in out.items()]
 
-    def _submap(self, center: int) -> np.ndarray:
-        """Points of the keyframes around ``center``, in ``center``'s frame (current estimates), one per
-        ``keyframe_voxel``."""
+    def _submap(self, center: int, dense: bool = False) -> np.ndarray:
+        """Points of the keyframes around ``center``, in ``center``'s frame (current estimates).
+
+        Neighbouring keyframes see the same surfaces, so for the search (ICP, PSO->ICP, the check)
+        one point per ``keyframe_voxel`` keeps the stored resolution at a third of the size;
+        ``dense=True`` keeps every stored point (the final refinement of an accepted loop)."""
         T_w_c = self.graph.pose(center)
         lo = max(0, center - self.params.loop_submap_half)
         hi = min(len(self.keyframes) - self.params.loop_min_separation, center + self.params.loop_submap_half + 1)
         parts = [se3.transform_points(se3.relative(T_w_c, self.graph.pose(k)), self.keyframes[k].points.astype(np.float64))
                  for k in range(lo, max(hi, center + 1))]
-        # neighbouring keyframes see the same surfaces: one point per stored voxel keeps the submap
-        # at the stored resolution at a third of the size (faster ICP, distance field and check)
-        return downsample(np.concatenate(parts), self.params.keyframe_voxel)
+        points = np.concatenate(parts)
+        return points if dense else downsample(points, self.params.keyframe_voxel)
 
     def _close_loops(self, kf: Keyframe, desc: np.ndarray) -> bool:
         p = self.params
@@ -158,8 +160,9 @@ class LoopClosingBackend(KeyframeGraph):
                 res = register("pso-icp", source, target, self.registration, T_init=T_init, seed=kf.key)
                 check = self._verify(source, target, res.T_target_source)
             if res.converged and self._passes(check):  # refine at the stored resolution before use
-                fine = register("icp", source, target, self._fine, T_init=res.T_target_source)
-                fine_check = self._verify(source, target, fine.T_target_source)
+                dense = self._submap(cand, dense=True)
+                fine = register("icp", source, dense, self._fine, T_init=res.T_target_source)
+                fine_check = self._verify(source, dense, fine.T_target_source)
                 if fine.converged and fine_check.fitness >= check.fitness:
                     res, check = fine, fine_check
             T_c_k = res.T_target_source
