@@ -55,7 +55,8 @@ class BackendParams:
     loop_radius_per_m: float = 0.02  # m of extra radius per m travelled since the candidate
     loop_max_rot_deg: float = 5.0  # a loop may correct the estimate's rotation by this much ...
     loop_rot_per_m_deg: float = 0.02  # ... plus this per metre travelled since the candidate
-    loop_sc_max_distance: float = 0.15  # Scan Context distance of a candidate
+    loop_sc_max_distance: float = 0.15  # Scan Context distance of a candidate ...
+    loop_sc_ratio: float = 0.8  # ... at most this fraction of the next-best other place's (distinctive)
     loop_verify_distance: float = 0.3  # m, correspondence distance of the geometric check ...
     loop_min_fitness: float = 0.5  # ... the fraction of keyframe points within it ...
     loop_max_rmse: float = 0.2  # m ... and their RMS distance
@@ -121,9 +122,12 @@ class LoopClosingBackend(KeyframeGraph):
         for i in np.argsort(dist)[:2]:
             if dist[i] <= radius[i]:
                 out[cands[i].key] = (se3.relative(self.graph.pose(cands[i].key), T_cur), "proximity")
-        for key, d, yaw in self.scan_db.query(desc, exclude_recent=p.loop_min_separation, top_k=5,
-                                              max_distance=p.loop_sc_max_distance)[:1]:
-            if key not in out:
+        found = self.scan_db.query(desc, exclude_recent=p.loop_min_separation, top_k=5, max_distance=1.0)
+        if found and found[0][1] <= p.loop_sc_max_distance:
+            key, d, yaw = found[0]
+            # a place must be distinctive: the best other place (beyond the submap) clearly worse
+            others = [o for o in found[1:] if abs(o[0] - key) > p.loop_submap_half]
+            if key not in out and not (others and d > p.loop_sc_ratio * others[0][1]):
                 out[key] = (se3.from_yaw(yaw), "scan-context")
         return [(k, T, src) for k, (T, src) in out.items()]
 
