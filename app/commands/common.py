@@ -9,6 +9,32 @@ from app.config import FlockmapConfig, load_config
 from app.datasets.registry import FORMATS
 
 
+def int_at_least(minimum: int):
+    """An argparse ``type``: an integer >= ``minimum``, else a one-line usage error."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
+        return value
+
+    return parse
+
+
+def positive_float(text: str) -> float:
+    """An argparse ``type``: a number > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
+    return value
+
+
 def add_dataset_args(p: argparse.ArgumentParser, data: bool = True) -> None:
     if data:
         p.add_argument("data", metavar="DATA", type=Path, help="dataset folder")

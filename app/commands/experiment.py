@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from app.commands.common import int_at_least
+
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser("experiment", help="reproduce the paper's experiments (fig3, adaptive-noise, imu-fusion)",
@@ -23,7 +25,7 @@ def add_parser(subparsers) -> None:
         ad.add_argument("--out", type=Path, required=True, metavar="DIR")
         ad.add_argument("--config", type=Path, help="YAML merged over the defaults")
         ad.add_argument("--format", default=None, help="dataset format (default: config, auto)")
-        ad.add_argument("--frames", type=int, default=None, help="stop after this many frames")
+        ad.add_argument("--frames", type=int_at_least(1), default=None, help="stop after this many frames")
         ad.set_defaults(func=run_ablation_command)
 
 

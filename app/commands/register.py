@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from app.commands.common import int_at_least
+
 _METHODS = ["pso", "icp", "pso-icp", "ransac", "fgr"]
 
 _EPILOG = """\
@@ -45,7 +47,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--method", choices=_METHODS, default="pso-icp", help="registration method (default: pso-icp)")
     p.add_argument("--init", type=Path, default=None, metavar="T.txt",
                    help="initial guess T_target_source, a 4x4 text matrix (default: identity)")
-    p.add_argument("--seed", type=_seed, default=0,
+    p.add_argument("--seed", type=int_at_least(0), default=0,
                    help="random seed (swarm, sampling, Open3D's RANSAC/FGR), >= 0 (default: 0)")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="results folder (created if needed)")
     p.set_defaults(func=run)
@@ -65,15 +67,6 @@ def run(args: argparse.Namespace) -> int:
               f"{args.out / 'T_target_source.txt'} must not be trusted", file=sys.stderr)
     return 0
 
-
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
-    return value
 
 
 def _fmt(x: float | None) -> str:

@@ -10,30 +10,15 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from app.commands.common import int_at_least, positive_float
 from app.config import load_config
 from app.simulator.outdir import SimulationError
 
 _RGBD_ONLY = ("duration", "width", "height")
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
 
 
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
-    return value
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -50,11 +35,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--repetitive", action="store_true", default=None,
                    help="lidar: identical blocks and street furniture on a regular grid (config: simulator.repetitive)")
     p.add_argument("--config", type=Path, help="YAML merged over the defaults")
-    p.add_argument("--frames", type=_positive_int, help="stop after this many frames (short runs, tests)")
-    p.add_argument("--duration", type=_positive_float, metavar="S",
+    p.add_argument("--frames", type=int_at_least(1), help="stop after this many frames (short runs, tests)")
+    p.add_argument("--duration", type=positive_float, metavar="S",
                    help="rgbd: seconds to simulate (config: simulator.rgbd.duration_s; default: the whole loop)")
-    p.add_argument("--width", type=_positive_int, help="rgbd: image width; the intrinsics scale with it")
-    p.add_argument("--height", type=_positive_int, help="rgbd: image height; the intrinsics scale with it")
+    p.add_argument("--width", type=int_at_least(1), help="rgbd: image width; the intrinsics scale with it")
+    p.add_argument("--height", type=int_at_least(1), help="rgbd: image height; the intrinsics scale with it")
     p.add_argument("--out", type=Path, required=True, help="output folder (new, empty or a previous simulation)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
