@@ -10,6 +10,7 @@ import numpy as np
 from app.baseline_kiss import run_kiss_icp
 from app.config import FlockmapConfig
 from app.datasets.registry import open_dataset
+from app.errors import EvaluationError
 from app.evaluation import evaluate
 from app.io_utils import atomic_path, atomic_write_json, atomic_write_text
 from app.outputs import evaluate_against_gt, write_run
@@ -55,7 +56,7 @@ def compare(data: str | Path, cfg: FlockmapConfig, out_dir: str | Path, progress
     write_tum(out_dir / "kiss_icp_tum.txt", kiss_traj)
     gt = result.gt
     if gt is None and ref_traj is not None:
-        gt = ref_traj
+        gt = _reference_for(ref_traj, result, reference)
     systems = {
         "flockmap": _system_entry(result.trajectory, result.runtime_s, gt, cfg),
         "kiss-icp": _system_entry(kiss_traj, kiss_busy, gt, cfg),
@@ -85,6 +86,18 @@ def compare(data: str | Path, cfg: FlockmapConfig, out_dir: str | Path, progress
     plot_trajectories(out_dir / "trajectories.png", {"flockmap": result.trajectory, "kiss-icp": kiss_traj}, gt,
                       cfg.evaluation.max_time_diff)
     return summary
+
+
+def _reference_for(ref: Trajectory, result, path) -> Trajectory:
+    """An untimed reference (a Redwood ``.log``: pose k is frame k) on a frame-indexed run: the
+    reference's poses of the frames that ran, at the run's timestamps, so skipped frames cannot
+    shift the pairing. Anything else is associated as it is."""
+    ids = getattr(result, "frame_indices", None)
+    if ref.timestamps is not None or ids is None or not getattr(result, "frame_indexed", False):
+        return ref
+    if len(ids) and (ids.min() < 0 or ids.max() >= len(ref)):
+        raise EvaluationError(f"{path}: has {len(ref)} poses, but the run reached frame {int(ids.max())}")
+    return Trajectory(ref.poses[ids], result.trajectory.timestamps)
 
 
 def _fmt(x, spec: str) -> str:

@@ -158,3 +158,20 @@ def test_tune_refuses_data_with_neither_ground_truth_nor_imu(shared_data, tmp_pa
     assert main(["tune", str(root), "--out", str(tmp_path), "--no-progress"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no ground truth and no IMU" in err[0]
+
+
+def test_an_untimed_reference_is_paired_by_frame_index():
+    from types import SimpleNamespace
+
+    from app.compare import _reference_for
+    from app.errors import EvaluationError
+    from app.trajectory_io import Trajectory
+
+    ref = Trajectory(np.stack([se3.from_yaw(0.1 * k, [k, k * k / 10, 0.0]) for k in range(10)]))  # pose k = frame k
+    ran = SimpleNamespace(frame_indexed=True, frame_indices=np.array([0, 1, 2, 5, 6]),  # frames 3, 4 skipped
+                          trajectory=Trajectory(ref.poses[[0, 1, 2, 5, 6]], np.array([0.0, 1, 2, 5, 6]) / 30))
+    paired = _reference_for(ref, ran, "ref.log")
+    np.testing.assert_array_equal(paired.poses[:, 0, 3], [0, 1, 2, 5, 6])
+    assert evaluate(paired, ran.trajectory).ate.rmse < 1e-9
+    with pytest.raises(EvaluationError):
+        _reference_for(Trajectory(ref.poses[:4]), ran, "short.log")
