@@ -94,23 +94,24 @@ def _imu_period(info: DatasetInfo) -> float:
     return float(np.median(np.diff(info.imu.t))) if info.has_imu and len(info.imu) > 1 else 0.005
 
 
-def _initialize(ekf: PoseEkf, info: DatasetInfo, t0: float, use_imu: bool) -> None:
+def _initialize(ekf: PoseEkf, info: DatasetInfo, t0: float, use_imu: bool) -> bool:
     """World frame: gravity-aligned at the first IMU pose (with an IMU), else the first sensor pose.
 
     The alignment looks at the IMU samples of the first half second, as a filter waiting for a
-    static start would.
+    static start would. True when the world frame is gravity-aligned.
     """
     if not use_imu:  # the filter's body is the sensor itself
         ekf.initialize(t0, np.eye(4), sigma_v=5.0)
-        return
+        return False
     window = info.imu.between(t0 - 0.5, t0 + 0.5)
     aligned = static_alignment(window)
     if aligned is None:
         log.info("first IMU samples are not static: assuming a level start, unknown velocity")
         ekf.initialize(t0, np.eye(4), sigma_v=5.0)
-    else:
-        R_world_imu, bg = aligned
-        ekf.initialize(t0, se3.make_T(R_world_imu), v_world=np.zeros(3), bg=bg, sigma_v=0.05, sigma_bg=0.002)
+        return False
+    R_world_imu, bg = aligned
+    ekf.initialize(t0, se3.make_T(R_world_imu), v_world=np.zeros(3), bg=bg, sigma_v=0.05, sigma_bg=0.002)
+    return True
 
 
 def _rebuild_map(cfg: FlockmapConfig, backend: LoopClosingBackend) -> VoxelMap:

@@ -69,7 +69,7 @@ class RgbdRunResult(Throughput):
     tsdf: TsdfMap
     frame_indices: np.ndarray  # the dataset's frame index of each pose (for the Redwood .log)
     frame_indexed: bool  # the dataset is frame-indexed (ICL): a Redwood trajectory.log is written
-    gravity_aligned: bool  # the world's z is up (the EKF aligned it with gravity); else the first camera's
+    gravity_aligned: bool  # the world's z is up (the EKF aligned it with gravity from a static start)
     odometry: Trajectory | None = None  # the front end's poses, when the back end re-anchored them
     backend: RgbdLoopBackend | None = None
 
@@ -113,13 +113,14 @@ def run_rgbd(dataset: Dataset, cfg: FlockmapConfig, progress: bool = True, desc:
     stats = RgbdStats()
     stamps, poses, gt, indices = [], [], [], []
     busy = 0.0
+    gravity_aligned = False
     n = len(dataset) if max_frames is None else min(len(dataset), max_frames)
     for frame in tqdm(islice(dataset, n), total=n, desc=desc, unit="frame", disable=not progress, leave=False):
         t_start = time.perf_counter()
         prior = None
         if ekf is not None:
             if not poses:
-                _initialize(ekf, info, frame.timestamp, use_imu)
+                gravity_aligned = _initialize(ekf, info, frame.timestamp, use_imu)
                 vo.reset(ekf.T_world_imu @ T_imu_cam)
             else:
                 pred = ekf.predict(frame.imu, frame.timestamp, max_imu_gap=max_gap)
@@ -162,7 +163,7 @@ def run_rgbd(dataset: Dataset, cfg: FlockmapConfig, progress: bool = True, desc:
         backend.mark_map_rebuilt()
         busy += time.perf_counter() - t_start
     return RgbdRunResult(traj, gt_traj, busy, stats, tsdf, np.array(indices), bool(info.frame_indexed),
-                         ekf is not None, odometry, backend)
+                         gravity_aligned, odometry, backend)
 
 
 def _add_keyframe(frame_pos: int, frame, T_world_cam: np.ndarray, backend: RgbdLoopBackend | None,

@@ -58,6 +58,11 @@ def test_imu_fusion_suppresses_jitter(runs):
     assert fused.rpe_trans_rmse < 0.7 * vo.rpe_trans_rmse, (fused.rpe_trans_rmse, vo.rpe_trans_rmse)
     assert fused.ate.rmse < 0.01
     assert runs[True].gravity_aligned and not runs[False].gravity_aligned
+    # gravity-aligned means the estimate's world z is the simulator's (z up): after a yaw-and-shift
+    # alignment alone, the poses agree
+    res = runs[True]
+    R = evaluate(res.gt, res.trajectory).T_ref_est[:3, :3]
+    assert abs(R[2, 2]) > np.cos(np.radians(1.0)), R  # the alignment needs no tilt
 
 
 def test_mesh_lies_on_the_world_mesh(runs, sim_rgbd):
