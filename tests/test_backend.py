@@ -1,4 +1,5 @@
-"""The loop-closing back end (work in progress, off by default): loops it accepts are true ones."""
+"""The loop-closing back end (on by default): loops it accepts are true ones, wrong ones are rejected,
+loops correct drift, and the map knows when it is stale."""
 
 from __future__ import annotations
 
