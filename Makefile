@@ -67,7 +67,7 @@ bench: install
 	$(VENV)/bin/flockmap experiment imu-fusion results/bench/rgbd --out results/bench/imu_fusion_rgbd
 	@if [ -d $(ICL) ]; then \
 	  $(VENV)/bin/flockmap compare $(ICL) --reference $(ICL)/estimated_open3d/test_scene/trajectory.log --out results/bench/icl; \
-	  $(PY) -m app.bench_rgbd --data $(ICL) --out results/bench/rgbd_odometry; \
+	  $(VENV)/bin/flockmap bench rgbd --data $(ICL) --out results/bench/rgbd_odometry; \
 	else echo "skipping ICL-NUIM: $(ICL) not found"; fi
 
 clean:

@@ -12,7 +12,7 @@ import importlib
 import logging
 import sys
 
-from registration.errors import FlockmapError
+from flockmap.errors import FlockmapError
 
 COMMANDS = ["simulate", "inspect", "run", "compare", "evaluate", "render", "register", "demo", "experiment", "bench", "tune"]
 
@@ -27,7 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMANDS:
-        importlib.import_module(f"app.commands.{name}").add_parser(sub)
+        importlib.import_module(f"flockmap.commands.{name}").add_parser(sub)
     return parser
 
 

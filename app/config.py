@@ -17,15 +17,15 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, ValidationError, create_model, model_validator
 
-from app.errors import ConfigError
-from app.io_utils import atomic_write_text
-from mapping.backend import BackendParams
-from mapping.rgbd_backend import RgbdBackendParams
-from mapping.tsdf import TsdfParams
-from registration.camera import CameraIntrinsics
-from registration.errors import FlockmapError
-from registration.odometry import OdometryParams
-from registration.visual_odometry import VoParams
+from flockmap.errors import ConfigError
+from flockmap.io.atomic import atomic_write_text
+from flockmap.mapping.backend import BackendParams
+from flockmap.mapping.rgbd_backend import RgbdBackendParams
+from flockmap.mapping.tsdf import TsdfParams
+from flockmap.geometry.camera import CameraIntrinsics
+from flockmap.errors import FlockmapError
+from flockmap.registration.odometry import OdometryParams
+from flockmap.registration.visual_odometry import VoParams
 
 
 class _Strict(BaseModel):
@@ -72,7 +72,7 @@ def _fields_of(dataclass_type, exclude: tuple[str, ...] = ()) -> type[_Strict]:
 
 
 class OdometryConfig(_fields_of(OdometryParams, exclude=("min_range", "max_range"))):
-    """``registration.odometry.OdometryParams`` less the range crop (``preprocess``)."""
+    """``flockmap.registration.odometry.OdometryParams`` less the range crop (``preprocess``)."""
 
     @model_validator(mode="after")
     def _checks(self):
@@ -125,7 +125,7 @@ class MapConfig(_Strict):
 
 
 class BackendConfig(_fields_of(BackendParams)):
-    """``mapping.backend.BackendParams`` (every field) plus the on/off switch."""
+    """``flockmap.mapping.backend.BackendParams`` (every field) plus the on/off switch."""
 
     enabled: bool
     loop_kernel: Literal["cauchy", "huber"] | None
@@ -175,7 +175,7 @@ class SimImuConfig(_Strict):
 
 
 class SimRgbdConfig(_fields_of(CameraIntrinsics)):
-    """The camera's ``registration.camera.CameraIntrinsics`` (every field), its rate, noise and motion."""
+    """The camera's ``flockmap.geometry.camera.CameraIntrinsics`` (every field), its rate, noise and motion."""
 
     rate_hz: float
     duration_s: float | None
@@ -243,15 +243,15 @@ def _checked_by(dataclass_type):
 
 
 class VoConfig(_checked_by(VoParams)):
-    """``registration.visual_odometry.VoParams``: ORB, matching, PnP, refinement, keyframes, fallback."""
+    """``flockmap.registration.visual_odometry.VoParams``: ORB, matching, PnP, refinement, keyframes, fallback."""
 
 
 class TsdfConfig(_checked_by(TsdfParams)):
-    """``mapping.tsdf.TsdfParams``."""
+    """``flockmap.mapping.tsdf.TsdfParams``."""
 
 
 class RgbdBackendConfig(_checked_by(RgbdBackendParams)):
-    """``mapping.rgbd_backend.RgbdBackendParams`` plus the on/off switch."""
+    """``flockmap.mapping.rgbd_backend.RgbdBackendParams`` plus the on/off switch."""
 
     enabled: bool
     loop_kernel: Literal["cauchy", "huber"] | None
@@ -295,7 +295,7 @@ class FlockmapConfig(_Strict):
 
 
 def default_config_dict() -> dict[str, Any]:
-    text = resources.files("assets").joinpath("default.yaml").read_text()
+    text = resources.files("flockmap.assets").joinpath("default.yaml").read_text()
     return yaml.safe_load(text)
 
 

@@ -1,6 +1,15 @@
-"""Errors raised by the application layer (datasets, config, CLI input)."""
+"""The root of every expected, user-facing flockmap error, and the errors of the top package.
 
-from registration.errors import FlockmapError
+Every error a user can cause (bad files, bad config, a failed registration) derives from
+:class:`FlockmapError`; the CLI prints it as one line and exits 1. Anything else is a bug: the CLI
+says "internal error" and ``-v`` shows its traceback. Each library package adds its own
+subclasses (``flockmap.registration.errors``, ``flockmap.fusion.errors``, ``flockmap.mapping.errors``).
+This module imports nothing, so every package can stand on it.
+"""
+
+
+class FlockmapError(Exception):
+    """Root of every expected, user-facing error."""
 
 
 class ConfigError(FlockmapError):
@@ -9,6 +18,10 @@ class ConfigError(FlockmapError):
 
 class DatasetError(FlockmapError):
     """A dataset folder or one of its files is missing, malformed or inconsistent."""
+
+
+class CloudFileError(FlockmapError):
+    """A point-cloud file is missing, unreadable, empty or holds non-finite values."""
 
 
 class TrajectoryFileError(FlockmapError):

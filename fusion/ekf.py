@@ -25,10 +25,10 @@ from filterpy.kalman import predict as kf_predict
 from filterpy.kalman import update as kf_update
 from scipy.stats import chi2
 
-from fusion.adaptive import WindowedNoiseAdapter
-from fusion.errors import FusionError
-from fusion.imu import GRAVITY_M_S2, ImuNoise, ImuSamples
-from registration import se3
+from flockmap.fusion.adaptive import WindowedNoiseAdapter
+from flockmap.fusion.errors import FusionError
+from flockmap.fusion.imu import GRAVITY_M_S2, ImuNoise, ImuSamples
+from flockmap.geometry import se3
 
 log = logging.getLogger(__name__)
 

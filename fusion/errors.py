@@ -1,4 +1,4 @@
-from registration.errors import FlockmapError
+from flockmap.errors import FlockmapError
 
 
 class FusionError(FlockmapError):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from registration import se3
+from flockmap.geometry import se3
 
 
 def pose_measurement_covariance(
@@ -20,7 +20,7 @@ def pose_measurement_covariance(
     """6x6 covariance over the filter's pose error ``[dp (world), dtheta (imu)]``.
 
     ``information`` is over a right perturbation ``[phi, rho]`` of ``T_world_sensor`` in the
-    sensor frame (see ``registration.information``). Its covariance ``rmse^2 * inv(information)``
+    sensor frame (see ``flockmap.registration.information``). Its covariance ``rmse^2 * inv(information)``
     is carried to the IMU frame by the adjoint of ``T_imu_sensor``, then a floor is added: ICP
     errors are correlated and biased, so the raw estimate is far too confident on its own.
     """

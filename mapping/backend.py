@@ -6,7 +6,7 @@ whose uncertainty grows with the distance travelled. Loop candidates come from t
 
 * proximity on the current estimate: earlier keyframes within ``loop_radius`` plus
   ``loop_radius_per_m`` per metre travelled since them (drift grows with distance);
-* Scan Context (``mapping.scan_context``), which finds a revisit after drift of metres.
+* Scan Context (``flockmap.mapping.scan_context``), which finds a revisit after drift of metres.
 
 A candidate is verified by registering the keyframe's scan onto a submap around the candidate
 (its neighbouring keyframes, in the candidate's frame) with ``register("pso-icp", ...)``, started
@@ -29,12 +29,12 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
-from mapping.keyframe_graph import Keyframe, KeyframeGraph
-from mapping.keyframes import KeyframeSelector
-from mapping.scan_context import ScanContextDatabase, scan_context
-from registration import se3
-from registration.registrars import RegistrationParams, register
-from registration.voxel import downsample, to_o3d
+from flockmap.mapping.keyframe_graph import Keyframe, KeyframeGraph
+from flockmap.mapping.keyframes import KeyframeSelector
+from flockmap.mapping.scan_context import ScanContextDatabase, scan_context
+from flockmap.geometry import se3
+from flockmap.registration.registrars import RegistrationParams, register
+from flockmap.registration.voxel import downsample, to_o3d
 
 log = logging.getLogger(__name__)
 

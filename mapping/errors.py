@@ -1,6 +1,6 @@
-"""The mapping package's own errors (rooted at :class:`registration.errors.FlockmapError`)."""
+"""The mapping package's own errors (rooted at :class:`flockmap.registration.errors.FlockmapError`)."""
 
-from registration.errors import FlockmapError
+from flockmap.errors import FlockmapError
 
 
 class PoseGraphError(FlockmapError):

@@ -3,7 +3,7 @@
 Each keyframe is a ``Pose3`` node tied to the previous one by an odometry edge: the front end's
 relative motion ``T_prev_cur``, with a sigma that grows with the square root of the distance
 travelled from a floor. The first keyframe is the prior. Loop edges come from the subclasses
-(:mod:`mapping.backend` for LiDAR, :mod:`mapping.rgbd_backend` for RGB-D); :meth:`add_loop`
+(:mod:`flockmap.mapping.backend` for LiDAR, :mod:`flockmap.mapping.rgbd_backend` for RGB-D); :meth:`add_loop`
 adds one with its robust kernel and optimises (Levenberg-Marquardt) right away.
 
 Every frame's optimised pose is its keyframe's optimised pose times the front end's motion since
@@ -19,8 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from mapping.pose_graph import PoseGraph
-from registration import se3
+from flockmap.mapping.pose_graph import PoseGraph
+from flockmap.geometry import se3
 
 
 @dataclass
@@ -45,7 +45,7 @@ class BackendStats:
 class KeyframeGraph:
     """``params`` needs ``odom_sigma_trans_per_m``, ``odom_sigma_rot_deg_per_m``,
     ``odom_sigma_trans_floor``, ``odom_sigma_rot_floor_deg``, ``loop_kernel``, ``loop_kernel_scale``
-    and ``map_rebuild_distance`` (see ``mapping.backend.BackendParams``)."""
+    and ``map_rebuild_distance`` (see ``flockmap.mapping.backend.BackendParams``)."""
 
     def __init__(self, params):
         self.params = params

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from registration import se3
-from registration.voxel import voxel_keys
+from flockmap.geometry import se3
+from flockmap.registration.voxel import voxel_keys
 
 
 class KeyframeSelector:

@@ -13,9 +13,9 @@ perturbation. For an edge with measurement ``T_i_j`` and information ``L``::
 with ``Exp = gtsam.Pose3.Expmap``; this is exactly the error of ``BetweenFactorPose3``,
 ``Logmap(inv(T_i_j) @ inv(T_world_i) @ T_world_j)``, and ``marginal_covariance(k)`` is over
 ``T_world_k @ Exp(xi)`` (the keyframe's own axes). It is also the convention that
-``RegistrationResult.information`` documents and that ``registration.information
+``RegistrationResult.information`` documents and that ``flockmap.registration.information
 .point_to_plane_information`` computes, so those matrices go to :meth:`PoseGraph.add_loop`
-as they are (divided by the point noise variance, see below). ``registration.registrars``
+as they are (divided by the point noise variance, see below). ``flockmap.registration.registrars``
 already applies the conversion below to Open3D's matrix before it builds a result: do not
 convert a ``RegistrationResult.information`` a second time.
 
@@ -35,8 +35,8 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from mapping.errors import PoseGraphError
-from registration import se3
+from flockmap.mapping.errors import PoseGraphError
+from flockmap.geometry import se3
 
 KERNELS = ("cauchy", "huber", None)
 METHODS = ("lm", "isam2")

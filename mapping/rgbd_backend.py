@@ -1,7 +1,7 @@
 """The RGB-D back end: ORB place recognition over keyframes, PnP + ICP verification, one pose graph.
 
 The visual odometry decides the keyframes; each joins the shared keyframe graph
-(:mod:`mapping.keyframe_graph`) with its depth cloud (camera frame, downsampled) and its place
+(:mod:`flockmap.mapping.keyframe_graph`) with its depth cloud (camera frame, downsampled) and its place
 descriptor: the ORB keypoints and descriptors of its colour image with the 3-D point under each.
 
 Place recognition is keyframe descriptor matching: the new keyframe's descriptors are matched
@@ -11,7 +11,7 @@ with the most matches (at least ``min_matches``) are verified in order of that c
 1. PnP RANSAC of the candidate's 3-D points onto the new keyframe's pixels gives
    ``T_candidate_current`` (at least ``min_inliers`` inliers and ``min_inlier_ratio`` of the
    matches);
-2. a point-to-plane ICP of the two depth clouds refines it (Open3D, via ``registration.registrars``);
+2. a point-to-plane ICP of the two depth clouds refines it (Open3D, via ``flockmap.registration.registrars``);
 3. a geometric check at ``verify_distance`` (fitness and RMSE), and a bound on how far the loop
    would move the current estimate (``max_correction_m`` plus ``correction_per_m`` per metre
    travelled since the candidate, and ``max_correction_deg``).
@@ -30,14 +30,14 @@ import cv2
 import numpy as np
 import open3d as o3d
 
-from mapping.errors import MappingError
-from mapping.keyframe_graph import Keyframe, KeyframeGraph
-from registration import se3
-from registration.camera import CameraIntrinsics
-from registration.errors import FlockmapError
-from registration.orb_features import Features, OrbDetector, match
-from registration.registrars import RegistrationParams, diagonal, register
-from registration.voxel import downsample, to_o3d
+from flockmap.mapping.errors import MappingError
+from flockmap.mapping.keyframe_graph import Keyframe, KeyframeGraph
+from flockmap.geometry import se3
+from flockmap.geometry.camera import CameraIntrinsics
+from flockmap.errors import FlockmapError
+from flockmap.registration.orb_features import Features, OrbDetector, match
+from flockmap.registration.registrars import RegistrationParams, diagonal, register
+from flockmap.registration.voxel import downsample, to_o3d
 
 log = logging.getLogger(__name__)
 

@@ -12,7 +12,7 @@ look alike).
 Conventions
 -----------
 * Sector ``j`` covers azimuth ``[j, j + 1) * 2 pi / num_sectors`` measured from the sensor's
-  +x axis counter-clockwise (towards +y), like :mod:`app.simulator.lidar`.
+  +x axis counter-clockwise (towards +y), like :mod:`flockmap.simulator.lidar`.
 * A yaw of the sensor moves every column of the descriptor circularly. :func:`distance`
   ``(desc_a, desc_b)`` returns the shift ``s`` with ``desc_a ~= np.roll(desc_b, s, axis=1)``,
   and ``yaw_from_shift(s, num_sectors)`` is then the yaw of ``T_a_b`` (the rotation that maps
@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from registration.errors import FlockmapError
+from flockmap.errors import FlockmapError
 
 __all__ = [
     "ScanContextError",

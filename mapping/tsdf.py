@@ -42,10 +42,10 @@ from typing import Hashable, Mapping
 
 import numpy as np
 
-from registration import se3
-from registration.atomic import atomic_path
-from registration.camera import CameraIntrinsics
-from registration.errors import FlockmapError
+from flockmap.geometry import se3
+from flockmap.io.atomic import atomic_path
+from flockmap.geometry.camera import CameraIntrinsics
+from flockmap.errors import FlockmapError
 
 log = logging.getLogger(__name__)
 

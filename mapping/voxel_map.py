@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from registration.cloud_io import write_points_ply
-from registration.voxel import VoxelSet
+from flockmap.io.clouds import write_points_ply
+from flockmap.registration.voxel import VoxelSet
 
 
 class VoxelMap:

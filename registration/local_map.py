@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 
-from registration.voxel import VoxelSet
+from flockmap.registration.voxel import VoxelSet
 
 
 class LocalMap:

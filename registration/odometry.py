@@ -16,13 +16,13 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
-from registration import se3
-from registration.information import point_to_plane_information
-from registration.local_map import LocalMap
-from registration.normals import knn_normals
-from registration.result import RegistrationResult
-from registration.threshold import AdaptiveThreshold
-from registration.voxel import crop_range, downsample, to_o3d
+from flockmap.geometry import se3
+from flockmap.registration.information import point_to_plane_information
+from flockmap.registration.local_map import LocalMap
+from flockmap.registration.normals import knn_normals
+from flockmap.registration.result import RegistrationResult
+from flockmap.registration.threshold import AdaptiveThreshold
+from flockmap.registration.voxel import crop_range, downsample, to_o3d
 
 reg = o3d.pipelines.registration
 

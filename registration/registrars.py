@@ -13,12 +13,12 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import open3d as o3d
 
-from registration import se3
-from registration.errors import RegistrationError
-from registration.result import RegistrationResult
-from registration.rigid_objective import DistanceField, RigidObjective
-from registration.swarm import SwarmParams, minimize
-from registration.voxel import to_o3d
+from flockmap.geometry import se3
+from flockmap.registration.errors import RegistrationError
+from flockmap.registration.result import RegistrationResult
+from flockmap.registration.rigid_objective import DistanceField, RigidObjective
+from flockmap.registration.swarm import SwarmParams, minimize
+from flockmap.registration.voxel import to_o3d
 
 reg = o3d.pipelines.registration
 METHODS = ("icp", "pso", "pso-icp", "ransac", "fgr")

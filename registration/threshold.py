@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from registration import se3
+from flockmap.geometry import se3
 
 
 class AdaptiveThreshold:

@@ -8,7 +8,7 @@ One call per frame::
 Per frame:
 
 1. ORB keypoints and descriptors on the grey image (``nfeatures``, ``fast_threshold``; optionally
-   bucketed on a grid), see :mod:`registration.orb_features`.
+   bucketed on a grid), see :mod:`flockmap.registration.orb_features`.
 2. Matching against the current **keyframe** (not the previous frame): Hamming distance with
    Lowe's ratio test, guided by the predicted pose when ``guided_radius_px > 0`` (the keyframe's
    3-D points projected with the prediction: the caller's ``T_world_camera_prior``, e.g. an EKF
@@ -19,7 +19,7 @@ Per frame:
    the PnP inliers' reprojection errors *and* projective point-to-plane residuals of the
    current depth against the keyframe's vertex/normal maps (KinectFusion-style association),
    each whitened by its robust scale. The alternatives measured against it in
-   ``app.bench_rgbd --refinements``: ``"icp"`` (the point-to-plane term alone), ``"pnp-lm"``
+   ``flockmap.bench.rgbd --refinements``: ``"icp"`` (the point-to-plane term alone), ``"pnp-lm"``
    (``cv2.solvePnPRefineLM`` on the inliers), ``"none"`` (the RANSAC pose), ``"o3d-rgbd"``
    (Open3D's hybrid RGB-D odometry from the PnP pose) and ``"o3d-icp"`` (Open3D's point-to-plane
    ICP from the PnP pose).
@@ -39,11 +39,11 @@ Per frame:
 ``VoResult.information`` is the 6x6 information (inverse covariance, in m and rad) of the
 measurement ``T_keyframe_camera`` over a RIGHT perturbation ``[rotation, translation]``
 (``T_keyframe_camera @ exp(xi)``, gtsam's ``Pose3`` convention, as in
-:mod:`registration.result`): the Gauss-Newton Hessian of the whitened residuals at the answer,
+:mod:`flockmap.registration.result`): the Gauss-Newton Hessian of the whitened residuals at the answer,
 divided by ``information_scale``. The raw Hessian treats thousands of depth residuals as
 independent; against Open3D's estimate of ICL-NUIM it was ~300x too confident (part of that is
 the reference's own error), hence the default scale of 100. ``inv(information)`` is the
-covariance directly (``VoResult.covariance``); ``fusion.measurement.pose_measurement_covariance``
+covariance directly (``VoResult.covariance``); ``flockmap.fusion.measurement.pose_measurement_covariance``
 takes it with ``rmse=1``. For ``"relocalized"`` it is the ICP's information of ``T_world_camera``
 itself (an absolute measurement, Open3D's left-perturbation matrix moved to the right one with
 the adjoint, whitened by the ICP RMSE); for ``"init"`` and ``"lost"`` it is zero.
@@ -59,11 +59,11 @@ import cv2
 import numpy as np
 import open3d as o3d
 
-from registration import se3
-from registration.camera import CameraIntrinsics
-from registration.errors import FlockmapError
-from registration.orb_features import Features, OrbDetector, match
-from registration.registrars import RegistrationParams, diagonal, register
+from flockmap.geometry import se3
+from flockmap.geometry.camera import CameraIntrinsics
+from flockmap.errors import FlockmapError
+from flockmap.registration.orb_features import Features, OrbDetector, match
+from flockmap.registration.registrars import RegistrationParams, diagonal, register
 
 METHODS = ("init", "orb-pnp", "rgbd-fallback", "relocalized", "lost")
 REFINEMENTS = ("joint", "icp", "pnp-lm", "none", "o3d-rgbd", "o3d-icp")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 
-from registration.errors import RegistrationError
+from flockmap.registration.errors import RegistrationError
 
 _OFFSET = 1 << 20  # +-1M voxels per axis
 

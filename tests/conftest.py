@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from app.data_paths import shared_data_root
+from flockmap.datasets.paths import shared_data_root
 
 
 @pytest.fixture(scope="session")

@@ -6,12 +6,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.config import load_config
-from app.datasets.registry import open_dataset
-from app.evaluation import evaluate
-from app.pipeline import run_lidar
-from app.simulator import simulate
-from registration import se3
+from flockmap.config import load_config
+from flockmap.datasets.registry import open_dataset
+from flockmap.evaluation.metrics import evaluate
+from flockmap.mappers.lidar import run_lidar
+from flockmap.simulator import simulate
+from flockmap.geometry import se3
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +32,7 @@ def test_accepted_loops_agree_with_ground_truth(full_tour):
         trans, rot = se3.pose_error(T_true, T_i_j)
         assert trans < 0.5 and rot < 2.0, (i, j, trans, rot)  # no false loop
     assert backend.stats.loops_rejected >= 1  # the repetitive street grid offers wrong candidates
-    from app.outputs import loop_audit
+    from flockmap.export.results import loop_audit
 
     audit = loop_audit(result)  # what report.json says: the same judgement
     assert audit["false"] == 0 and len(audit["pairs"]) == backend.stats.loops_accepted
@@ -44,7 +44,7 @@ def test_accepted_loops_agree_with_ground_truth(full_tour):
 
 
 def test_reanchoring_without_loops_reproduces_odometry():
-    from mapping.backend import LoopClosingBackend
+    from flockmap.mapping.backend import LoopClosingBackend
 
     rng = np.random.default_rng(0)
     backend = LoopClosingBackend()
@@ -58,7 +58,7 @@ def test_reanchoring_without_loops_reproduces_odometry():
 
 def test_a_loop_corrects_injected_drift(full_tour):
     """Odometry with a growing yaw error (3 degrees over the tour): the closing loop removes most of it."""
-    from mapping.backend import LoopClosingBackend
+    from flockmap.mapping.backend import LoopClosingBackend
 
     cfg = load_config()
     dataset = open_dataset(full_tour, cfg.dataset)
@@ -84,7 +84,7 @@ def test_a_loop_corrects_injected_drift(full_tour):
 def test_a_wrong_loop_candidate_is_rejected(full_tour, wrong_frame):
     """Odometry claims the robot is back at keyframe 2, but the scan is from another street:
     the proximity candidate is verified and rejected, and the graph keeps no loop edge."""
-    from mapping.backend import LoopClosingBackend
+    from flockmap.mapping.backend import LoopClosingBackend
 
     cfg = load_config()
     frames = {f.index: f for f in open_dataset(full_tour, cfg.dataset) if f.index < 130 or f.index == wrong_frame}
@@ -101,7 +101,7 @@ def test_a_wrong_loop_candidate_is_rejected(full_tour, wrong_frame):
 
 
 def test_keyframes_follow_overlap_as_well_as_distance():
-    from mapping.keyframes import KeyframeSelector
+    from flockmap.mapping.keyframes import KeyframeSelector
 
     rng = np.random.default_rng(3)
     scan_a = rng.uniform(-5, 5, (20000, 3))  # every 1 m voxel of a 10 m cube occupied
@@ -116,8 +116,8 @@ def test_keyframes_follow_overlap_as_well_as_distance():
 
 
 def test_the_map_is_stale_once_a_loop_moves_keyframes_more_than_the_threshold():
-    from mapping.backend import BackendParams
-    from mapping.keyframe_graph import KeyframeGraph
+    from flockmap.mapping.backend import BackendParams
+    from flockmap.mapping.keyframe_graph import KeyframeGraph
 
     graph = KeyframeGraph(BackendParams(map_rebuild_distance=0.2, loop_kernel=None))
     # a square of 40 keyframes whose odometry runs 1 m long on the way back: the loop pulls it in

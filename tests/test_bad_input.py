@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import yaml
 
-import app.cli as cli
+import flockmap.cli as cli
 
 
 @pytest.fixture

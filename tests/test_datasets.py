@@ -9,18 +9,18 @@ import numpy as np
 import pytest
 import yaml
 
-import app.cli as cli
-from app.config import build_config
-from app.datasets import generic as generic_mod
-from app.datasets.generic import GenericDataset, associate
-from app.datasets.imu_csv import load_imu_csv, read_imu_csv
-from app.datasets.kitti import KittiDataset
-from app.datasets.registry import FORMATS, detect_format, open_dataset
-from app.datasets.sim import SimDataset
-from app.errors import DatasetError
-from registration import se3
-from registration.cloud_io import read_points, write_points_ply
-from registration.errors import CloudFileError
+import flockmap.cli as cli
+from flockmap.config import build_config
+from flockmap.datasets import generic as generic_mod
+from flockmap.datasets.generic import GenericDataset, associate
+from flockmap.datasets.imu_csv import load_imu_csv, read_imu_csv
+from flockmap.datasets.kitti import KittiDataset
+from flockmap.datasets.registry import FORMATS, detect_format, open_dataset
+from flockmap.datasets.sim import SimDataset
+from flockmap.errors import DatasetError
+from flockmap.geometry import se3
+from flockmap.io.clouds import read_points, write_points_ply
+from flockmap.errors import CloudFileError
 
 from conftest import require
 

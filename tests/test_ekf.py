@@ -7,9 +7,9 @@ import logging
 import numpy as np
 import pytest
 
-from fusion.ekf import EkfParams, PoseEkf, static_alignment
-from fusion.imu import GRAVITY_M_S2, ImuNoise, ImuSamples
-from registration import se3
+from flockmap.fusion.ekf import EkfParams, PoseEkf, static_alignment
+from flockmap.fusion.imu import GRAVITY_M_S2, ImuNoise, ImuSamples
+from flockmap.geometry import se3
 
 RADIUS, OMEGA, RATE = 10.0, 0.5, 200.0  # a 10 m circle at 0.5 rad/s: 5 m/s
 
@@ -149,7 +149,7 @@ def test_static_alignment_recovers_roll_pitch_and_gyro_bias():
 
 @pytest.mark.parametrize("bad", [np.full((4, 4), np.nan), np.eye(3)])
 def test_update_rejects_malformed_measurements(bad):
-    from fusion.errors import FusionError
+    from flockmap.fusion.errors import FusionError
 
     ekf = make_ekf()
     ekf.initialize(0.0, np.eye(4))
@@ -220,7 +220,7 @@ def test_covariance_step_matches_numerical_jacobian():
 
 def test_adaptive_r_tracks_the_true_measurement_noise():
     """Windowed covariance matching: noise 5x the nominal sigma -> R scaled up by ~25."""
-    from fusion.adaptive import WindowedNoiseAdapter
+    from flockmap.fusion.adaptive import WindowedNoiseAdapter
 
     adapter = WindowedNoiseAdapter(window=60, min_samples=20)
     ekf = PoseEkf(EkfParams(ImuNoise(), 1.0, 3.0, 0.5, 0.9999999, 3), adapter=adapter)

@@ -17,12 +17,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app import cli
-from app.errors import EvaluationError
-from app.evaluation import apply_alignment, associate, evaluate, umeyama_alignment
-from app.trajectory_io import Trajectory, read_trajectory, write_kitti, write_tum
+from flockmap import cli
+from flockmap.errors import EvaluationError
+from flockmap.evaluation.metrics import apply_alignment, associate, evaluate, umeyama_alignment
+from flockmap.io.trajectory import Trajectory, read_trajectory, write_kitti, write_tum
 from conftest import require
-from registration import se3
+from flockmap.geometry import se3
 
 evo_metrics = pytest.importorskip("evo.core.metrics")
 from evo.core import sync as evo_sync  # noqa: E402

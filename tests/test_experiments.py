@@ -7,9 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from app.cli import main
-from app.experiments.fig3 import run_fig3
-from registration.voxel import voxel_keys
+from flockmap.cli import main
+from flockmap.experiments.fig3 import run_fig3
+from flockmap.registration.voxel import voxel_keys
 
 
 @pytest.mark.parametrize("use_data", [True, False])
@@ -56,7 +56,7 @@ def test_bench_rejects_zero_trials(tmp_path, capsys):
 
 
 def test_voxel_keys_refuse_coordinates_that_would_collide():
-    from registration.errors import RegistrationError
+    from flockmap.registration.errors import RegistrationError
 
     assert len(set(voxel_keys(np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]]), 0.5))) == 3
     with pytest.raises(RegistrationError, match="km of the origin"):
@@ -72,8 +72,8 @@ def test_bench_pose_graph_cli(tmp_path, capsys):
 
 
 def test_adaptive_noise_experiment_runs_both_ways_on_the_same_data(tmp_path, capsys):
-    from app.config import load_config
-    from app.simulator import simulate
+    from flockmap.config import load_config
+    from flockmap.simulator import simulate
 
     data = tmp_path / "sim"
     simulate(load_config().simulator, data, max_frames=40, progress=False)
@@ -89,8 +89,8 @@ def test_adaptive_noise_experiment_runs_both_ways_on_the_same_data(tmp_path, cap
 
 
 def test_imu_fusion_experiment_reports_both_runs(tmp_path, capsys):
-    from app.config import load_config
-    from app.simulator import simulate
+    from flockmap.config import load_config
+    from flockmap.simulator import simulate
 
     data = tmp_path / "sim"
     simulate(load_config().simulator, data, max_frames=40, progress=False)

@@ -11,13 +11,13 @@ import numpy as np
 import pytest
 import yaml
 
-from app.cli import main
-from app.config import load_config
-from app.datasets.registry import open_dataset
-from app.pipeline import odometry_params, run_lidar
-from app.simulator import build_scenario, simulate
-from registration import se3
-from registration.odometry import LidarOdometry
+from flockmap.cli import main
+from flockmap.config import load_config
+from flockmap.datasets.registry import open_dataset
+from flockmap.mappers.lidar import odometry_params, run_lidar
+from flockmap.simulator import build_scenario, simulate
+from flockmap.geometry import se3
+from flockmap.registration.odometry import LidarOdometry
 
 FRAMES = 120  # 12 s: the 1 s standstill, the ramp, a straight and a first corner
 
@@ -69,7 +69,7 @@ def test_fused_run_stays_close_to_ground_truth(sim_dir):
     result, _ = _run(sim_dir)
     assert result.frames == FRAMES
     assert result.stats.registration_failures == 0 and result.stats.nis_rejections <= 2
-    from app.evaluation import evaluate
+    from flockmap.evaluation.metrics import evaluate
 
     ev = evaluate(result.gt, result.trajectory)
     assert ev.ate.rmse < 0.05, ev.to_json()
@@ -83,7 +83,7 @@ def test_fused_run_stays_close_to_ground_truth(sim_dir):
 
 def test_without_imu_it_runs_on_constant_velocity(sim_dir):
     result, _ = _run(sim_dir, {"ekf": {"use_imu": False}})
-    from app.evaluation import evaluate
+    from flockmap.evaluation.metrics import evaluate
 
     ev = evaluate(result.gt, result.trajectory)
     assert result.stats.registration_failures == 0
@@ -102,7 +102,7 @@ def test_imu_gaps_are_bridged_and_logged(sim_dir, tmp_path, caplog):
         result, _ = _run(gappy, {"dataset": {"allow_imu_gaps": True}})
     assert result.stats.constant_velocity_predictions >= 1
     assert any("constant-velocity" in r.message for r in caplog.records)
-    from app.evaluation import evaluate
+    from flockmap.evaluation.metrics import evaluate
 
     assert evaluate(result.gt, result.trajectory).ate.rmse < 0.1
 

@@ -8,11 +8,11 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from app.bench_pose_graph import ate_m, bench_pose_graph, information, noisy
-from mapping.errors import PoseGraphError
-from mapping.pose_graph import PoseGraph, PoseGraphParams, open3d_information_to_gtsam
-from registration import se3
-from registration.errors import FlockmapError
+from flockmap.bench.pose_graph import ate_m, bench_pose_graph, information, noisy
+from flockmap.mapping.errors import PoseGraphError
+from flockmap.mapping.pose_graph import PoseGraph, PoseGraphParams, open3d_information_to_gtsam
+from flockmap.geometry import se3
+from flockmap.errors import FlockmapError
 
 SIDE_M, STEP_M = 10.0, 1.0
 ODOM_SIGMA_ROT, ODOM_SIGMA_TRANS, YAW_BIAS = 0.002, 0.02, 0.01  # rad, m, rad per step

@@ -16,13 +16,13 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from app.cli import main
-from app.register_run import OUTPUT_FILES
-from registration import se3
-from registration.cloud_io import read_points, write_points_ply
-from registration.errors import RegistrationError
-from registration.registrars import RegistrationParams, diagonal, register
-from registration.rigid_objective import DistanceField, rotvecs_to_matrices
+from flockmap.cli import main
+from flockmap.experiments.register import OUTPUT_FILES
+from flockmap.geometry import se3
+from flockmap.io.clouds import read_points, write_points_ply
+from flockmap.registration.errors import RegistrationError
+from flockmap.registration.registrars import RegistrationParams, diagonal, register
+from flockmap.registration.rigid_objective import DistanceField, rotvecs_to_matrices
 from conftest import require
 
 BUNNY = Path("registration_pairs/stanford_bunny/bun_zipper_res3.ply")

@@ -13,14 +13,14 @@ import open3d as o3d
 import pytest
 import yaml
 
-import app.cli as cli
-from app.config import build_config
-from app.datasets.icl import IclDataset
-from app.datasets.registry import detect_format, open_dataset
-from app.datasets.tum import MAX_PAIR_DIFF, associate_pairs
-from app.trajectory_io import read_log
-from registration import se3
-from registration.camera import CameraIntrinsics
+import flockmap.cli as cli
+from flockmap.config import build_config
+from flockmap.datasets.icl import IclDataset
+from flockmap.datasets.registry import detect_format, open_dataset
+from flockmap.datasets.tum import MAX_PAIR_DIFF, associate_pairs
+from flockmap.io.trajectory import read_log
+from flockmap.geometry import se3
+from flockmap.geometry.camera import CameraIntrinsics
 
 from conftest import require
 from test_bad_input import one_error_line

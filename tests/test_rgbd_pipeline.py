@@ -10,14 +10,14 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from app.cli import main
-from app.config import load_config
-from app.datasets.registry import open_dataset
-from app.evaluation import evaluate
-from app.rgbd_pipeline import run_rgbd
-from app.simulator.rgbd import resized_camera, simulate_rgbd
-from app.trajectory_io import read_log
-from registration import se3
+from flockmap.cli import main
+from flockmap.config import load_config
+from flockmap.datasets.registry import open_dataset
+from flockmap.evaluation.metrics import evaluate
+from flockmap.mappers.rgbd import run_rgbd
+from flockmap.simulator.rgbd import resized_camera, simulate_rgbd
+from flockmap.io.trajectory import read_log
+from flockmap.geometry import se3
 
 from conftest import require
 from test_simulator import mesh_distance, mesh_scene
@@ -97,8 +97,8 @@ def test_icl_frames_against_ground_truth_and_redwood_log(shared_data, tmp_path):
     res = run_rgbd(open_dataset(root, cfg.dataset), cfg, progress=False, max_frames=30)
     assert res.frame_indexed and not res.gravity_aligned
     gt = read_log(root / "gt_frames_0-4" / "trajectory.log")
-    from app.outputs import write_run
-    from app.trajectory_io import Trajectory
+    from flockmap.export.results import write_run
+    from flockmap.io.trajectory import Trajectory
 
     write_run(tmp_path, res, cfg, "icl", snapshot=False)
     log = read_log(tmp_path / "trajectory.log")
@@ -121,8 +121,8 @@ def _icl_frame(root: Path, i: int):
 def test_rgbd_loops_agree_with_the_reference_and_remove_injected_drift(shared_data):
     """Keyframes every 6th ICL frame at Open3D's poses with a growing yaw error: the ORB loops found
     match the reference's relative poses, and the optimised graph undoes most of the drift."""
-    from mapping.rgbd_backend import RgbdBackendParams, RgbdLoopBackend
-    from registration.camera import CameraIntrinsics
+    from flockmap.mapping.rgbd_backend import RgbdBackendParams, RgbdLoopBackend
+    from flockmap.geometry.camera import CameraIntrinsics
 
     root = require(shared_data / "icl_nuim_livingroom1_clean_micro")
     ref = read_log(root / "estimated_open3d" / "test_scene" / "trajectory.log").poses
@@ -147,8 +147,8 @@ def test_rgbd_loops_agree_with_the_reference_and_remove_injected_drift(shared_da
 
 
 def test_a_keyframe_without_depth_takes_no_part_in_loops(shared_data):
-    from mapping.rgbd_backend import RgbdBackendParams, RgbdLoopBackend
-    from registration.camera import CameraIntrinsics
+    from flockmap.mapping.rgbd_backend import RgbdBackendParams, RgbdLoopBackend
+    from flockmap.geometry.camera import CameraIntrinsics
 
     root = require(shared_data / "icl_nuim_livingroom1_clean_micro")
     backend = RgbdLoopBackend(RgbdBackendParams(min_separation=1), CameraIntrinsics.primesense())
@@ -168,9 +168,9 @@ def test_tune_refuses_data_with_neither_ground_truth_nor_imu(shared_data, tmp_pa
 def test_an_untimed_reference_is_paired_by_frame_index():
     from types import SimpleNamespace
 
-    from app.compare import _reference_for
-    from app.errors import EvaluationError
-    from app.trajectory_io import Trajectory
+    from flockmap.experiments.compare import _reference_for
+    from flockmap.errors import EvaluationError
+    from flockmap.io.trajectory import Trajectory
 
     ref = Trajectory(np.stack([se3.from_yaw(0.1 * k, [k, k * k / 10, 0.0]) for k in range(10)]))  # pose k = frame k
     ran = SimpleNamespace(frame_indexed=True, frame_indices=np.array([0, 1, 2, 5, 6]),  # frames 3, 4 skipped

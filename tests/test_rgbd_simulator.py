@@ -10,16 +10,16 @@ import numpy as np
 import pytest
 import yaml
 
-import app.cli as cli
-from app.config import load_config
-from app.datasets.registry import open_dataset
-from app.simulator.imu import sample_times
-from app.simulator.rgbd import build_rgbd_scenario, resized_camera, simulate_rgbd
-from app.simulator.rgbd_camera import T_IMU_CAMERA
-from app.simulator.room import MAX_FURNITURE_DEPTH, ROOM_SIZE, generate_room
-from app.simulator.writer import GT_HEADER, IMU_HEADER
-from registration import se3
-from registration.camera import CameraIntrinsics
+import flockmap.cli as cli
+from flockmap.config import load_config
+from flockmap.datasets.registry import open_dataset
+from flockmap.simulator.imu import sample_times
+from flockmap.simulator.rgbd import build_rgbd_scenario, resized_camera, simulate_rgbd
+from flockmap.simulator.rgbd_camera import T_IMU_CAMERA
+from flockmap.simulator.room import MAX_FURNITURE_DEPTH, ROOM_SIZE, generate_room
+from flockmap.simulator.writer import GT_HEADER, IMU_HEADER
+from flockmap.geometry import se3
+from flockmap.geometry.camera import CameraIntrinsics
 
 from test_bad_input import one_error_line
 from test_simulator import integrate_imu, mesh_distance, mesh_scene, read_tum, sha256_tree

@@ -13,9 +13,9 @@ import time
 import numpy as np
 import pytest
 
-from app.config import load_config
-from app.simulator import build_scenario
-from mapping.scan_context import (
+from flockmap.config import load_config
+from flockmap.simulator import build_scenario
+from flockmap.mapping.scan_context import (
     ScanContextDatabase,
     ScanContextError,
     distance,
@@ -24,8 +24,8 @@ from mapping.scan_context import (
     sector_key,
     yaw_from_shift,
 )
-from registration import se3
-from registration.errors import FlockmapError
+from flockmap.geometry import se3
+from flockmap.errors import FlockmapError
 
 SECTOR_RAD = 2.0 * np.pi / 60
 DB_STRIDE = 5  # the database holds every 5th scan

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from registration import se3
+from flockmap.geometry import se3
 
 SEEDS = range(5)
 N = 200  # transforms per seed

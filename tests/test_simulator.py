@@ -10,14 +10,14 @@ import open3d as o3d
 import pytest
 import yaml
 
-from app.config import load_config
-from app.simulator import SimulationError, build_scenario, simulate
-from app.simulator.imu import G_WORLD, sample_times
-from app.simulator.lidar import T_IMU_LIDAR
-from app.simulator.trajectory import serpentine_corners
-from app.simulator.world import BUILDING_HEIGHT_RANGE, LAYOUTS, generate_world
-from app.simulator.writer import GT_HEADER, IMU_HEADER, read_scan
-from registration import se3
+from flockmap.config import load_config
+from flockmap.simulator import SimulationError, build_scenario, simulate
+from flockmap.simulator.imu import G_WORLD, sample_times
+from flockmap.simulator.lidar import T_IMU_LIDAR
+from flockmap.simulator.trajectory import serpentine_corners
+from flockmap.simulator.world import BUILDING_HEIGHT_RANGE, LAYOUTS, generate_world
+from flockmap.simulator.writer import GT_HEADER, IMU_HEADER, read_scan
+from flockmap.geometry import se3
 
 SEED = 3
 FRAMES = 20
@@ -311,7 +311,7 @@ def test_rerun_into_same_folder_drops_stale_scans(tmp_path):
 
 
 def test_output_loads_as_a_dataset(run_dir):
-    from app.datasets import registry
+    from flockmap.datasets import registry
 
     ds = registry.open_dataset(run_dir, load_config().dataset)
     assert ds.info.format == "flockmap-sim" and len(ds) == FRAMES
@@ -325,7 +325,7 @@ def test_output_loads_as_a_dataset(run_dir):
 
 @pytest.fixture
 def cli_main():
-    from app import cli
+    from flockmap import cli
 
     return cli.main
 
@@ -352,7 +352,7 @@ def test_command_parser_alone(tmp_path):
     """The sub-command on its own parser (independent of the other commands)."""
     import argparse
 
-    from app.commands import simulate as cmd
+    from flockmap.commands import simulate as cmd
 
     parser = argparse.ArgumentParser()
     cmd.add_parser(parser.add_subparsers(dest="command"))
@@ -372,7 +372,7 @@ def test_layouts_are_drivable():
 
 
 def test_repetitive_world_has_identical_blocks_and_keeps_the_default_world():
-    from app.simulator.world import generate_world
+    from flockmap.simulator.world import generate_world
 
     rep = generate_world(50, 3, repetitive=True)
     step = np.diff(rep.grid_x)

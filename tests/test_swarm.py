@@ -1,4 +1,4 @@
-"""The generic PSO (registration.swarm) on standard test functions, seeded.
+"""The generic PSO (flockmap.registration.swarm) on standard test functions, seeded.
 
 Measured with the paper's parameters (50 particles, 100 iterations, w=0.5, c1=1.8, c2=2.2,
 |v| <= 0.2): 2-D Rastrigin on [-5.12, 5.12]^2 reaches its global minimum 0 (within 1e-3) in
@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from registration.swarm import SwarmParams, SwarmResult, minimize
+from flockmap.registration.swarm import SwarmParams, SwarmResult, minimize
 
 PAPER = SwarmParams()  # the paper's defaults
 

@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.errors import TrajectoryFileError
-from app.trajectory_io import (
+from flockmap.errors import TrajectoryFileError
+from flockmap.io.trajectory import (
     Trajectory,
     detect_format,
     read_kitti,
@@ -22,7 +22,7 @@ from app.trajectory_io import (
     write_tum,
 )
 from conftest import require
-from registration import se3
+from flockmap.geometry import se3
 
 
 def random_trajectory(seed: int, n: int = 25, stamps: bool = True) -> Trajectory:

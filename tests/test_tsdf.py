@@ -19,10 +19,10 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from app.render import camera_up_vector, render_mesh
-from mapping.tsdf import TsdfError, TsdfMap, TsdfParams
-from registration import se3
-from registration.camera import CameraIntrinsics
+from flockmap.export.render import camera_up_vector, render_mesh
+from flockmap.mapping.tsdf import TsdfError, TsdfMap, TsdfParams
+from flockmap.geometry import se3
+from flockmap.geometry.camera import CameraIntrinsics
 
 INTR = CameraIntrinsics(320, 240, 260.0, 260.0, 159.5, 119.5)
 #: The accuracy test's map: 1 cm voxels (blocks reserved up front: growing the hash map costs a rehash).
@@ -417,7 +417,7 @@ def icl_demo(data_dir: Path, out_dir: Path | None = None, step: int = 5, params:
     """
     import cv2
 
-    from app.trajectory_io import read_log
+    from flockmap.io.trajectory import read_log
 
     traj = read_log(data_dir / "estimated_open3d" / "test_scene" / "trajectory.log")
     intr = CameraIntrinsics.from_json(data_dir / "camera_primesense.json")
@@ -460,7 +460,7 @@ def icl_demo(data_dir: Path, out_dir: Path | None = None, step: int = 5, params:
             t0 = time.perf_counter()
             render_mesh(mesh, out_dir / f"snapshot_{view}.png", traj.positions, view=view, up=up)
             result[f"render_{view}_s"] = time.perf_counter() - t0
-        from app.io_utils import atomic_write_json
+        from flockmap.io.atomic import atomic_write_json
 
         atomic_write_json(out_dir / "icl_tsdf.json", result)
     return result
@@ -487,7 +487,7 @@ def _icl_dir(shared_data: Path) -> Path:
 
 
 if __name__ == "__main__":
-    from app.data_paths import shared_data_root
+    from flockmap.datasets.paths import shared_data_root
 
     ap = argparse.ArgumentParser(description="TSDF measurement on ICL-NUIM living room 1 (clean, micro)")
     ap.add_argument("--demo-icl", type=Path, required=True, metavar="OUT", help="output folder")

@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from app.cli import main
-from app.config import load_config
-from app.simulator import simulate
-from app.tune import DEFAULT_PARAMS, TUNABLES, _default_vector, overrides_for
+from flockmap.cli import main
+from flockmap.config import load_config
+from flockmap.simulator import simulate
+from flockmap.experiments.tune import DEFAULT_PARAMS, TUNABLES, _default_vector, overrides_for
 
 
 def test_default_vector_maps_back_to_the_default_config():
@@ -58,8 +58,8 @@ def test_unknown_tunable_is_a_clear_error(tmp_path, capsys):
 def test_orb_thresholds_map_to_the_rgbd_config_and_round_trip():
     import math
 
-    from app.config import build_config, config_to_dict, load_config
-    from app.tune import _merge, overrides_for
+    from flockmap.config import build_config, config_to_dict, load_config
+    from flockmap.experiments.tune import _merge, overrides_for
 
     base = load_config()
     over = overrides_for(("orb_nfeatures", "orb_fast_threshold", "ekf_r_scale"),

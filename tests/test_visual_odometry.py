@@ -13,11 +13,11 @@ import open3d as o3d
 import pytest
 
 from conftest import require
-from registration import se3
-from registration import visual_odometry as vo_mod
-from registration.camera import CameraIntrinsics
-from registration.orb_features import OrbDetector, hamming, match
-from registration.visual_odometry import RgbdOdometry, VisualOdometryError, VoParams, VoResult
+from flockmap.geometry import se3
+from flockmap.registration import visual_odometry as vo_mod
+from flockmap.geometry.camera import CameraIntrinsics
+from flockmap.registration.orb_features import OrbDetector, hamming, match
+from flockmap.registration.visual_odometry import RgbdOdometry, VisualOdometryError, VoParams, VoResult
 
 CAM = CameraIntrinsics.primesense()
 T_B = se3.from_rotvec_translation(np.radians([1.0, -2.5, 1.5]), [0.05, -0.02, 0.04])  # 6.7 cm, 3.1 deg
@@ -162,7 +162,7 @@ def test_lost_keeps_the_prior_and_reports_no_information(frames):
 
 
 def test_relocalization_against_a_map(room, frames):
-    from registration.voxel import downsample
+    from flockmap.registration.voxel import downsample
 
     views = [se3.from_rotvec_translation(np.radians([0.0, yaw, 0.0]), [0.0, 0.0, z])
              for z in (0.0, 2.0) for yaw in range(0, 360, 45)]
@@ -259,8 +259,8 @@ def _load(root, i):
 
 
 def test_icl_first_frames_against_ground_truth(shared_data):
-    from app.evaluation import evaluate
-    from app.trajectory_io import Trajectory, read_log
+    from flockmap.evaluation.metrics import evaluate
+    from flockmap.io.trajectory import Trajectory, read_log
 
     root = _icl(shared_data)
     gt = read_log(require(root / "gt_frames_0-4" / "trajectory.log"))
@@ -284,10 +284,10 @@ def test_icl_first_frames_against_ground_truth(shared_data):
 
 
 def test_icl_bench_smoke(shared_data, tmp_path):
-    from app.bench_rgbd import main
+    from flockmap import cli
 
     root = _icl(shared_data)
-    assert main(["--data", str(root), "--out", str(tmp_path), "--frames", "6", "--no-progress"]) == 0
+    assert cli.main(["bench", "rgbd", "--data", str(root), "--out", str(tmp_path), "--frames", "6", "--no-progress"]) == 0
     import json
 
     bench = json.loads((tmp_path / "bench_rgbd.json").read_text())

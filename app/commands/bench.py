@@ -1,13 +1,16 @@
-"""``flockmap bench registration|pose-graph``: registration methods side by side; pose-graph speed."""
+"""``flockmap bench registration|pose-graph|rgbd``: registration methods side by side; pose-graph speed;
+RGB-D odometry against Open3D's."""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
+from flockmap.commands.common import int_at_least
+
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("bench", help="benchmarks (registration, pose-graph)", description=__doc__.splitlines()[0])
+    p = subparsers.add_parser("bench", help="benchmarks (registration, pose-graph, rgbd)", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="bench", required=True, metavar="NAME")
     r = sub.add_parser("registration", help="ICP, RANSAC, FGR and PSO->ICP on the bunny, Redwood and LiDAR pairs")
     r.add_argument("--trials", type=int, default=30, help="trials per dataset and rotation bin (default 30)")
@@ -23,14 +26,24 @@ def add_parser(subparsers) -> None:
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--out", type=Path, default=None, metavar="DIR", help="also write pose_graph.json here")
     g.set_defaults(func=run_pose_graph_bench)
+    d = sub.add_parser("rgbd", help="flockmap's ORB RGB-D odometry beside Open3D's on ICL-NUIM frames")
+    d.add_argument("--data", type=Path, default=None, metavar="DIR",
+                   help="the ICL-NUIM folder (default: <shared data>/icl_nuim_livingroom1_clean_micro)")
+    d.add_argument("--out", type=Path, required=True, metavar="DIR")
+    d.add_argument("--frames", type=int_at_least(1), default=None, help="only the first N frames")
+    d.add_argument("--refinements", default="joint",
+                   help="comma-separated flockmap refinements to run (joint, icp, pnp-lm, none, o3d-rgbd, o3d-icp); "
+                        "the first is the one compared with Open3D")
+    d.add_argument("--no-progress", action="store_true")
+    d.set_defaults(func=run_rgbd_bench)
 
 
 def run_pose_graph_bench(args: argparse.Namespace) -> int:
     import json
 
-    from app.bench_pose_graph import bench_pose_graph
-    from app.errors import DatasetError
-    from app.io_utils import atomic_write_json
+    from flockmap.bench.pose_graph import bench_pose_graph
+    from flockmap.errors import DatasetError
+    from flockmap.io.atomic import atomic_write_json
 
     if args.keyframes < 2 or args.loops < 0:
         raise DatasetError(f"need --keyframes >= 2 and --loops >= 0, got {args.keyframes} and {args.loops}")
@@ -42,10 +55,10 @@ def run_pose_graph_bench(args: argparse.Namespace) -> int:
 
 
 def run_registration_bench(args: argparse.Namespace) -> int:
-    from app.bench_registration import bench_markdown, run_bench
-    from app.data_paths import shared_data_root
-    from app.errors import DatasetError
-    from app.io_utils import atomic_write_json, atomic_write_text
+    from flockmap.bench.registration import bench_markdown, run_bench
+    from flockmap.datasets.paths import shared_data_root
+    from flockmap.errors import DatasetError
+    from flockmap.io.atomic import atomic_write_json, atomic_write_text
 
     if args.trials < 1:
         raise DatasetError(f"--trials must be >= 1, got {args.trials}")
@@ -58,4 +71,31 @@ def run_registration_bench(args: argparse.Namespace) -> int:
     md = bench_markdown(bench)
     atomic_write_text(args.out / "bench.md", md)
     print(md, end="")
+    return 0
+
+
+def run_rgbd_bench(args: argparse.Namespace) -> int:
+    from flockmap.bench.rgbd import DATASET, REFINEMENTS, bench_markdown, bench_table, run_bench
+    from flockmap.datasets.paths import shared_data_root
+    from flockmap.errors import DatasetError
+    from flockmap.io.atomic import atomic_write_json, atomic_write_text
+
+    refinements = tuple(r.strip() for r in args.refinements.split(",") if r.strip())
+    bad = [r for r in refinements if r not in REFINEMENTS]
+    if bad or not refinements:
+        raise DatasetError(f"unknown refinement(s) {', '.join(bad) or '(none given)'} (choose {', '.join(REFINEMENTS)})")
+    root = args.data
+    if root is None:
+        shared = shared_data_root()
+        if shared is None:
+            raise DatasetError(f"no shared data found: pass --data DIR or set FLOCKMAP_DATA (looked for {DATASET})")
+        root = shared / DATASET
+    if not root.is_dir():
+        raise DatasetError(f"{root}: no such folder")
+    args.out.mkdir(parents=True, exist_ok=True)
+    bench = run_bench(root, args.frames, refinements, progress=not args.no_progress, out=args.out)
+    atomic_write_json(args.out / "bench_rgbd.json", bench)
+    atomic_write_text(args.out / "bench_rgbd.md", bench_markdown(bench))
+    print(bench_table(bench))
+    print(f"wrote {args.out / 'bench_rgbd.json'} and {args.out / 'bench_rgbd.md'}")
     return 0

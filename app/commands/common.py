@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from app.config import FlockmapConfig, load_config
-from app.datasets.registry import FORMATS
+from flockmap.config import FlockmapConfig, load_config
+from flockmap.datasets.registry import FORMATS
 
 
 def int_at_least(minimum: int):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from app.commands.common import add_dataset_args, add_progress_arg, config_from_args
+from flockmap.commands.common import add_dataset_args, add_progress_arg, config_from_args
 
 
 def add_parser(subparsers) -> None:
@@ -20,7 +20,7 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from app.compare import compare, compare_markdown
+    from flockmap.experiments.compare import compare, compare_markdown
 
     summary = compare(args.data, config_from_args(args), args.out, progress=not args.no_progress,
                       reference=args.reference)

@@ -18,10 +18,10 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from app.compare import compare
-    from app.config import load_config
-    from app.render import render_map
-    from app.simulator import simulate
+    from flockmap.experiments.compare import compare
+    from flockmap.config import load_config
+    from flockmap.export.render import render_map
+    from flockmap.simulator import simulate
 
     t0 = time.perf_counter()
     cfg = load_config(args.config, {"simulator": {"size": 50}, "dataset": {"format": "flockmap-sim"}})
@@ -32,10 +32,10 @@ def run(args: argparse.Namespace) -> int:
     summary = compare(sim_dir, cfg, args.out, progress=not args.no_progress)
     print("[3/3] rendering the map")
     report = summary["flockmap_report"]
-    from registration.cloud_io import read_points
+    from flockmap.io.clouds import read_points
 
     points, _ = read_points(args.out / "map.ply")
-    from app.trajectory_io import read_trajectory
+    from flockmap.io.trajectory import read_trajectory
 
     traj = read_trajectory(args.out / "trajectory_tum.txt")
     render_map(points, args.out / "snapshot_oblique.png", traj.positions, view="oblique")

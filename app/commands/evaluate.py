@@ -10,9 +10,9 @@ from __future__ import annotations
 import argparse
 import json
 
-from app.config import load_config
-from app.evaluation import ALIGNMENTS, EvalResult, evaluate
-from app.trajectory_io import FORMATS, read_trajectory
+from flockmap.config import load_config
+from flockmap.evaluation.metrics import ALIGNMENTS, EvalResult, evaluate
+from flockmap.io.trajectory import FORMATS, read_trajectory
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:

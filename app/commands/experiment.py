@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from app.commands.common import int_at_least
+from flockmap.commands.common import int_at_least
 
 
 def add_parser(subparsers) -> None:
@@ -30,9 +30,9 @@ def add_parser(subparsers) -> None:
 
 
 def run_fig3_command(args: argparse.Namespace) -> int:
-    from app.data_paths import shared_data_root
-    from app.experiments.fig3 import plot_fig3, run_fig3
-    from app.io_utils import atomic_write_json
+    from flockmap.datasets.paths import shared_data_root
+    from flockmap.experiments.fig3 import plot_fig3, run_fig3
+    from flockmap.io.atomic import atomic_write_json
 
     res = run_fig3(args.data or shared_data_root(), seed=args.seed)
     summary = res.summary()
@@ -47,8 +47,8 @@ def run_fig3_command(args: argparse.Namespace) -> int:
 
 
 def run_ablation_command(args: argparse.Namespace) -> int:
-    from app.config import load_config
-    from app.experiments.ablation import run_ablation
+    from flockmap.config import load_config
+    from flockmap.experiments.ablation import run_ablation
 
     overrides = {"dataset": {"format": args.format}} if args.format else None
     cfg = load_config(args.config, overrides)

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-from app.config import load_config
-from app.datasets.registry import FORMATS, open_dataset
-from registration import se3
+from flockmap.config import load_config
+from flockmap.datasets.registry import FORMATS, open_dataset
+from flockmap.geometry import se3
 
 _MAX_GAPS_SHOWN = 10
 

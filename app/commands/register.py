@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from app.commands.common import int_at_least
+from flockmap.commands.common import int_at_least
 
 _METHODS = ["pso", "icp", "pso-icp", "ransac", "fgr"]
 
@@ -54,7 +54,7 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from app.register_run import INIT_UNUSED, run_registration
+    from flockmap.experiments.register import INIT_UNUSED, run_registration
 
     if args.init is not None and args.method in INIT_UNUSED:
         print(f"flockmap: warning: --init is not used by {args.method} (global feature matching); "

@@ -17,9 +17,9 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from app.render import render_map
-    from app.trajectory_io import read_trajectory
-    from registration.cloud_io import read_points
+    from flockmap.export.render import render_map
+    from flockmap.io.trajectory import read_trajectory
+    from flockmap.io.clouds import read_points
 
     points, _ = read_points(args.map)
     traj = read_trajectory(args.trajectory).positions if args.trajectory else None

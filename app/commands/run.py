@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from app.commands.common import add_dataset_args, add_progress_arg, config_from_args
+from flockmap.commands.common import add_dataset_args, add_progress_arg, config_from_args
 
 
 def add_parser(subparsers) -> None:
@@ -19,9 +19,9 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from app.datasets.registry import open_dataset
-    from app.outputs import write_run
-    from app.runner import run_dataset
+    from flockmap.datasets.registry import open_dataset
+    from flockmap.export.results import write_run
+    from flockmap.pipeline import run_dataset
 
     cfg = config_from_args(args)
     dataset = open_dataset(args.data, cfg.dataset)

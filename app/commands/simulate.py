@@ -10,9 +10,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from app.commands.common import int_at_least, positive_float
-from app.config import load_config
-from app.simulator.outdir import SimulationError
+from flockmap.commands.common import int_at_least, positive_float
+from flockmap.config import load_config
+from flockmap.simulator.outdir import SimulationError
 
 _RGBD_ONLY = ("duration", "width", "height")
 
@@ -47,7 +47,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def _rgbd_overrides(args: argparse.Namespace, base) -> dict:
-    from app.simulator.rgbd import resized_camera
+    from flockmap.simulator.rgbd import resized_camera
 
     rgbd: dict = {}
     if args.duration is not None:
@@ -72,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
             cfg = load_config(args.config, overrides={"simulator": {**sim, "rgbd": extra}})
     progress = not (args.no_progress or getattr(args, "quiet", False))
     if rgbd:
-        from app.simulator.rgbd import simulate_rgbd  # Open3D loads only when the command runs
+        from flockmap.simulator.rgbd import simulate_rgbd  # Open3D loads only when the command runs
 
         r = simulate_rgbd(cfg.simulator, args.out, max_frames=args.frames, progress=progress)
         print(
@@ -81,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
             f"({r.size_bytes / 1e6:.1f} MB) in {r.wall_time_s:.1f} s"
         )
         return 0
-    from app.simulator import simulate
+    from flockmap.simulator import simulate
 
     s = simulate(cfg.simulator, args.out, max_frames=args.frames, progress=progress)
     print(

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from app.commands.common import add_dataset_args, add_progress_arg, config_from_args
+from flockmap.commands.common import add_dataset_args, add_progress_arg, config_from_args
 
 
 def add_parser(subparsers) -> None:
@@ -26,11 +26,11 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from app.config import build_config, dump_config
-    from app.io_utils import atomic_path, atomic_write_json
-    from app.datasets.registry import open_dataset
-    from app.runner import is_rgbd
-    from app.tune import DEFAULT_PARAMS, RGBD_DEFAULT_PARAMS, tune
+    from flockmap.config import build_config, dump_config
+    from flockmap.io.atomic import atomic_path, atomic_write_json
+    from flockmap.datasets.registry import open_dataset
+    from flockmap.pipeline import is_rgbd
+    from flockmap.experiments.tune import DEFAULT_PARAMS, RGBD_DEFAULT_PARAMS, tune
 
     base = config_from_args(args)
     if args.params:

@@ -1,6 +1,6 @@
 """The dataset contract: a ``Frame`` per time step, streamed one at a time.
 
-Every loader (see ``app.datasets.registry``) returns an object satisfying :class:`Dataset`.
+Every loader (see ``flockmap.datasets.registry``) returns an object satisfying :class:`Dataset`.
 Frames are produced lazily by ``__iter__``: a long sequence never sits in memory whole.
 """
 
@@ -12,8 +12,8 @@ from typing import Iterator, Protocol
 
 import numpy as np
 
-from fusion.imu import ImuNoise, ImuSamples
-from registration.camera import CameraIntrinsics
+from flockmap.fusion.imu import ImuNoise, ImuSamples
+from flockmap.geometry.camera import CameraIntrinsics
 
 
 @dataclass

@@ -6,7 +6,7 @@ Layout (only the scans are required)::
       *.ply | *.pcd | *.bin | *.npy | *.xyz   one extension per folder, sorted by name
       times.txt                 one timestamp (s) a line, one per scan
       groundtruth.txt           TUM "t tx ty tz qx qy qz qw" of T_world_sensor, '#' comments
-      imu.csv                   EuRoC layout (see app.datasets.imu_csv)
+      imu.csv                   EuRoC layout (see flockmap.datasets.imu_csv)
       T_imu_sensor.txt          4x4 extrinsic, identity when absent
 
 Timestamps: ``times.txt`` if present; else the file stems when all are integers of >= 13 digits
@@ -28,16 +28,16 @@ from typing import Iterator
 
 import numpy as np
 
-from app.config import DatasetConfig
-from app.datasets.base import DatasetInfo, Frame
-from app.datasets.imu_csv import load_imu_csv
-from app.datasets.textfile import read_text_file
-from app import trajectory_io
-from app.errors import DatasetError
-from fusion.imu import ImuSamples
-from registration import se3
-from registration.cloud_io import CLOUD_EXTENSIONS, check_cloud_file, read_points
-from registration.errors import CloudFileError
+from flockmap.config import DatasetConfig
+from flockmap.datasets.base import DatasetInfo, Frame
+from flockmap.datasets.imu_csv import load_imu_csv
+from flockmap.datasets.textfile import read_text_file
+from flockmap.io import trajectory as trajectory_io
+from flockmap.errors import DatasetError
+from flockmap.fusion.imu import ImuSamples
+from flockmap.geometry import se3
+from flockmap.io.clouds import CLOUD_EXTENSIONS, check_cloud_file, read_points
+from flockmap.errors import CloudFileError
 
 log = logging.getLogger(__name__)
 
@@ -98,7 +98,7 @@ def read_times(path: str | Path) -> np.ndarray:
 
 
 def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """TUM trajectory -> (t (K,), T_world_sensor (K,4,4)); strictly increasing t (app.trajectory_io)."""
+    """TUM trajectory -> (t (K,), T_world_sensor (K,4,4)); strictly increasing t (flockmap.io.trajectory)."""
     traj = trajectory_io.read_tum(path)
     return traj.timestamps, traj.poses
 

@@ -21,12 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
-from app.config import DatasetConfig
-from app.datasets.base import DatasetInfo
-from app.datasets.generic import require_folder
-from app.datasets.rgbd import COLOR_EXTENSIONS, RgbdSequence, find_intrinsics
-from app.errors import DatasetError
-from app.trajectory_io import read_log
+from flockmap.config import DatasetConfig
+from flockmap.datasets.base import DatasetInfo
+from flockmap.datasets.generic import require_folder
+from flockmap.datasets.rgbd import COLOR_EXTENSIONS, RgbdSequence, find_intrinsics
+from flockmap.errors import DatasetError
+from flockmap.io.trajectory import read_log
 
 log = logging.getLogger(__name__)
 

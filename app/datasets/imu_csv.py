@@ -18,9 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from app.datasets.textfile import read_text_file
-from app.errors import DatasetError
-from fusion.imu import ImuSamples
+from flockmap.datasets.textfile import read_text_file
+from flockmap.errors import DatasetError
+from flockmap.fusion.imu import ImuSamples
 
 log = logging.getLogger(__name__)
 

@@ -21,12 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
-from app.config import DatasetConfig
-from app.datasets.base import DatasetInfo
-from app.datasets.generic import ScanSequence, _data_lines, _floats, check_rigid, indexed_bin_scans, require_folder
-from app.trajectory_io import read_kitti
-from app.errors import DatasetError
-from registration import se3
+from flockmap.config import DatasetConfig
+from flockmap.datasets.base import DatasetInfo
+from flockmap.datasets.generic import ScanSequence, _data_lines, _floats, check_rigid, indexed_bin_scans, require_folder
+from flockmap.io.trajectory import read_kitti
+from flockmap.errors import DatasetError
+from flockmap.geometry import se3
 
 log = logging.getLogger(__name__)
 

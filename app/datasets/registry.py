@@ -1,23 +1,23 @@
 """Dataset formats by name (``--format`` / ``dataset.format``), detection, and the one opener.
 
 The registry is explicit: a new loader is one import and one line in :data:`FORMATS`. A loader is a
-class taking ``(path, DatasetConfig)`` whose instances satisfy :class:`app.datasets.base.Dataset`.
+class taking ``(path, DatasetConfig)`` whose instances satisfy :class:`flockmap.datasets.base.Dataset`.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from app.config import DatasetConfig, build_config
-from app.datasets.base import Dataset
-from app.datasets.generic import GenericDataset, require_folder, scan_folder
-from app.datasets.icl import IclDataset, is_icl
-from app.datasets.kitti import KittiDataset
-from app.datasets.sim import SimDataset, read_meta
-from app.datasets.sim_rgbd import SimRgbdDataset
-from app.datasets.tum import TumDataset, is_tum
-from app.errors import DatasetError
-from registration.cloud_io import CLOUD_EXTENSIONS
+from flockmap.config import DatasetConfig, build_config
+from flockmap.datasets.base import Dataset
+from flockmap.datasets.generic import GenericDataset, require_folder, scan_folder
+from flockmap.datasets.icl import IclDataset, is_icl
+from flockmap.datasets.kitti import KittiDataset
+from flockmap.datasets.sim import SimDataset, read_meta
+from flockmap.datasets.sim_rgbd import SimRgbdDataset
+from flockmap.datasets.tum import TumDataset, is_tum
+from flockmap.errors import DatasetError
+from flockmap.io.clouds import CLOUD_EXTENSIONS
 
 FORMATS: dict[str, type] = {
     "flockmap-sim": SimDataset,

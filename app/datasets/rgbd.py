@@ -1,13 +1,13 @@
 """RGB-D frames: image reading, intrinsics discovery and the lazy frame stream of the RGB-D loaders.
 
-Shared by ``icl`` (:mod:`app.datasets.icl`), ``tum`` (:mod:`app.datasets.tum`) and
-``flockmap-sim-rgbd`` (:mod:`app.datasets.sim_rgbd`). Conventions:
+Shared by ``icl`` (:mod:`flockmap.datasets.icl`), ``tum`` (:mod:`flockmap.datasets.tum`) and
+``flockmap-sim-rgbd`` (:mod:`flockmap.datasets.sim_rgbd`). Conventions:
 
 * colour images (PNG or JPEG) are read as HxWx3 uint8 in RGB order;
 * depth images must be single-channel 16-bit PNGs: ``depth_m = value / depth_scale``, 0 means no
   measurement, and depth beyond ``dataset.depth_max`` is set to 0 as well;
 * the camera frame is OpenCV's (x right, y down, z forward) and the intrinsics are a
-  :class:`registration.camera.CameraIntrinsics`: from one JSON at the dataset root in Open3D's
+  :class:`flockmap.geometry.camera.CameraIntrinsics`: from one JSON at the dataset root in Open3D's
   layout (``camera*.json`` or ``intrinsic*.json``), else the PrimeSense defaults
   (640x480, fx = fy = 525, cx = 319.5, cy = 239.5);
 * ``Frame.points`` is the depth back-projected into the camera frame, every
@@ -25,11 +25,11 @@ from pathlib import Path
 
 import numpy as np
 
-from app.config import DatasetConfig
-from app.datasets.base import DatasetInfo
-from app.datasets.generic import ScanSequence
-from app.errors import DatasetError
-from registration.camera import CameraError, CameraIntrinsics
+from flockmap.config import DatasetConfig
+from flockmap.datasets.base import DatasetInfo
+from flockmap.datasets.generic import ScanSequence
+from flockmap.errors import DatasetError
+from flockmap.geometry.camera import CameraError, CameraIntrinsics
 
 log = logging.getLogger(__name__)
 
@@ -98,7 +98,7 @@ def _size(shape: tuple[int, ...]) -> str:
 
 
 class RgbdSequence(ScanSequence):
-    """Colour/depth image pairs streamed as RGB-D :class:`~app.datasets.base.Frame` objects.
+    """Colour/depth image pairs streamed as RGB-D :class:`~flockmap.datasets.base.Frame` objects.
 
     ``info.intrinsics`` must be set; ``intrinsics_from`` says where they came from (a file, or the
     defaults) for the size-mismatch message. ``listed[k]`` optionally says where frame k's colour

@@ -24,11 +24,11 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from app.config import DatasetConfig
-from app.datasets.base import DatasetInfo
-from app.datasets.generic import ScanSequence, check_rigid, gt_for_scans, indexed_bin_scans, load_imu, read_tum, require_folder
-from app.errors import DatasetError
-from fusion.imu import ImuNoise
+from flockmap.config import DatasetConfig
+from flockmap.datasets.base import DatasetInfo
+from flockmap.datasets.generic import ScanSequence, check_rigid, gt_for_scans, indexed_bin_scans, load_imu, read_tum, require_folder
+from flockmap.errors import DatasetError
+from flockmap.fusion.imu import ImuNoise
 
 log = logging.getLogger(__name__)
 

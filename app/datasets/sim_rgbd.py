@@ -1,6 +1,6 @@
 """The ``flockmap-sim-rgbd`` format, written by ``flockmap simulate --sensor rgbd``.
 
-The TUM layout (:mod:`app.datasets.tum`: ``rgb.txt``, ``depth.txt``, ``groundtruth.txt`` of
+The TUM layout (:mod:`flockmap.datasets.tum`: ``rgb.txt``, ``depth.txt``, ``groundtruth.txt`` of
 T_world_camera, ``rgb/`` and ``depth/`` PNGs) plus::
 
     meta.yaml   format: flockmap-sim-rgbd; camera: {width, height, fx, fy, cx, cy, depth_scale, ...};
@@ -17,14 +17,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from app.config import DatasetConfig
-from app.datasets.base import DatasetInfo
-from app.datasets.generic import require_folder
-from app.datasets.rgbd import RgbdSequence
-from app.datasets.sim import meta_number, load_sim_imu, meta_imu, meta_transform, read_sim_meta
-from app.datasets.tum import read_tum_layout
-from app.errors import DatasetError
-from registration.camera import CameraError, CameraIntrinsics
+from flockmap.config import DatasetConfig
+from flockmap.datasets.base import DatasetInfo
+from flockmap.datasets.generic import require_folder
+from flockmap.datasets.rgbd import RgbdSequence
+from flockmap.datasets.sim import meta_number, load_sim_imu, meta_imu, meta_transform, read_sim_meta
+from flockmap.datasets.tum import read_tum_layout
+from flockmap.errors import DatasetError
+from flockmap.geometry.camera import CameraError, CameraIntrinsics
 
 FORMAT = "flockmap-sim-rgbd"
 

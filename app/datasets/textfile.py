@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from app.errors import DatasetError
+from flockmap.errors import DatasetError
 
 
 def read_text_file(path: Path) -> str:

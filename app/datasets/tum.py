@@ -25,12 +25,12 @@ from pathlib import Path
 
 import numpy as np
 
-from app.config import DatasetConfig
-from app.datasets.base import DatasetInfo
-from app.datasets.generic import _data_lines, associate, check_increasing, read_tum, require_folder
-from app.datasets.rgbd import RgbdSequence, find_intrinsics
-from app.errors import DatasetError
-from registration import se3
+from flockmap.config import DatasetConfig
+from flockmap.datasets.base import DatasetInfo
+from flockmap.datasets.generic import _data_lines, associate, check_increasing, read_tum, require_folder
+from flockmap.datasets.rgbd import RgbdSequence, find_intrinsics
+from flockmap.errors import DatasetError
+from flockmap.geometry import se3
 
 log = logging.getLogger(__name__)
 

@@ -1,7 +1,7 @@
 """One switch, off and on, on the same data in one process: ATE, RPE, NIS and throughput side by side.
 
 ``flockmap experiment adaptive-noise DATA``: the EKF's adaptive R (``ekf.adaptive_r``;
-``fusion.adaptive.WindowedNoiseAdapter``, windowed innovation covariance matching, inflate-only).
+``flockmap.fusion.adaptive.WindowedNoiseAdapter``, windowed innovation covariance matching, inflate-only).
 
 ``flockmap experiment imu-fusion DATA``: the IMU fused by the EKF (``ekf.use_imu``) against the
 odometry alone (visual odometry for RGB-D, constant-velocity-predicted ICP for LiDAR): the
@@ -14,12 +14,12 @@ from pathlib import Path
 
 import numpy as np
 
-from app.config import FlockmapConfig, dump_config
-from app.datasets.registry import open_dataset
-from app.errors import ConfigError
-from app.io_utils import atomic_write_json, atomic_write_text, finite_or_none
-from app.outputs import evaluate_against_gt
-from app.runner import run_dataset
+from flockmap.config import FlockmapConfig, dump_config
+from flockmap.datasets.registry import open_dataset
+from flockmap.errors import ConfigError
+from flockmap.io.atomic import atomic_write_json, atomic_write_text, finite_or_none
+from flockmap.export.results import evaluate_against_gt
+from flockmap.pipeline import run_dataset
 
 #: experiment name -> (config section, key, what it switches)
 SWITCHES = {

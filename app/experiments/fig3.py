@@ -21,9 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
-from registration import se3
-from registration.rigid_objective import DistanceField, RigidObjective
-from registration.swarm import SwarmParams, minimize
+from flockmap.geometry import se3
+from flockmap.registration.rigid_objective import DistanceField, RigidObjective
+from flockmap.registration.swarm import SwarmParams, minimize
 
 DISPLACEMENT = np.array([0.5, 0.3, 0.0])
 TRUNCATION_M = 1.0  # beyond any distance inside the search box: a plain MSE for this full-overlap case
@@ -64,7 +64,7 @@ class Fig3Result:
 
 def fig3_shape(data_root: Path | None) -> tuple[np.ndarray, str]:
     """The bunny scaled to a 1 m diagonal, centred at the origin (or a generated stand-in)."""
-    from registration.cloud_io import read_points
+    from flockmap.io.clouds import read_points
 
     bunny = None if data_root is None else data_root / "registration_pairs" / "stanford_bunny" / "bun_zipper_res3.ply"
     if bunny is not None and bunny.is_file():
@@ -111,7 +111,7 @@ def plot_fig3(res: Fig3Result, path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from app.io_utils import atomic_path
+    from flockmap.io.atomic import atomic_path
 
     aligned = se3.transform_points(res.T_target_source, res.source)
     fig = plt.figure(figsize=(15, 4.8), dpi=110)

@@ -1,15 +1,15 @@
 """The simulator: a procedural city, a closed tour through it, a LiDAR and an IMU.
 
 ``simulate(cfg, out_dir)`` writes one ``flockmap-sim`` folder (layout in
-:mod:`app.simulator.writer`). The pieces, one concept per module:
+:mod:`flockmap.simulator.writer`). The pieces, one concept per module:
 
-* :mod:`~app.simulator.world`      seeded world objects, merged mesh, shared raycasting scene
-* :mod:`~app.simulator.trajectory` the tour: periodic spline by arc length, time law, analytic states
-* :mod:`~app.simulator.lidar`      the LiDAR model and ``T_IMU_LIDAR``
-* :mod:`~app.simulator.imu`        ideal and noisy IMU readings
-* :mod:`~app.simulator.writer`     the output files
+* :mod:`~flockmap.simulator.world`      seeded world objects, merged mesh, shared raycasting scene
+* :mod:`~flockmap.simulator.trajectory` the tour: periodic spline by arc length, time law, analytic states
+* :mod:`~flockmap.simulator.lidar`      the LiDAR model and ``T_IMU_LIDAR``
+* :mod:`~flockmap.simulator.imu`        ideal and noisy IMU readings
+* :mod:`~flockmap.simulator.writer`     the output files
 
-The RGB-D simulator (a furnished room, a handheld camera) is :mod:`app.simulator.rgbd`.
+The RGB-D simulator (a furnished room, a handheld camera) is :mod:`flockmap.simulator.rgbd`.
 
 Randomness: the world draws from ``default_rng(seed)``; LiDAR scan k from
 ``default_rng([seed, 101, k])``; each IMU noise channel from its own ``default_rng([seed, 202, c])``.
@@ -28,14 +28,14 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from app.config import SimulatorConfig
-from app.simulator import writer
-from app.simulator.imu import ImuModel, imu_meta_entries, sample_times
-from app.simulator.lidar import T_IMU_LIDAR, LidarModel
-from app.simulator.outdir import SimulationError, prepare_out_dir, remove_stale_frames
-from app.simulator.trajectory import Trajectory, default_speed
-from app.simulator.world import World, generate_world
-from fusion.imu import GRAVITY_M_S2
+from flockmap.config import SimulatorConfig
+from flockmap.simulator import writer
+from flockmap.simulator.imu import ImuModel, imu_meta_entries, sample_times
+from flockmap.simulator.lidar import T_IMU_LIDAR, LidarModel
+from flockmap.simulator.outdir import SimulationError, prepare_out_dir, remove_stale_frames
+from flockmap.simulator.trajectory import Trajectory, default_speed
+from flockmap.simulator.world import World, generate_world
+from flockmap.fusion.imu import GRAVITY_M_S2
 
 log = logging.getLogger(__name__)
 

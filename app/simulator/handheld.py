@@ -2,7 +2,7 @@
 
 Everything is a function of a loop phase ``phi`` in [0, 2 pi] (Fourier series, so every
 derivative is analytic), and ``phi(t) = 2 pi s(t) / L`` follows the LiDAR tour's time law
-(:func:`app.simulator.trajectory.build_time_law`): at rest for ``stationary_s`` (the EKF aligns
+(:func:`flockmap.simulator.trajectory.build_time_law`): at rest for ``stationary_s`` (the EKF aligns
 gravity from it), a raised-cosine speed-up to the nominal speed, a raised-cosine stop exactly
 back at the start. ``L`` is the loop's length, so the nominal speed is the mean speed along the
 loop; the actual speed varies with the loop's shape (about +-25%).
@@ -20,8 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from app.simulator.trajectory import MotionState, build_time_law
-from registration import se3
+from flockmap.simulator.trajectory import MotionState, build_time_law
+from flockmap.geometry import se3
 
 
 @dataclass(frozen=True)

@@ -23,9 +23,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from app.config import SimImuConfig
-from app.simulator.trajectory import Trajectory
-from fusion.imu import GRAVITY_M_S2, ImuNoise, ImuSamples
+from flockmap.config import SimImuConfig
+from flockmap.simulator.trajectory import Trajectory
+from flockmap.fusion.imu import GRAVITY_M_S2, ImuNoise, ImuSamples
 
 G_WORLD = np.array([0.0, 0.0, -GRAVITY_M_S2])
 

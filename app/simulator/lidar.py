@@ -17,9 +17,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from app.config import SimLidarConfig
-from app.simulator.world import World
-from registration import se3
+from flockmap.config import SimLidarConfig
+from flockmap.simulator.world import World
+from flockmap.geometry import se3
 
 # IMU (= body) frame to LiDAR: no rotation, the LiDAR 0.2 m ahead of and 0.3 m above the IMU.
 T_IMU_LIDAR = se3.make_T(t=(0.2, 0.0, 0.3))

@@ -9,7 +9,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from registration.errors import FlockmapError
+from flockmap.errors import FlockmapError
 
 
 class SimulationError(FlockmapError):

@@ -1,12 +1,12 @@
 """The RGB-D simulator: a furnished room, a handheld loop through it, an RGB-D camera and an IMU.
 
 ``simulate_rgbd(cfg, out_dir)`` writes one ``flockmap-sim-rgbd`` folder (layout in
-:mod:`app.simulator.rgbd_writer`). The pieces:
+:mod:`flockmap.simulator.rgbd_writer`). The pieces:
 
-* :mod:`~app.simulator.room`        the seeded room and its procedural texture
-* :mod:`~app.simulator.handheld`    the closed handheld loop (analytic derivatives)
-* :mod:`~app.simulator.rgbd_camera` the Kinect-like camera model and ``T_IMU_CAMERA``
-* :mod:`~app.simulator.imu`         the IMU, shared with the LiDAR simulator
+* :mod:`~flockmap.simulator.room`        the seeded room and its procedural texture
+* :mod:`~flockmap.simulator.handheld`    the closed handheld loop (analytic derivatives)
+* :mod:`~flockmap.simulator.rgbd_camera` the Kinect-like camera model and ``T_IMU_CAMERA``
+* :mod:`~flockmap.simulator.imu`         the IMU, shared with the LiDAR simulator
 
 Frame k is at ``t = k / simulator.rgbd.rate_hz``, up to ``simulator.rgbd.duration_s`` (null:
 the whole loop, back at rest at the start). Randomness: the room draws from
@@ -28,15 +28,15 @@ import numpy as np
 import open3d as o3d
 from tqdm import tqdm
 
-from app.config import SimRgbdConfig, SimulatorConfig
-from app.simulator import rgbd_writer as rw
-from app.simulator import writer
-from app.simulator.handheld import HandheldLoop
-from app.simulator.imu import ImuModel, imu_meta_entries, sample_times
-from app.simulator.outdir import SimulationError, prepare_out_dir, remove_stale_frames
-from app.simulator.rgbd_camera import T_IMU_CAMERA, RgbdCamera, RgbdImage, intrinsics_of
-from app.simulator.room import Room, generate_room
-from fusion.imu import GRAVITY_M_S2
+from flockmap.config import SimRgbdConfig, SimulatorConfig
+from flockmap.simulator import rgbd_writer as rw
+from flockmap.simulator import writer
+from flockmap.simulator.handheld import HandheldLoop
+from flockmap.simulator.imu import ImuModel, imu_meta_entries, sample_times
+from flockmap.simulator.outdir import SimulationError, prepare_out_dir, remove_stale_frames
+from flockmap.simulator.rgbd_camera import T_IMU_CAMERA, RgbdCamera, RgbdImage, intrinsics_of
+from flockmap.simulator.room import Room, generate_room
+from flockmap.fusion.imu import GRAVITY_M_S2
 
 log = logging.getLogger(__name__)
 

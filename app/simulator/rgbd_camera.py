@@ -1,7 +1,7 @@
 """The simulated RGB-D camera (Kinect-like) and its mount on the handheld IMU.
 
 Each frame is raycast from one pose ``T_world_camera`` (global shutter, colour and depth
-registered to the same pinhole, :class:`registration.camera.CameraIntrinsics`, OpenCV frame:
+registered to the same pinhole, :class:`flockmap.geometry.camera.CameraIntrinsics`, OpenCV frame:
 x right, y down, z forward). Pixel ``(u, v)`` casts the ray ``((u - cx) / fx, (v - cy) / fy, 1)``,
 so Open3D's ``t_hit`` is the depth along the optical axis.
 
@@ -23,10 +23,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from app.config import SimRgbdConfig
-from app.simulator.room import Room
-from registration import se3
-from registration.camera import CameraIntrinsics
+from flockmap.config import SimRgbdConfig
+from flockmap.simulator.room import Room
+from flockmap.geometry import se3
+from flockmap.geometry.camera import CameraIntrinsics
 
 # IMU (= body: x forward, y left, z up) to camera (x right, y down, z forward): the camera looks
 # along body x, sits 3 cm ahead, 2 cm right and 1 cm above the IMU, misaligned by a fraction of a degree.

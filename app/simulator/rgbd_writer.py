@@ -6,7 +6,7 @@ The TUM RGB-D layout, plus the IMU, the scene and the metadata::
     depth/000000.png ...  depth, 16-bit PNG, ``depth_scale`` (5000) units per metre, 0 = invalid
     rgb.txt, depth.txt    TUM lists: 'timestamp filename' ('%.9f', frame k at k / rate_hz)
     groundtruth.txt       TUM 'timestamp tx ty tz qx qy qz qw' of T_world_camera per frame
-    imu.csv               EuRoC layout (as the LiDAR simulator's, app.simulator.writer)
+    imu.csv               EuRoC layout (as the LiDAR simulator's, flockmap.simulator.writer)
     camera.json           the intrinsics in Open3D's layout (so the folder also reads as --format tum)
     world.ply             the room mesh (binary PLY, per-object vertex colours)
     meta.yaml             format, version, seed, rates, camera and noise settings, T_imu_camera, files
@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from app.io_utils import atomic_write_bytes, atomic_write_json, atomic_write_text
-from registration.camera import CameraIntrinsics
+from flockmap.io.atomic import atomic_write_bytes, atomic_write_json, atomic_write_text
+from flockmap.geometry.camera import CameraIntrinsics
 
 FORMAT = "flockmap-sim-rgbd"
 VERSION = 1

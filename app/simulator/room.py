@@ -9,8 +9,8 @@ World frame: z up, floor at z = 0, the room centred on the origin in x and y
 * pillars (square or round, floor to ceiling) in two of the four corners.
 
 So the middle of the room, where the handheld loop runs, stays free. Every object is a
-:class:`~app.simulator.world.WorldObject` with a base colour; :meth:`Room.albedo` modulates it
-with the procedural texture of :mod:`app.simulator.texture` at the hit point.
+:class:`~flockmap.simulator.world.WorldObject` with a base colour; :meth:`Room.albedo` modulates it
+with the procedural texture of :mod:`flockmap.simulator.texture` at the hit point.
 """
 
 from __future__ import annotations
@@ -20,8 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
-from app.simulator import texture
-from app.simulator.world import Footprint, ObjectScene, WorldObject, _box
+from flockmap.simulator import texture
+from flockmap.simulator.world import Footprint, ObjectScene, WorldObject, _box
 
 ROOM_SIZE = (8.0, 6.0, 3.0)  # x, y, z extent, metres
 WALL = 0.1  # m, thickness of walls, floor and ceiling slabs

@@ -34,7 +34,7 @@ import numpy as np
 from scipy.integrate import cumulative_trapezoid
 from scipy.interpolate import CubicSpline
 
-from app.simulator.world import World
+from flockmap.simulator.world import World
 
 A_LON_MAX = 1.5  # m/s^2, peak longitudinal acceleration of every speed change
 A_LAT_MAX = 4.0  # m/s^2, lateral acceleration allowed in the corners

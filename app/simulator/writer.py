@@ -9,7 +9,7 @@
     world.ply             the world mesh (binary PLY, vertex colours)
     meta.yaml             format, version, seed, sizes, rates, sensor settings, extrinsics, files
 
-Every file goes through a temporary file and a rename (``app.io_utils``); every number is
+Every file goes through a temporary file and a rename (``flockmap.io.atomic``); every number is
 formatted deterministically, so the same inputs give the same bytes.
 """
 
@@ -22,9 +22,9 @@ import numpy as np
 import open3d as o3d
 import yaml
 
-from app.io_utils import atomic_path, atomic_write_bytes, atomic_write_text
-from fusion.imu import ImuSamples
-from registration import se3
+from flockmap.io.atomic import atomic_path, atomic_write_bytes, atomic_write_text
+from flockmap.fusion.imu import ImuSamples
+from flockmap.geometry import se3
 
 FORMAT = "flockmap-sim"
 VERSION = 1

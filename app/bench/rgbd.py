@@ -1,12 +1,12 @@
 """RGB-D odometry benchmark: flockmap's ORB visual odometry beside Open3D's RGB-D odometry.
 
-``python -m app.bench_rgbd [--data DIR] [--out DIR] [--frames N] [--refinements joint,icp,...]``
+``flockmap bench rgbd [--data DIR] [--out DIR] [--frames N] [--refinements joint,icp,...]``
 
 Both systems run in one process on the same frames of ICL-NUIM livingroom1 (clean), frame by
 frame in turn, so a busy machine slows both alike. A frame's time includes decoding its JPEG
 colour and 16-bit PNG depth (OpenCV, decoded once and charged to both):
 
-* ``flockmap``: :class:`registration.visual_odometry.RgbdOdometry` with its defaults (one row
+* ``flockmap``: :class:`flockmap.registration.visual_odometry.RgbdOdometry` with its defaults (one row
   per refinement given with ``--refinements``, the default ``joint`` first);
 * ``open3d``: Open3D's ``compute_rgbd_odometry`` frame to frame (hybrid Jacobian, the default
   ``OdometryOption``), from the identity, chained; its time includes building the RGBDImage.
@@ -25,10 +25,8 @@ Writes ``bench_rgbd.json`` and ``bench_rgbd.md`` (atomically) and each system's 
 
 from __future__ import annotations
 
-import argparse
 import os
 import platform
-import sys
 import time
 from pathlib import Path
 
@@ -37,14 +35,11 @@ import numpy as np
 import open3d as o3d
 from tqdm import tqdm
 
-from app.data_paths import PROJECT_ROOT, shared_data_root
-from app.errors import DatasetError
-from app.evaluation import evaluate
-from app.io_utils import atomic_write_json, atomic_write_text
-from app.trajectory_io import Trajectory, read_log, write_log
-from registration.camera import CameraIntrinsics
-from registration.errors import FlockmapError
-from registration.visual_odometry import REFINEMENTS, RgbdOdometry, VoParams
+from flockmap.errors import DatasetError
+from flockmap.evaluation.metrics import evaluate
+from flockmap.io.trajectory import Trajectory, read_log, write_log
+from flockmap.geometry.camera import CameraIntrinsics
+from flockmap.registration.visual_odometry import REFINEMENTS, RgbdOdometry, VoParams
 
 DATASET = "icl_nuim_livingroom1_clean_micro"
 FRAME_RATE = 30.0
@@ -131,9 +126,9 @@ def _timing(times_s: list[float]) -> dict:
 
 def _pipeline_row(root: Path, n: int, estimate, gt, progress: bool) -> dict:
     """The whole RGB-D pipeline (odometry, back end, TSDF on keyframes) on the same frames, in this process."""
-    from app.config import load_config
-    from app.datasets.registry import open_dataset
-    from app.rgbd_pipeline import run_rgbd
+    from flockmap.config import load_config
+    from flockmap.datasets.registry import open_dataset
+    from flockmap.mappers.rgbd import run_rgbd
 
     cfg = load_config(None, {"dataset": {"format": "icl"}})
     res = run_rgbd(open_dataset(root, cfg.dataset), cfg, progress=progress, desc="pipeline", max_frames=n)
@@ -254,42 +249,3 @@ def bench_table(bench: dict) -> str:
                     f"{_mm(r, 'ate_vs_open3d_estimate_m'):>14}{_mm(r, 'ate_vs_gt_m'):>17}")
     rows.append(f"fps ratio flockmap/open3d: {bench['fps_ratio_flockmap_over_open3d']:.1f}")
     return "\n".join(rows)
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m app.bench_rgbd", description=__doc__.splitlines()[0])
-    parser.add_argument("--data", type=Path, default=None, help=f"the ICL-NUIM folder (default: <shared data>/{DATASET})")
-    parser.add_argument("--out", type=Path, default=PROJECT_ROOT / "results" / "bench_rgbd", help="output folder")
-    parser.add_argument("--frames", type=int, default=None, help="only the first N frames")
-    parser.add_argument("--refinements", default="joint",
-                        help=f"comma-separated flockmap refinements to run ({', '.join(REFINEMENTS)}); the first is "
-                             "the one compared with Open3D")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    args = parser.parse_args(argv)
-    try:
-        refinements = tuple(r.strip() for r in args.refinements.split(",") if r.strip())
-        bad = [r for r in refinements if r not in REFINEMENTS]
-        if bad or not refinements:
-            raise DatasetError(f"unknown refinement(s) {', '.join(bad) or '(none given)'} (choose {', '.join(REFINEMENTS)})")
-        root = args.data
-        if root is None:
-            shared = shared_data_root()
-            if shared is None:
-                raise DatasetError(f"no shared data found: pass --data DIR or set FLOCKMAP_DATA (looked for {DATASET})")
-            root = shared / DATASET
-        if not root.is_dir():
-            raise DatasetError(f"{root}: no such folder")
-        args.out.mkdir(parents=True, exist_ok=True)
-        bench = run_bench(root, args.frames, refinements, progress=not args.no_progress, out=args.out)
-        atomic_write_json(args.out / "bench_rgbd.json", bench)
-        atomic_write_text(args.out / "bench_rgbd.md", bench_markdown(bench))
-    except FlockmapError as exc:
-        print(f"flockmap: error: {exc}", file=sys.stderr)
-        return 1
-    print(bench_table(bench))
-    print(f"wrote {args.out / 'bench_rgbd.json'} and {args.out / 'bench_rgbd.md'}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

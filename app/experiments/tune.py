@@ -1,6 +1,6 @@
 """``flockmap tune``: the paper's PSO feedback loop over the back end's and the EKF's parameters.
 
-The generic swarm (``registration.swarm``) searches a small vector of parameters; each particle
+The generic swarm (``flockmap.registration.swarm``) searches a small vector of parameters; each particle
 is scored by running the whole pipeline on the data with those parameters, in parallel worker
 processes. The inner optimiser of every run is still gtsam: PSO over thousands of pose
 coordinates would not be a sane optimiser, PSO over six parameters is.
@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from app.config import FlockmapConfig, build_config, config_to_dict
-from app.errors import ConfigError
+from flockmap.config import FlockmapConfig, build_config, config_to_dict
+from flockmap.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -102,9 +102,9 @@ def _merge(base: dict, over: dict) -> dict:
 
 def evaluate_config(data: str, config: dict) -> float:
     """One pipeline run; its cost (see the module docstring). Runs in a worker process."""
-    from app.datasets.registry import open_dataset
-    from app.outputs import evaluate_against_gt
-    from app.runner import run_dataset
+    from flockmap.datasets.registry import open_dataset
+    from flockmap.export.results import evaluate_against_gt
+    from flockmap.pipeline import run_dataset
 
     cfg = build_config(config, "tune")
     result = run_dataset(open_dataset(data, cfg.dataset), cfg, progress=False)
@@ -118,7 +118,7 @@ def evaluate_config(data: str, config: dict) -> float:
 def tune(data: str | Path, base: FlockmapConfig, names: tuple[str, ...] = DEFAULT_PARAMS, particles: int = 8,
          iterations: int = 6, seed: int = 0, workers: int = 2, progress: bool = True) -> dict:
     """PSO over ``names``; returns the best config (as a dict), its cost and the history."""
-    from registration.swarm import SwarmParams, minimize
+    from flockmap.registration.swarm import SwarmParams, minimize
 
     unknown = [n for n in names if n not in TUNABLES]
     if unknown:
@@ -218,7 +218,7 @@ def _default_vector(names: tuple[str, ...], base: FlockmapConfig, quiet: bool = 
 
 
 def _info(data: str, base: FlockmapConfig):
-    from app.datasets.registry import open_dataset
+    from flockmap.datasets.registry import open_dataset
 
     return open_dataset(data, base.dataset).info
 

@@ -8,8 +8,8 @@ from itertools import islice
 import numpy as np
 from tqdm import tqdm
 
-from app.datasets.base import Dataset
-from app.trajectory_io import Trajectory
+from flockmap.datasets.base import Dataset
+from flockmap.io.trajectory import Trajectory
 
 
 def kiss_config(max_range: float | None = None):

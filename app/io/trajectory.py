@@ -8,7 +8,7 @@ frame; for KITTI that is camera 0, for ``.log`` the camera). Timestamps are seco
 * Redwood ``.log``: per frame a header line ``i j n`` and then the four rows of the 4x4
   camera-to-world matrix; frame-indexed, no timestamps.
 
-Readers reject malformed input with :class:`~app.errors.TrajectoryFileError` whose message is
+Readers reject malformed input with :class:`~flockmap.errors.TrajectoryFileError` whose message is
 one line ``<file>:<line>: <problem>``. Writers are atomic and print every value with ``repr``
 (the shortest string that parses back to the same double), so write -> read round-trips.
 """
@@ -22,9 +22,9 @@ from typing import Callable
 
 import numpy as np
 
-from app.errors import TrajectoryFileError
-from app.io_utils import atomic_write_text
-from registration import se3
+from flockmap.errors import TrajectoryFileError
+from flockmap.io.atomic import atomic_write_text
+from flockmap.geometry import se3
 
 FORMATS = ("tum", "kitti", "log")
 

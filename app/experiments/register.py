@@ -27,12 +27,13 @@ from pathlib import Path
 
 import numpy as np
 
-from app.io_utils import atomic_path, atomic_write_json, finite_or_none
-from registration import se3
-from registration.cloud_io import read_points, write_points_ply
-from registration.errors import CloudFileError, FlockmapError, RegistrationError
-from registration.registrars import METHODS, RegistrationParams, diagonal, register
-from registration.result import RegistrationResult
+from flockmap.io.atomic import atomic_path, atomic_write_json, finite_or_none
+from flockmap.geometry import se3
+from flockmap.io.clouds import read_points, write_points_ply
+from flockmap.errors import CloudFileError, FlockmapError
+from flockmap.registration.errors import RegistrationError
+from flockmap.registration.registrars import METHODS, RegistrationParams, diagonal, register
+from flockmap.registration.result import RegistrationResult
 
 log = logging.getLogger(__name__)
 
@@ -185,7 +186,7 @@ def render_before_after(target: np.ndarray, source_initial: np.ndarray, source_a
                         size: tuple[int, int] = (1600, 800), point_size: float = 3.0) -> Path:
     """Two views with one camera: source (red) + target (blue) at the initial pose; aligned source
     (green) + target (blue)."""
-    from app.render import offscreen_plotter, save_screenshot
+    from flockmap.export.render import offscreen_plotter, save_screenshot
 
     pv, plotter = offscreen_plotter(size, shape=(1, 2))
     tgt, ini, ali = (_thin(p) for p in (target, source_initial, source_aligned))

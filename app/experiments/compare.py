@@ -7,15 +7,15 @@ from pathlib import Path
 
 import numpy as np
 
-from app.baseline_kiss import run_kiss_icp
-from app.config import FlockmapConfig
-from app.datasets.registry import open_dataset
-from app.errors import EvaluationError
-from app.evaluation import evaluate
-from app.io_utils import atomic_path, atomic_write_json, atomic_write_text
-from app.outputs import evaluate_against_gt, write_run
-from app.runner import is_rgbd, run_dataset
-from app.trajectory_io import Trajectory, read_trajectory, write_tum
+from flockmap.baselines.kiss import run_kiss_icp
+from flockmap.config import FlockmapConfig
+from flockmap.datasets.registry import open_dataset
+from flockmap.errors import EvaluationError
+from flockmap.evaluation.metrics import evaluate
+from flockmap.io.atomic import atomic_path, atomic_write_json, atomic_write_text
+from flockmap.export.results import evaluate_against_gt, write_run
+from flockmap.pipeline import is_rgbd, run_dataset
+from flockmap.io.trajectory import Trajectory, read_trajectory, write_tum
 
 log = logging.getLogger(__name__)
 SYSTEMS = ("flockmap", "kiss-icp")

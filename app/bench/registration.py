@@ -22,9 +22,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from registration import se3
-from registration.cloud_io import read_points
-from registration.registrars import RegistrationParams, diagonal, register
+from flockmap.geometry import se3
+from flockmap.io.clouds import read_points
+from flockmap.registration.registrars import RegistrationParams, diagonal, register
 
 BINS = ((0.0, 30.0), (30.0, 90.0), (90.0, 180.0))
 METHODS = ("icp", "ransac", "fgr", "pso-icp")

@@ -7,7 +7,7 @@ consecutive keyframes is the true relative pose times ``Exp(noise)`` (right pert
 edges join a keyframe to the same place on an earlier lap, with small noise and a Cauchy
 kernel. Only :meth:`PoseGraph.solve` (LM) is timed; each repeat solves a freshly built graph.
 
-``python -m app.bench_pose_graph`` prints the result as JSON.
+``python -m flockmap.bench.pose_graph`` prints the result as JSON.
 """
 
 from __future__ import annotations
@@ -17,8 +17,8 @@ import time
 
 import numpy as np
 
-from mapping.pose_graph import PoseGraph, PoseGraphParams
-from registration import se3
+from flockmap.mapping.pose_graph import PoseGraph, PoseGraphParams
+from flockmap.geometry import se3
 
 BLOCK_M = (60.0, 40.0)
 STEP_M = 1.0

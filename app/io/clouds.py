@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from registration.atomic import atomic_path
-from registration.errors import CloudFileError
+from flockmap.io.atomic import atomic_path
+from flockmap.errors import CloudFileError
 
 CLOUD_EXTENSIONS = (".bin", ".npy", ".pcd", ".ply", ".xyz")
 _BIN_RECORD = 16  # 4 x float32

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from app.errors import RenderError
-from app.io_utils import atomic_path
+from flockmap.errors import RenderError
+from flockmap.io.atomic import atomic_path
 
 
 def render_map(points: np.ndarray, out_png: str | Path, trajectory_xyz: np.ndarray | None = None,

@@ -7,15 +7,15 @@ from pathlib import Path
 
 import numpy as np
 
-from app.config import FlockmapConfig, dump_config
-from app.evaluation import EvalResult, evaluate
-from app.io_utils import atomic_write_json, finite_or_none
-from app.pipeline import RunResult
-from app.render import camera_up_vector, render_map, render_mesh
-from app.rgbd_pipeline import RgbdRunResult
-from app.trajectory_io import Trajectory, write_kitti, write_log, write_tum
-from mapping.voxel_map import VoxelMap
-from registration import se3
+from flockmap.config import FlockmapConfig, dump_config
+from flockmap.evaluation.metrics import EvalResult, evaluate
+from flockmap.io.atomic import atomic_write_json, finite_or_none
+from flockmap.mappers.lidar import RunResult
+from flockmap.export.render import camera_up_vector, render_map, render_mesh
+from flockmap.mappers.rgbd import RgbdRunResult
+from flockmap.io.trajectory import Trajectory, write_kitti, write_log, write_tum
+from flockmap.mapping.voxel_map import VoxelMap
+from flockmap.geometry import se3
 
 log = logging.getLogger(__name__)
 

@@ -2,17 +2,17 @@
 
 Per frame (timing counts this work, not image loading):
 
-1. With an IMU, the EKF (:mod:`fusion.ekf`, the same filter as the LiDAR path) predicts the
+1. With an IMU, the EKF (:mod:`flockmap.fusion.ekf`, the same filter as the LiDAR path) predicts the
    camera pose; the prediction is the visual odometry's prior (guided matching, PnP start).
-2. :class:`registration.visual_odometry.RgbdOdometry` tracks the frame against its keyframe:
+2. :class:`flockmap.registration.visual_odometry.RgbdOdometry` tracks the frame against its keyframe:
    ``T_keyframe_camera`` and its information.
 3. With an IMU, the odometry's pose (its own keyframe chain, so the filter adds no drift of its
    own: loosely coupled) updates the EKF with ``R = inv(information) * r_scale + floors``, gated
    by NIS; without one, the odometry's pose is the estimate. (Setting each new keyframe to the
    fused pose instead was measured to be worse: on the simulated room the loop's drift grew from
    3 mm to 7 cm, because every keyframe froze the filter's momentary lag into the chain.)
-4. A new keyframe at its fused pose joins the RGB-D back end (:mod:`mapping.rgbd_backend`: ORB place recognition, PnP + ICP verified loops,
-   the gtsam graph) and is integrated into the TSDF (:mod:`mapping.tsdf`) at its graph pose.
+4. A new keyframe at its fused pose joins the RGB-D back end (:mod:`flockmap.mapping.rgbd_backend`: ORB place recognition, PnP + ICP verified loops,
+   the gtsam graph) and is integrated into the TSDF (:mod:`flockmap.mapping.tsdf`) at its graph pose.
    When a loop moves a keyframe by more than ``rgbd.backend.map_rebuild_distance`` the TSDF is
    re-integrated from every keyframe at its optimised pose; at the end it always is.
 
@@ -30,18 +30,18 @@ from itertools import islice
 import numpy as np
 from tqdm import tqdm
 
-from app.config import FlockmapConfig
-from app.datasets.base import Dataset
-from app.errors import DatasetError
-from app.pipeline import Throughput, _imu_period, _initialize, ekf_params
-from app.trajectory_io import Trajectory
-from fusion.adaptive import WindowedNoiseAdapter
-from fusion.ekf import PoseEkf
-from fusion.measurement import pose_measurement_covariance
-from mapping.rgbd_backend import RgbdBackendParams, RgbdLoopBackend
-from mapping.tsdf import TsdfMap, TsdfParams
-from registration import se3
-from registration.visual_odometry import RgbdOdometry, VoParams
+from flockmap.config import FlockmapConfig
+from flockmap.datasets.base import Dataset
+from flockmap.errors import DatasetError
+from flockmap.mappers.lidar import Throughput, _imu_period, _initialize, ekf_params
+from flockmap.io.trajectory import Trajectory
+from flockmap.fusion.adaptive import WindowedNoiseAdapter
+from flockmap.fusion.ekf import PoseEkf
+from flockmap.fusion.measurement import pose_measurement_covariance
+from flockmap.mapping.rgbd_backend import RgbdBackendParams, RgbdLoopBackend
+from flockmap.mapping.tsdf import TsdfMap, TsdfParams
+from flockmap.geometry import se3
+from flockmap.registration.visual_odometry import RgbdOdometry, VoParams
 
 log = logging.getLogger(__name__)
 

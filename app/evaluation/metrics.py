@@ -24,9 +24,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from app.errors import EvaluationError
-from app.trajectory_io import Trajectory
-from registration import se3
+from flockmap.errors import EvaluationError
+from flockmap.io.trajectory import Trajectory
+from flockmap.geometry import se3
 
 ALIGNMENTS = ("se3", "sim3", "none")
 

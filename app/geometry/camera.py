@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from registration.errors import FlockmapError
+from flockmap.errors import FlockmapError
 
 
 class CameraError(FlockmapError):
