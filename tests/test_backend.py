@@ -9,7 +9,7 @@ import pytest
 from flockmap.config import load_config
 from flockmap.datasets.registry import open_dataset
 from flockmap.evaluation.metrics import evaluate
-from flockmap.mappers.lidar import run_lidar
+from flockmap.pipeline import run_dataset
 from flockmap.simulator import simulate
 from flockmap.geometry import se3
 
@@ -23,7 +23,7 @@ def full_tour(tmp_path_factory):
 
 def test_accepted_loops_agree_with_ground_truth(full_tour):
     cfg = load_config(None, {"backend": {"enabled": True}})
-    result = run_lidar(open_dataset(full_tour, cfg.dataset), cfg, progress=False)
+    result = run_dataset(open_dataset(full_tour, cfg.dataset), cfg, progress=False)
     backend = result.backend
     assert backend.stats.loops_accepted >= 1  # the tour ends where it began
     gt = result.gt.poses

@@ -14,7 +14,8 @@ import yaml
 from flockmap.cli import main
 from flockmap.config import load_config
 from flockmap.datasets.registry import open_dataset
-from flockmap.mappers.lidar import odometry_params, run_lidar
+from flockmap.mappers.lidar import odometry_params
+from flockmap.pipeline import run_dataset
 from flockmap.simulator import build_scenario, simulate
 from flockmap.geometry import se3
 from flockmap.registration.odometry import LidarOdometry
@@ -31,7 +32,7 @@ def sim_dir(tmp_path_factory) -> Path:
 
 def _run(path: Path, overrides: dict | None = None):
     cfg = load_config(None, overrides or {})
-    return run_lidar(open_dataset(path, cfg.dataset), cfg, progress=False), cfg
+    return run_dataset(open_dataset(path, cfg.dataset), cfg, progress=False), cfg
 
 
 def test_odometry_recovers_a_known_transform_from_a_perturbed_start():

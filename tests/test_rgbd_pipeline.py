@@ -14,7 +14,7 @@ from flockmap.cli import main
 from flockmap.config import load_config
 from flockmap.datasets.registry import open_dataset
 from flockmap.evaluation.metrics import evaluate
-from flockmap.mappers.rgbd import run_rgbd
+from flockmap.pipeline import run_dataset
 from flockmap.simulator.rgbd import resized_camera, simulate_rgbd
 from flockmap.io.trajectory import read_log
 from flockmap.geometry import se3
@@ -41,7 +41,7 @@ def runs(sim_rgbd):
     out = {}
     for use_imu in (True, False):
         cfg = load_config(overrides={"ekf": {"use_imu": use_imu}})
-        out[use_imu] = run_rgbd(open_dataset(sim_rgbd, cfg.dataset), cfg, progress=False)
+        out[use_imu] = run_dataset(open_dataset(sim_rgbd, cfg.dataset), cfg, progress=False)
     return out
 
 
@@ -50,6 +50,21 @@ def test_visual_odometry_tracks_the_simulated_camera(runs):
     assert res.stats.methods["orb-pnp"] >= 0.95 * res.frames  # the feature path carries it
     ev = evaluate(res.gt, res.trajectory)
     assert ev.ate.rmse < 0.01 and ev.rpe_trans_rmse < 0.004, (ev.ate.rmse, ev.rpe_trans_rmse)
+
+
+def test_rgbd_mapper_fed_frame_by_frame(sim_rgbd, runs):
+    """``flockmap.RgbdMapper`` from the caller's loop (images and stamps only) is the batch run."""
+    import flockmap
+
+    ds = open_dataset(sim_rgbd, load_config().dataset)
+    mapper = flockmap.RgbdMapper(load_config(overrides={"ekf": {"use_imu": False}}), intrinsics=ds.info.intrinsics)
+    for frame in ds:
+        T = mapper.register_frame(frame.rgb, frame.depth, frame.timestamp)
+        assert T.shape == (4, 4) and se3.is_rigid(T)
+    traj = mapper.finish()
+    np.testing.assert_allclose(traj.poses, runs[False].trajectory.poses, atol=1e-9)
+    assert evaluate(runs[False].gt, traj).ate.rmse < 0.01
+    assert len(mapper.map_points()) > 10_000
 
 
 def test_imu_fusion_suppresses_jitter(runs):
@@ -94,7 +109,7 @@ def test_cli_run_writes_mesh_map_trajectories_and_report(sim_rgbd, tmp_path, cap
 def test_icl_frames_against_ground_truth_and_redwood_log(shared_data, tmp_path):
     root = require(shared_data / "icl_nuim_livingroom1_clean_micro")
     cfg = load_config()
-    res = run_rgbd(open_dataset(root, cfg.dataset), cfg, progress=False, max_frames=30)
+    res = run_dataset(open_dataset(root, cfg.dataset), cfg, progress=False, max_frames=30)
     assert res.frame_indexed and not res.gravity_aligned
     gt = read_log(root / "gt_frames_0-4" / "trajectory.log")
     from flockmap.export.results import write_run

@@ -128,10 +128,10 @@ def _pipeline_row(root: Path, n: int, estimate, gt, progress: bool) -> dict:
     """The whole RGB-D pipeline (odometry, back end, TSDF on keyframes) on the same frames, in this process."""
     from flockmap.config import load_config
     from flockmap.datasets.registry import open_dataset
-    from flockmap.mappers.rgbd import run_rgbd
+    from flockmap.pipeline import run_dataset
 
     cfg = load_config(None, {"dataset": {"format": "icl"}})
-    res = run_rgbd(open_dataset(root, cfg.dataset), cfg, progress=progress, desc="pipeline", max_frames=n)
+    res = run_dataset(open_dataset(root, cfg.dataset), cfg, progress=progress, desc="pipeline", max_frames=n)
     row = {"system": "flockmap-pipeline", "frames": n, **_timing([ms / 1000 for ms in res.stats.frame_ms]),
            **_accuracy(res.trajectory.poses, estimate, gt)}
     row.update(methods=dict(res.stats.methods), keyframes=res.stats.keyframes,

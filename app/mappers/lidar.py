@@ -1,33 +1,53 @@
-"""The LiDAR(-inertial) pipeline: frames -> EKF-predicted ICP odometry -> fused poses -> voxel map.
+"""``LidarMapper``: LiDAR(-inertial) mapping one frame at a time, from any driver.
 
-``run_lidar(dataset, cfg)`` is the facade; it streams frames and returns a :class:`RunResult`.
-Timing counts the per-frame work only (registration, fusion, mapping), not file loading.
+    mapper = flockmap.LidarMapper()                       # the packaged defaults
+    for points, t, imu in my_driver():                     # (N, 3) sensor frame, s, (M, 7) or None
+        T_world_sensor = mapper.register_frame(points, t, imu=imu)
+    trajectory = mapper.finish()                           # after loop closure
+    mapper.save("results/run")                            # the files of ``flockmap run``
+
+Per frame (timing counts this work only, not the caller's loading):
+
+1. The scan is range-cropped and downsampled (:class:`flockmap.registration.odometry.LidarOdometry`),
+   after deskewing when ``point_times`` are given (constant velocity, :mod:`flockmap.registration.deskew`).
+2. The EKF (:mod:`flockmap.fusion.ekf`) predicts through the IMU samples since the last frame,
+   or at constant velocity without an IMU.
+3. Point-to-plane ICP against the local map from the prediction; its pose updates the filter
+   with the registration's information as R, gated by NIS.
+4. The fused pose grows the local map; keyframes join the back end
+   (:mod:`flockmap.mapping.backend`: loop candidates, PSO->ICP verification, the gtsam graph)
+   and the voxel map at their graph pose, which is rebuilt when a loop moves keyframes.
+
+``finish()`` optimises the graph once more, re-anchors every frame on its keyframe and rebuilds
+the map from the optimised poses.
 """
 
 from __future__ import annotations
 
 import logging
 import time
-from itertools import islice
 from dataclasses import dataclass, field
 
 import numpy as np
-from tqdm import tqdm
 
-from flockmap.config import FlockmapConfig
-from flockmap.datasets.base import Dataset, DatasetInfo
-from flockmap.io.trajectory import Trajectory
-from flockmap.fusion.adaptive import WindowedNoiseAdapter
-from flockmap.fusion.ekf import EkfParams, PoseEkf, static_alignment
-from flockmap.fusion.imu import ImuNoise
+from flockmap.config import FlockmapConfig, load_config
+from flockmap.fusion.imu import ImuNoise, ImuSamples
 from flockmap.fusion.measurement import pose_measurement_covariance
+from flockmap.geometry import se3
+from flockmap.io.trajectory import Trajectory
+from flockmap.mappers.common import (
+    ALIGNMENT_WINDOW_S, ImuClock, MapperInputError, Throughput, check_points, check_timestamp,
+    imu_samples, make_filter, start_filter,
+)
 from flockmap.mapping.backend import BackendParams, LoopClosingBackend
 from flockmap.mapping.keyframes import KeyframeSelector
 from flockmap.mapping.voxel_map import VoxelMap
-from flockmap.geometry import se3
+from flockmap.registration.deskew import deskew
 from flockmap.registration.odometry import LidarOdometry, OdometryParams
 
 log = logging.getLogger(__name__)
+
+_NO_IMU = ImuSamples.empty()
 
 
 @dataclass
@@ -38,25 +58,14 @@ class FrameStats:
     reanchors: int = 0
     constant_velocity_predictions: int = 0
     map_rebuilds: int = 0  # voxel map rebuilt from the graph during the run (the final one not counted)
+    deskewed: int = 0  # frames whose points were motion-compensated
     nis: list[float] = field(default_factory=list)
-
-
-class Throughput:
-    """``frames`` and ``fps`` of a run result with ``trajectory`` and ``runtime_s`` (per-frame work)."""
-
-    @property
-    def frames(self) -> int:
-        return len(self.trajectory)
-
-    @property
-    def fps(self) -> float:
-        return self.frames / self.runtime_s if self.runtime_s > 0 else float("nan")
 
 
 @dataclass
 class RunResult(Throughput):
     trajectory: Trajectory  # T_world_sensor per processed frame (after loop closure, with a back end)
-    gt: Trajectory | None  # ground truth of the same frames, when the dataset has it
+    gt: Trajectory | None  # ground truth of the same frames, when the caller gave it
     runtime_s: float  # per-frame work only
     voxel_map: VoxelMap
     stats: FrameStats
@@ -77,118 +86,183 @@ def odometry_params(cfg: FlockmapConfig) -> OdometryParams:
     )
 
 
-def ekf_params(cfg: FlockmapConfig, info: DatasetInfo) -> EkfParams:
-    e = cfg.ekf
-    base = info.imu_noise or ImuNoise()
-    noise = ImuNoise(
-        accel_noise_density=e.accel_noise_density or base.accel_noise_density,
-        gyro_noise_density=e.gyro_noise_density or base.gyro_noise_density,
-        accel_bias_random_walk=e.accel_bias_random_walk or base.accel_bias_random_walk,
-        gyro_bias_random_walk=e.gyro_bias_random_walk or base.gyro_bias_random_walk,
-    )
-    return EkfParams(noise, e.q_scale, e.cv_accel_sigma, e.cv_gyro_sigma, e.nis_gate_probability,
-                     e.max_consecutive_rejections)
+class LidarMapper:
+    """LiDAR(-inertial) odometry, loop closure and a voxel map, fed one frame at a time.
 
+    ``config``: a :class:`flockmap.config.FlockmapConfig` (``flockmap.load_config(...)``), or None
+    for the packaged defaults. ``T_imu_sensor``: the LiDAR's extrinsic in the IMU frame (identity
+    when None). ``imu_noise``: the IMU's densities when known (the config's win, then these, then
+    MEMS defaults). ``imu_rate_hz``: the IMU's nominal rate, for telling gaps (estimated from the
+    first samples when None).
 
-def _imu_period(info: DatasetInfo) -> float:
-    return float(np.median(np.diff(info.imu.t))) if info.has_imu and len(info.imu) > 1 else 0.005
-
-
-def _initialize(ekf: PoseEkf, info: DatasetInfo, t0: float, use_imu: bool) -> bool:
-    """World frame: gravity-aligned at the first IMU pose (with an IMU), else the first sensor pose.
-
-    The alignment looks at the IMU samples of the first half second, as a filter waiting for a
-    static start would. True when the world frame is gravity-aligned.
+    Whether the IMU is fused is settled by the first frame: ``imu`` given (even empty) and
+    ``config.ekf.use_imu`` true. The first frame's samples serve only the static gravity
+    alignment, so a driver may pass the samples around it (about half a second at rest); later
+    frames pass the samples since the previous frame (older ones are ignored).
     """
-    if not use_imu:  # the filter's body is the sensor itself
-        ekf.initialize(t0, np.eye(4), sigma_v=5.0)
-        return False
-    window = info.imu.between(t0 - 0.5, t0 + 0.5)
-    aligned = static_alignment(window)
-    if aligned is None:
-        log.info("first IMU samples are not static: assuming a level start, unknown velocity")
-        ekf.initialize(t0, np.eye(4), sigma_v=5.0)
-        return False
-    R_world_imu, bg = aligned
-    ekf.initialize(t0, se3.make_T(R_world_imu), v_world=np.zeros(3), bg=bg, sigma_v=0.05, sigma_bg=0.002)
-    return True
 
+    def __init__(self, config: FlockmapConfig | None = None, *, T_imu_sensor: np.ndarray | None = None,
+                 imu_noise: ImuNoise | None = None, imu_rate_hz: float | None = None):
+        self.config = cfg = config if config is not None else load_config()
+        self._T_imu_sensor_given = np.eye(4) if T_imu_sensor is None else np.asarray(T_imu_sensor, dtype=np.float64)
+        if self._T_imu_sensor_given.shape != (4, 4) or not se3.is_rigid(self._T_imu_sensor_given):
+            raise MapperInputError("T_imu_sensor must be a rigid 4x4 transform")
+        self._imu_noise = imu_noise
+        self._clock = ImuClock(cfg.dataset.imu_gap_factor, imu_rate_hz)
+        self._odom = LidarOdometry(odometry_params(cfg))
+        self._vmap = VoxelMap(cfg.map.voxel_size)
+        self._backend = LoopClosingBackend(backend_params(cfg)) if cfg.backend.enabled else None
+        self._map_keyframes = KeyframeSelector(cfg.map.keyframe_distance, cfg.map.keyframe_angle_deg)
+        self._rot_floor = np.radians(cfg.ekf.r_rot_floor_deg)
+        self.stats = FrameStats()
+        self._ekf = None
+        self.use_imu = False
+        self.gravity_aligned = False
+        self._stamps: list[float] = []
+        self._poses: list[np.ndarray] = []
+        self._busy = 0.0
+        self._result: RunResult | None = None
 
-def _rebuild_map(cfg: FlockmapConfig, backend: LoopClosingBackend) -> VoxelMap:
-    """The voxel map from every keyframe at the graph's current poses."""
-    vmap = VoxelMap(cfg.map.voxel_size)
-    vmap.integrate(backend.map_points())
-    backend.mark_map_rebuilt()
-    return vmap
+    # ---------------------------------------------------------------------------------- per frame
+    def register_frame(self, points: np.ndarray, timestamp: float, imu=None, point_times=None) -> np.ndarray:
+        """Fuse one scan; returns its ``T_world_sensor`` (4x4) as estimated now (before later loops).
 
-
-def run_lidar(dataset: Dataset, cfg: FlockmapConfig, progress: bool = True, desc: str = "flockmap",
-              max_frames: int | None = None) -> RunResult:
-    info = dataset.info
-    use_imu = cfg.ekf.use_imu and info.has_imu
-    T_imu_sensor = info.T_imu_sensor if use_imu else np.eye(4)
-    T_sensor_imu = se3.inv(T_imu_sensor)
-    odom = LidarOdometry(odometry_params(cfg))
-    adapter = WindowedNoiseAdapter(cfg.ekf.adaptive_window) if cfg.ekf.adaptive_r else None
-    ekf = PoseEkf(ekf_params(cfg, info), use_imu=use_imu, adapter=adapter)
-    vmap = VoxelMap(cfg.map.voxel_size)
-    backend = LoopClosingBackend(backend_params(cfg)) if cfg.backend.enabled else None
-    map_keyframes = KeyframeSelector(cfg.map.keyframe_distance, cfg.map.keyframe_angle_deg)
-    max_gap = cfg.dataset.imu_gap_factor * _imu_period(info)
-    rot_floor = np.radians(cfg.ekf.r_rot_floor_deg)
-    stats = FrameStats()
-    stamps, poses, gt = [], [], []
-    busy = 0.0
-    n = len(dataset) if max_frames is None else min(len(dataset), max_frames)
-    frames = islice(dataset, n)
-    for frame in tqdm(frames, total=n, desc=desc, unit="scan", disable=not progress, leave=False):
+        ``points``: (N, 3) metres in the sensor frame. ``imu``: (M, 7) ``[t, gx, gy, gz, ax, ay, az]``
+        samples since the previous frame, or None. ``point_times``: (N,) seconds of each point
+        from ``timestamp`` (negative: before it), for deskewing.
+        """
+        if self._result is not None:
+            raise MapperInputError("register_frame after finish(): make a new LidarMapper")
+        t = check_timestamp(timestamp, self._stamps[-1] if self._stamps else None)
+        pts = check_points(points)
+        samples = None if imu is None else imu_samples(imu)
         t_start = time.perf_counter()
-        scan = odom.prepare(frame.points)
-        if not poses:
-            _initialize(ekf, info, frame.timestamp, use_imu)
+        if point_times is not None:
+            pts = self._deskew(pts, point_times, t)
+        scan = self._odom.prepare(pts)
+        if self._ekf is None:
+            self._start(t, samples)
         else:
-            pred = ekf.predict(frame.imu, frame.timestamp, max_imu_gap=max_gap)
-            stats.constant_velocity_predictions += int(pred.constant_velocity and use_imu)
-            result = odom.register(scan, pred.T_world_imu @ T_imu_sensor)
-            if result.converged:
-                stats.registered += 1
-                R_meas = pose_measurement_covariance(
-                    result.information, result.inlier_rmse, ekf.T_world_imu, T_imu_sensor,
-                    trans_floor=cfg.ekf.r_trans_floor, rot_floor_rad=rot_floor, rmse_scale=cfg.ekf.r_rmse_scale,
-                )
-                outcome = ekf.update(result.T_target_source @ T_sensor_imu, R_meas)
-                stats.nis.append(outcome.nis)
-                stats.nis_rejections += int(not outcome.accepted)
-                stats.reanchors += int(outcome.reanchored)
-            else:
-                stats.registration_failures += 1
-                log.warning("frame %d (%s): registration failed (%s); keeping the prediction",
-                            frame.index, frame.source, result.reason)
-        T_world_sensor = ekf.T_world_imu @ T_imu_sensor
-        odom.update_map(scan, T_world_sensor)
-        if backend is not None:
-            if backend.is_keyframe(T_world_sensor, scan.source_points):
-                closed = backend.add_keyframe(len(poses), T_world_sensor, scan.points)
-                key = len(backend.keyframes) - 1
-                vmap.integrate(backend.keyframe_points_world(key))
-                backend.mark_keyframe_mapped(key)
-                if closed and backend.map_needs_rebuild:
-                    vmap = _rebuild_map(cfg, backend)
-                    stats.map_rebuilds += 1
-        elif map_keyframes.is_keyframe(T_world_sensor):
-            vmap.integrate(se3.transform_points(T_world_sensor, scan.points))
-        busy += time.perf_counter() - t_start
-        stamps.append(frame.timestamp)
-        poses.append(T_world_sensor)
-        if frame.T_world_sensor_gt is not None:
-            gt.append(frame.T_world_sensor_gt)
-    traj = Trajectory(np.array(poses).reshape(-1, 4, 4), np.array(stamps))
-    gt_traj = Trajectory(np.array(gt), np.array(stamps)) if gt and len(gt) == len(poses) else None
-    odometry = None
-    if backend is not None:  # the end of the run: optimise, re-anchor every frame, rebuild the map
-        t_start = time.perf_counter()
-        backend.finish()
-        odometry, traj = traj, Trajectory(backend.reanchor(traj.poses), traj.timestamps)
-        vmap = _rebuild_map(cfg, backend)
-        busy += time.perf_counter() - t_start
-    return RunResult(traj, gt_traj, busy, vmap, stats, odometry, backend)
+            self._predict_and_update(scan, t, samples)
+        T_world_sensor = self._ekf.T_world_imu @ self._T_imu_sensor
+        self._odom.update_map(scan, T_world_sensor)
+        self._map(scan, T_world_sensor)
+        self._busy += time.perf_counter() - t_start
+        self._stamps.append(t)
+        self._poses.append(T_world_sensor)
+        return T_world_sensor.copy()
+
+    def _start(self, t: float, samples) -> None:
+        self.use_imu = self.config.ekf.use_imu and samples is not None
+        self._T_imu_sensor = self._T_imu_sensor_given if self.use_imu else np.eye(4)
+        self._T_sensor_imu = se3.inv(self._T_imu_sensor)
+        self._ekf = make_filter(self.config, self.use_imu, self._imu_noise)
+        window = None
+        if self.use_imu:
+            self._clock.observe(samples)
+            window = samples.between(t - ALIGNMENT_WINDOW_S, t + ALIGNMENT_WINDOW_S)
+        self.gravity_aligned = start_filter(self._ekf, t, window)
+
+    def _predict_and_update(self, scan, t: float, samples) -> None:
+        cfg, ekf, st = self.config, self._ekf, self.stats
+        if samples is not None and not self.use_imu and self.config.ekf.use_imu:
+            raise MapperInputError("imu given, but the first frame came without it: the mapper runs LiDAR-only "
+                                   "(pass imu=... from the first frame on)")
+        if self.use_imu and samples is not None:
+            self._clock.observe(samples)
+        pred = ekf.predict(samples if self.use_imu and samples is not None else _NO_IMU, t,
+                           max_imu_gap=self._clock.max_gap)
+        st.constant_velocity_predictions += int(pred.constant_velocity and self.use_imu)
+        result = self._odom.register(scan, pred.T_world_imu @ self._T_imu_sensor)
+        if not result.converged:
+            st.registration_failures += 1
+            log.warning("frame %d (t=%.3f s): registration failed (%s); keeping the prediction",
+                        len(self._poses), t, result.reason)
+            return
+        st.registered += 1
+        R_meas = pose_measurement_covariance(
+            result.information, result.inlier_rmse, ekf.T_world_imu, self._T_imu_sensor,
+            trans_floor=cfg.ekf.r_trans_floor, rot_floor_rad=self._rot_floor, rmse_scale=cfg.ekf.r_rmse_scale,
+        )
+        outcome = ekf.update(result.T_target_source @ self._T_sensor_imu, R_meas)
+        st.nis.append(outcome.nis)
+        st.nis_rejections += int(not outcome.accepted)
+        st.reanchors += int(outcome.reanchored)
+
+    def _map(self, scan, T_world_sensor: np.ndarray) -> None:
+        backend = self._backend
+        if backend is None:
+            if self._map_keyframes.is_keyframe(T_world_sensor):
+                self._vmap.integrate(se3.transform_points(T_world_sensor, scan.points))
+            return
+        if not backend.is_keyframe(T_world_sensor, scan.source_points):
+            return
+        closed = backend.add_keyframe(len(self._poses), T_world_sensor, scan.points)
+        key = len(backend.keyframes) - 1
+        self._vmap.integrate(backend.keyframe_points_world(key))
+        backend.mark_keyframe_mapped(key)
+        if closed and backend.map_needs_rebuild:
+            self._rebuild_map()
+            self.stats.map_rebuilds += 1
+
+    def _deskew(self, pts: np.ndarray, point_times, t: float) -> np.ndarray:
+        s = np.asarray(point_times, dtype=np.float64).reshape(-1)
+        if len(s) != len(pts) or not np.isfinite(s).all():
+            raise MapperInputError(f"point_times must be {len(pts)} finite seconds (one per point), got shape "
+                                   f"{np.shape(point_times)}")
+        if len(self._poses) < 2:
+            return pts  # no motion estimate yet
+        dt = self._stamps[-1] - self._stamps[-2]
+        self.stats.deskewed += 1
+        return deskew(pts, s, se3.relative(self._poses[-2], self._poses[-1]), dt)
+
+    def _rebuild_map(self) -> None:
+        """The voxel map from every keyframe at the graph's current poses."""
+        self._vmap = VoxelMap(self.config.map.voxel_size)
+        self._vmap.integrate(self._backend.map_points())
+        self._backend.mark_map_rebuilt()
+
+    # --------------------------------------------------------------------------------- the end
+    def finish(self) -> Trajectory:
+        """Close the run: optimise, re-anchor every frame, rebuild the map. Returns the trajectory
+        (``T_world_sensor`` per frame). Idempotent."""
+        if self._result is None:
+            if not self._poses:
+                raise MapperInputError("finish() before any frame")
+            traj = Trajectory(np.array(self._poses), np.array(self._stamps))
+            odometry = None
+            if self._backend is not None:
+                t_start = time.perf_counter()
+                self._backend.finish()
+                odometry, traj = traj, Trajectory(self._backend.reanchor(traj.poses), traj.timestamps)
+                self._rebuild_map()
+                self._busy += time.perf_counter() - t_start
+            self._result = RunResult(traj, None, self._busy, self._vmap, self.stats, odometry, self._backend)
+        return self._result.trajectory
+
+    @property
+    def trajectory(self) -> Trajectory:
+        """The poses so far (the front end's until ``finish()``, the optimised ones after)."""
+        if self._result is not None:
+            return self._result.trajectory
+        return Trajectory(np.array(self._poses).reshape(-1, 4, 4), np.array(self._stamps))
+
+    def map_points(self) -> np.ndarray:
+        """(N, 3) world points of the voxel map as it stands (optimised after ``finish()``)."""
+        return self._vmap.points
+
+    def result(self, ground_truth: Trajectory | None = None) -> RunResult:
+        """Everything the run produced (``finish()`` first if needed), with the caller's ground truth
+        of the same frames for evaluation."""
+        self.finish()
+        if ground_truth is not None and len(ground_truth) != self._result.frames:
+            raise MapperInputError(f"ground truth has {len(ground_truth)} poses for {self._result.frames} frames")
+        self._result.gt = ground_truth
+        return self._result
+
+    def save(self, out_dir, ground_truth: Trajectory | None = None, name: str = "flockmap",
+             snapshot: bool = True) -> dict:
+        """Write the files of ``flockmap run`` into ``out_dir``; returns the report."""
+        from flockmap.export.results import write_run
+
+        return write_run(out_dir, self.result(ground_truth), self.config, name, snapshot=snapshot)

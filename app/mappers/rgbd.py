@@ -1,4 +1,10 @@
-"""The RGB-D(-inertial) pipeline: ORB visual odometry -> EKF with the IMU -> keyframe graph -> TSDF.
+"""``RgbdMapper``: RGB-D(-inertial) mapping one frame at a time: ORB visual odometry -> EKF with
+the IMU -> keyframe graph -> TSDF.
+
+    mapper = flockmap.RgbdMapper(intrinsics=CameraIntrinsics(640, 480, 525.0, 525.0, 319.5, 239.5))
+    for rgb, depth, t in my_camera():           # HxWx3 uint8 RGB, HxW float32 metres (0: invalid), s
+        T_world_camera = mapper.register_frame(rgb, depth, t)
+    mapper.finish(); mapper.save("results/room")
 
 Per frame (timing counts this work, not image loading):
 
@@ -25,25 +31,26 @@ import logging
 import time
 from collections import Counter
 from dataclasses import dataclass, field
-from itertools import islice
 
 import numpy as np
-from tqdm import tqdm
 
-from flockmap.config import FlockmapConfig
-from flockmap.datasets.base import Dataset
-from flockmap.errors import DatasetError
-from flockmap.mappers.lidar import Throughput, _imu_period, _initialize, ekf_params
-from flockmap.io.trajectory import Trajectory
-from flockmap.fusion.adaptive import WindowedNoiseAdapter
-from flockmap.fusion.ekf import PoseEkf
+from flockmap.config import FlockmapConfig, load_config
+from flockmap.fusion.imu import ImuNoise, ImuSamples
 from flockmap.fusion.measurement import pose_measurement_covariance
+from flockmap.geometry import se3
+from flockmap.geometry.camera import CameraIntrinsics
+from flockmap.io.trajectory import Trajectory
+from flockmap.mappers.common import (
+    ALIGNMENT_WINDOW_S, ImuClock, MapperInputError, Throughput, check_timestamp, imu_samples, make_filter,
+    start_filter,
+)
 from flockmap.mapping.rgbd_backend import RgbdBackendParams, RgbdLoopBackend
 from flockmap.mapping.tsdf import TsdfMap, TsdfParams
-from flockmap.geometry import se3
 from flockmap.registration.visual_odometry import RgbdOdometry, VoParams
 
 log = logging.getLogger(__name__)
+
+_NO_IMU = ImuSamples.empty()
 
 
 @dataclass
@@ -67,8 +74,8 @@ class RgbdRunResult(Throughput):
     runtime_s: float  # per-frame work: odometry, fusion, back end, TSDF (loading excluded)
     stats: RgbdStats
     tsdf: TsdfMap
-    frame_indices: np.ndarray  # the dataset's frame index of each pose (for the Redwood .log)
-    frame_indexed: bool  # the dataset is frame-indexed (ICL): a Redwood trajectory.log is written
+    frame_indices: np.ndarray  # the caller's frame index of each pose (for the Redwood .log)
+    frame_indexed: bool  # the data is frame-indexed (ICL): a Redwood trajectory.log is written
     gravity_aligned: bool  # the world's z is up (the EKF aligned it with gravity from a static start)
     odometry: Trajectory | None = None  # the front end's poses, when the back end re-anchored them
     backend: RgbdLoopBackend | None = None
@@ -90,94 +97,168 @@ def rgbd_backend_params(cfg: FlockmapConfig) -> RgbdBackendParams:
     return _dataclass_from(RgbdBackendParams, cfg.rgbd.backend)
 
 
-def run_rgbd(dataset: Dataset, cfg: FlockmapConfig, progress: bool = True, desc: str = "flockmap",
-             max_frames: int | None = None) -> RgbdRunResult:
-    info = dataset.info
-    cam = info.intrinsics
-    if cam is None:
-        raise DatasetError(f"{info.root}: not an RGB-D dataset (no camera intrinsics)")
-    use_imu = cfg.ekf.use_imu and info.has_imu
-    T_imu_cam = info.T_imu_sensor if use_imu else np.eye(4)
-    T_cam_imu = se3.inv(T_imu_cam)
-    fc = cfg.rgbd.fusion
-    vo = RgbdOdometry(vo_params(cfg), cam)
-    adapter = WindowedNoiseAdapter(cfg.ekf.adaptive_window) if cfg.ekf.adaptive_r else None
-    ekf = PoseEkf(ekf_params(cfg, info), use_imu=use_imu, adapter=adapter) if use_imu else None
-    backend = RgbdLoopBackend(rgbd_backend_params(cfg), cam) if cfg.rgbd.backend.enabled else None
-    tsdf = TsdfMap(tsdf_params(cfg), cam)
-    if backend is not None:
-        # the front end's frame: relocalizing onto the optimised map would apply loop corrections twice
-        vo.set_relocalization_map(lambda: backend.map_points(optimized=False))
-    max_gap = cfg.dataset.imu_gap_factor * _imu_period(info) if use_imu else np.inf
-    rot_floor = np.radians(fc.r_rot_floor_deg)
-    stats = RgbdStats()
-    stamps, poses, gt, indices = [], [], [], []
-    busy = 0.0
-    gravity_aligned = False
-    n = len(dataset) if max_frames is None else min(len(dataset), max_frames)
-    for frame in tqdm(islice(dataset, n), total=n, desc=desc, unit="frame", disable=not progress, leave=False):
+class RgbdMapper:
+    """RGB-D(-inertial) odometry, loop closure and a TSDF, fed one frame at a time.
+
+    ``config``: a :class:`flockmap.config.FlockmapConfig`, or None for the packaged defaults.
+    ``intrinsics``: the depth-registered camera's pinhole. ``T_imu_camera``, ``imu_noise`` and
+    ``imu_rate_hz`` as for :class:`flockmap.LidarMapper`; so is the rule that the first frame
+    settles whether the IMU is fused. ``frame_indexed``: the data's poses are per frame index
+    (ICL-NUIM), so ``save`` also writes a Redwood ``trajectory.log``.
+    """
+
+    def __init__(self, config: FlockmapConfig | None = None, *, intrinsics: CameraIntrinsics,
+                 T_imu_camera: np.ndarray | None = None, imu_noise: ImuNoise | None = None,
+                 imu_rate_hz: float | None = None, frame_indexed: bool = False):
+        if not isinstance(intrinsics, CameraIntrinsics):
+            raise MapperInputError(f"intrinsics must be a CameraIntrinsics, got {type(intrinsics).__name__}")
+        self.config = cfg = config if config is not None else load_config()
+        self.intrinsics = intrinsics
+        self._T_imu_cam_given = np.eye(4) if T_imu_camera is None else np.asarray(T_imu_camera, dtype=np.float64)
+        if self._T_imu_cam_given.shape != (4, 4) or not se3.is_rigid(self._T_imu_cam_given):
+            raise MapperInputError("T_imu_camera must be a rigid 4x4 transform")
+        self._imu_noise = imu_noise
+        self._clock = ImuClock(cfg.dataset.imu_gap_factor, imu_rate_hz)
+        self._frame_indexed = bool(frame_indexed)
+        self._vo = RgbdOdometry(vo_params(cfg), intrinsics)
+        self._backend = RgbdLoopBackend(rgbd_backend_params(cfg), intrinsics) if cfg.rgbd.backend.enabled else None
+        self._tsdf = TsdfMap(tsdf_params(cfg), intrinsics)
+        if self._backend is not None:
+            # the front end's frame: relocalizing onto the optimised map would apply loop corrections twice
+            backend = self._backend
+            self._vo.set_relocalization_map(lambda: backend.map_points(optimized=False))
+        self._rot_floor = np.radians(cfg.rgbd.fusion.r_rot_floor_deg)
+        self.stats = RgbdStats()
+        self._ekf = None
+        self._started = False
+        self.use_imu = False
+        self.gravity_aligned = False
+        self._stamps: list[float] = []
+        self._poses: list[np.ndarray] = []
+        self._indices: list[int] = []
+        self._busy = 0.0
+        self._result: RgbdRunResult | None = None
+
+    def register_frame(self, rgb: np.ndarray, depth: np.ndarray, timestamp: float, imu=None,
+                       frame_index: int | None = None) -> np.ndarray:
+        """Fuse one RGB-D frame; returns its ``T_world_camera`` (4x4) as estimated now.
+
+        ``rgb``: HxWx3 uint8 (RGB order); ``depth``: HxW float32 metres, 0 = invalid, registered to
+        the colour image. ``imu``: (M, 7) ``[t, gx, gy, gz, ax, ay, az]`` samples since the previous
+        frame, or None. ``frame_index``: the data's index of this frame (default: the count so far).
+        """
+        if self._result is not None:
+            raise MapperInputError("register_frame after finish(): make a new RgbdMapper")
+        t = check_timestamp(timestamp, self._stamps[-1] if self._stamps else None)
+        samples = None if imu is None else imu_samples(imu)
+        cfg, st, fc = self.config, self.stats, self.config.rgbd.fusion
         t_start = time.perf_counter()
         prior = None
-        if ekf is not None:
-            if not poses:
-                gravity_aligned = _initialize(ekf, info, frame.timestamp, use_imu)
-                vo.reset(ekf.T_world_imu @ T_imu_cam)
-            else:
-                pred = ekf.predict(frame.imu, frame.timestamp, max_imu_gap=max_gap)
-                stats.constant_velocity_predictions += int(pred.constant_velocity)
-                prior = pred.T_world_imu @ T_imu_cam
-        res = vo.track(frame.rgb, frame.depth, frame.timestamp, prior)
-        stats.vo_ms.append(1000 * (time.perf_counter() - t_start))
-        stats.methods[res.method] += 1
+        if not self._started:
+            self._start(t, samples)
+        elif self._ekf is not None:
+            if samples is not None:
+                self._clock.observe(samples)
+            pred = self._ekf.predict(samples if samples is not None else _NO_IMU, t, max_imu_gap=self._clock.max_gap)
+            st.constant_velocity_predictions += int(pred.constant_velocity)
+            prior = pred.T_world_imu @ self._T_imu_cam
+        elif samples is not None and cfg.ekf.use_imu:
+            raise MapperInputError("imu given, but the first frame came without it: the mapper runs without "
+                                   "the IMU (pass imu=... from the first frame on)")
+        res = self._vo.track(rgb, depth, t, prior)
+        st.vo_ms.append(1000 * (time.perf_counter() - t_start))
+        st.methods[res.method] += 1
         T_world_cam = res.T_world_camera  # the odometry's own keyframe chain (its drift only)
-        if ekf is not None and res.method not in ("init", "lost"):
-            R = pose_measurement_covariance(res.information, 1.0, ekf.T_world_imu, T_imu_cam,
-                                            trans_floor=fc.r_trans_floor, rot_floor_rad=rot_floor,
+        if self._ekf is not None and res.method not in ("init", "lost"):
+            R = pose_measurement_covariance(res.information, 1.0, self._ekf.T_world_imu, self._T_imu_cam,
+                                            trans_floor=fc.r_trans_floor, rot_floor_rad=self._rot_floor,
                                             rmse_scale=fc.r_scale)
-            outcome = ekf.update(T_world_cam @ T_cam_imu, R)
-            stats.nis.append(outcome.nis)
-            stats.nis_rejections += int(not outcome.accepted)
-            stats.reanchors += int(outcome.reanchored)
-            T_world_cam = ekf.T_world_imu @ T_imu_cam
+            outcome = self._ekf.update(T_world_cam @ self._T_cam_imu, R)
+            st.nis.append(outcome.nis)
+            st.nis_rejections += int(not outcome.accepted)
+            st.reanchors += int(outcome.reanchored)
+            T_world_cam = self._ekf.T_world_imu @ self._T_imu_cam
         if res.new_keyframe:
-            stats.keyframes += 1
+            st.keyframes += 1
             t_map = time.perf_counter()
-            _add_keyframe(len(poses), frame, T_world_cam, backend, tsdf, stats,
-                          measured=res.method not in ("lost",))
-            stats.tsdf_ms.append(1000 * (time.perf_counter() - t_map))
-        stats.frame_ms.append(1000 * (time.perf_counter() - t_start))
-        busy += time.perf_counter() - t_start
-        stamps.append(frame.timestamp)
-        poses.append(T_world_cam)
-        indices.append(frame.index)
-        if frame.T_world_sensor_gt is not None:
-            gt.append(frame.T_world_sensor_gt)
-    traj = Trajectory(np.array(poses).reshape(-1, 4, 4), np.array(stamps))
-    gt_traj = Trajectory(np.array(gt), np.array(stamps)) if gt and len(gt) == len(poses) else None
-    odometry = None
-    if backend is not None and backend.keyframes:
-        t_start = time.perf_counter()
-        backend.finish()
-        odometry, traj = traj, Trajectory(backend.reanchor(traj.poses), traj.timestamps)
-        tsdf.reintegrate(backend.keyframe_poses())
-        backend.mark_map_rebuilt()
-        busy += time.perf_counter() - t_start
-    return RgbdRunResult(traj, gt_traj, busy, stats, tsdf, np.array(indices), bool(info.frame_indexed),
-                         gravity_aligned, odometry, backend)
+            self._add_keyframe(rgb, depth, T_world_cam, measured=res.method not in ("lost",))
+            st.tsdf_ms.append(1000 * (time.perf_counter() - t_map))
+        st.frame_ms.append(1000 * (time.perf_counter() - t_start))
+        self._busy += time.perf_counter() - t_start
+        self._stamps.append(t)
+        self._poses.append(T_world_cam)
+        self._indices.append(len(self._indices) if frame_index is None else int(frame_index))
+        return np.array(T_world_cam, dtype=np.float64)
 
+    def _start(self, t: float, samples) -> None:
+        self._started = True
+        self.use_imu = self.config.ekf.use_imu and samples is not None
+        self._T_imu_cam = self._T_imu_cam_given if self.use_imu else np.eye(4)
+        self._T_cam_imu = se3.inv(self._T_imu_cam)
+        if not self.use_imu:
+            return  # the odometry's pose is the estimate
+        self._ekf = make_filter(self.config, True, self._imu_noise)
+        self._clock.observe(samples)
+        self.gravity_aligned = start_filter(self._ekf, t, samples.between(t - ALIGNMENT_WINDOW_S, t + ALIGNMENT_WINDOW_S))
+        self._vo.reset(self._ekf.T_world_imu @ self._T_imu_cam)
 
-def _add_keyframe(frame_pos: int, frame, T_world_cam: np.ndarray, backend: RgbdLoopBackend | None,
-                  tsdf: TsdfMap, stats: RgbdStats, measured: bool = True) -> None:
-    """The back end first (it may close a loop), then the TSDF at the keyframe's graph pose.
-    ``measured=False``: the odometry was lost and guessed this keyframe's pose (a loose edge)."""
-    if backend is None:
-        tsdf.integrate(frame.rgb, frame.depth, T_world_cam, keyframe_id=len(tsdf.keyframe_ids))
-        return
-    closed = backend.add_keyframe(frame_pos, T_world_cam, frame.rgb, frame.depth, measured=measured)
-    key = len(backend.keyframes) - 1
-    tsdf.integrate(frame.rgb, frame.depth, backend.graph.pose(key), keyframe_id=key)
-    backend.mark_keyframe_mapped(key)
-    if closed and backend.map_needs_rebuild:
-        tsdf.reintegrate(backend.keyframe_poses())
-        backend.mark_map_rebuilt()
-        stats.map_rebuilds += 1
+    def _add_keyframe(self, rgb, depth, T_world_cam: np.ndarray, measured: bool = True) -> None:
+        """The back end first (it may close a loop), then the TSDF at the keyframe's graph pose.
+        ``measured=False``: the odometry was lost and guessed this keyframe's pose (a loose edge)."""
+        backend, tsdf = self._backend, self._tsdf
+        if backend is None:
+            tsdf.integrate(rgb, depth, T_world_cam, keyframe_id=len(tsdf.keyframe_ids))
+            return
+        closed = backend.add_keyframe(len(self._poses), T_world_cam, rgb, depth, measured=measured)
+        key = len(backend.keyframes) - 1
+        tsdf.integrate(rgb, depth, backend.graph.pose(key), keyframe_id=key)
+        backend.mark_keyframe_mapped(key)
+        if closed and backend.map_needs_rebuild:
+            tsdf.reintegrate(backend.keyframe_poses())
+            backend.mark_map_rebuilt()
+            self.stats.map_rebuilds += 1
+
+    def finish(self) -> Trajectory:
+        """Close the run: optimise, re-anchor every frame, re-integrate the TSDF. Returns the
+        trajectory (``T_world_camera`` per frame). Idempotent."""
+        if self._result is None:
+            if not self._poses:
+                raise MapperInputError("finish() before any frame")
+            traj = Trajectory(np.array(self._poses), np.array(self._stamps))
+            odometry, backend = None, self._backend
+            if backend is not None and backend.keyframes:
+                t_start = time.perf_counter()
+                backend.finish()
+                odometry, traj = traj, Trajectory(backend.reanchor(traj.poses), traj.timestamps)
+                self._tsdf.reintegrate(backend.keyframe_poses())
+                backend.mark_map_rebuilt()
+                self._busy += time.perf_counter() - t_start
+            self._result = RgbdRunResult(traj, None, self._busy, self.stats, self._tsdf, np.array(self._indices),
+                                         self._frame_indexed, self.gravity_aligned, odometry, backend)
+        return self._result.trajectory
+
+    @property
+    def trajectory(self) -> Trajectory:
+        """The poses so far (the front end's until ``finish()``, the optimised ones after)."""
+        if self._result is not None:
+            return self._result.trajectory
+        return Trajectory(np.array(self._poses).reshape(-1, 4, 4), np.array(self._stamps))
+
+    def map_points(self) -> np.ndarray:
+        """(N, 3) world points of the TSDF's surface as it stands (optimised after ``finish()``)."""
+        return np.asarray(self._tsdf.extract_point_cloud().points, dtype=np.float64)
+
+    def result(self, ground_truth: Trajectory | None = None) -> RgbdRunResult:
+        """Everything the run produced (``finish()`` first if needed), with the caller's ground truth."""
+        self.finish()
+        if ground_truth is not None and len(ground_truth) != self._result.frames:
+            raise MapperInputError(f"ground truth has {len(ground_truth)} poses for {self._result.frames} frames")
+        self._result.gt = ground_truth
+        return self._result
+
+    def save(self, out_dir, ground_truth: Trajectory | None = None, name: str = "flockmap",
+             snapshot: bool = True) -> dict:
+        """Write the files of ``flockmap run`` (trajectories, mesh, map, snapshot, report) into ``out_dir``."""
+        from flockmap.export.results import write_run
+
+        return write_run(out_dir, self.result(ground_truth), self.config, name, snapshot=snapshot)

@@ -1,0 +1,151 @@
+"""What both mappers share: input checks at the door, the IMU stream, the filter's set-up and start.
+
+The mappers (:mod:`flockmap.mappers.lidar`, :mod:`flockmap.mappers.rgbd`) take frames one at a
+time from the caller's own driver; everything here is per mapper, never global.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+
+from flockmap.config import FlockmapConfig
+from flockmap.errors import FlockmapError
+from flockmap.fusion.adaptive import WindowedNoiseAdapter
+from flockmap.fusion.ekf import EkfParams, PoseEkf, static_alignment
+from flockmap.fusion.imu import ImuNoise, ImuSamples
+from flockmap.geometry import se3
+
+log = logging.getLogger(__name__)
+
+#: The static alignment looks at this much IMU data (s) around the first frame.
+ALIGNMENT_WINDOW_S = 0.5
+
+
+class MapperInputError(FlockmapError):
+    """A frame handed to a mapper is unusable: wrong shape, non-finite values, time going back."""
+
+
+class Throughput:
+    """``frames`` and ``fps`` of a run result with ``trajectory`` and ``runtime_s`` (per-frame work)."""
+
+    @property
+    def frames(self) -> int:
+        return len(self.trajectory)
+
+    @property
+    def fps(self) -> float:
+        return self.frames / self.runtime_s if self.runtime_s > 0 else float("nan")
+
+
+def check_timestamp(timestamp, previous: float | None) -> float:
+    """A finite float, strictly after ``previous``."""
+    try:
+        t = float(timestamp)
+    except (TypeError, ValueError):
+        raise MapperInputError(f"timestamp must be a number of seconds, got {timestamp!r}") from None
+    if not math.isfinite(t):
+        raise MapperInputError(f"timestamp is not finite: {t}")
+    if previous is not None and t <= previous:
+        raise MapperInputError(f"timestamp {t:.6f} s is not after the previous frame's {previous:.6f} s")
+    return t
+
+
+def check_points(points) -> np.ndarray:
+    """An (N, 3) float64 array of finite coordinates (metres, sensor frame)."""
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise MapperInputError(f"points must have shape (N, 3), got {pts.shape}")
+    if not np.isfinite(pts).all():
+        raise MapperInputError(f"points hold {int((~np.isfinite(pts)).any(axis=1).sum())} non-finite rows")
+    return pts
+
+
+def imu_samples(imu) -> ImuSamples:
+    """``imu`` as :class:`ImuSamples`: an ``(N, 7)`` array ``[t, gx, gy, gz, ax, ay, az]`` (s, rad/s,
+    m/s^2 specific force), or ImuSamples already. Times must be finite and increasing."""
+    if isinstance(imu, ImuSamples):
+        return imu
+    a = np.asarray(imu, dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] != 7:
+        raise MapperInputError(f"imu must have shape (N, 7) as [t, gx, gy, gz, ax, ay, az], got {a.shape}")
+    if not np.isfinite(a).all():
+        raise MapperInputError("imu holds non-finite values")
+    if len(a) > 1 and np.any(np.diff(a[:, 0]) <= 0):
+        raise MapperInputError("imu sample times must be strictly increasing")
+    return ImuSamples(a[:, 0].copy(), a[:, 1:4].copy(), a[:, 4:7].copy())
+
+
+def ekf_params(cfg: FlockmapConfig, noise_from_data: ImuNoise | None = None) -> EkfParams:
+    e = cfg.ekf
+    return EkfParams(imu_noise(cfg, noise_from_data), e.q_scale, e.cv_accel_sigma, e.cv_gyro_sigma,
+                     e.nis_gate_probability, e.max_consecutive_rejections)
+
+
+def imu_noise(cfg: FlockmapConfig, from_data: ImuNoise | None) -> ImuNoise:
+    """The filter's IMU densities: a configured value wins, then the data's metadata, then the MEMS
+    defaults of :class:`ImuNoise`. A configured value is used as it is (the config checks it)."""
+    base = from_data or ImuNoise()
+    e = cfg.ekf
+    pick = lambda configured, fallback: fallback if configured is None else configured  # noqa: E731
+    return ImuNoise(
+        accel_noise_density=pick(e.accel_noise_density, base.accel_noise_density),
+        gyro_noise_density=pick(e.gyro_noise_density, base.gyro_noise_density),
+        accel_bias_random_walk=pick(e.accel_bias_random_walk, base.accel_bias_random_walk),
+        gyro_bias_random_walk=pick(e.gyro_bias_random_walk, base.gyro_bias_random_walk),
+    )
+
+
+def make_filter(cfg: FlockmapConfig, use_imu: bool, noise: ImuNoise | None) -> PoseEkf:
+    adapter = WindowedNoiseAdapter(cfg.ekf.adaptive_window) if cfg.ekf.adaptive_r else None
+    return PoseEkf(ekf_params(cfg, noise), use_imu=use_imu, adapter=adapter)
+
+
+def start_filter(ekf: PoseEkf, t0: float, imu_window: ImuSamples | None) -> bool:
+    """World frame: gravity-aligned at the first IMU pose (with an IMU), else the first sensor pose.
+
+    ``imu_window`` holds the samples around the first frame (a driver waiting for a static start
+    passes about :data:`ALIGNMENT_WINDOW_S` of them). True when the world frame is gravity-aligned.
+    """
+    if imu_window is None:  # the filter's body is the sensor itself
+        ekf.initialize(t0, np.eye(4), sigma_v=5.0)
+        return False
+    aligned = static_alignment(imu_window)
+    if aligned is None:
+        log.info("first IMU samples are not static: assuming a level start, unknown velocity")
+        ekf.initialize(t0, np.eye(4), sigma_v=5.0)
+        return False
+    R_world_imu, bg = aligned
+    ekf.initialize(t0, se3.make_T(R_world_imu), v_world=np.zeros(3), bg=bg, sigma_v=0.05, sigma_bg=0.002)
+    return True
+
+
+class ImuClock:
+    """The IMU's nominal period, for telling a gap from a normal interval.
+
+    Given at construction (``rate_hz``), or taken from the first samples the mapper sees (the
+    median interval of the first 10 or more).
+    """
+
+    DEFAULT_PERIOD_S = 0.005
+
+    def __init__(self, gap_factor: float, rate_hz: float | None = None):
+        self.gap_factor = gap_factor
+        self.period = 1.0 / rate_hz if rate_hz else None
+
+    def observe(self, imu: ImuSamples) -> None:
+        if self.period is None and len(imu) >= 10:
+            self.period = float(np.median(np.diff(imu.t)))
+
+    @property
+    def max_gap(self) -> float:
+        return self.gap_factor * (self.period or self.DEFAULT_PERIOD_S)
+
+
+def imu_rate_hz(imu: ImuSamples | None) -> float | None:
+    """The nominal rate of a whole IMU stream (the median interval), or None without one."""
+    if imu is None or len(imu) < 2:
+        return None
+    return 1.0 / float(np.median(np.diff(imu.t)))

@@ -1,0 +1,111 @@
+"""The per-frame library API: ``flockmap.LidarMapper`` and ``flockmap.RgbdMapper`` fed by the
+caller's own loop, against simulator ground truth, the batch pipeline and bad input.
+
+(The RGB-D mapper on the simulated room is in test_rgbd_pipeline.py, beside its fixture.)
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import flockmap
+from flockmap.datasets.registry import open_dataset
+from flockmap.errors import FlockmapError
+from flockmap.evaluation.metrics import evaluate
+from flockmap.geometry import se3
+from flockmap.io.trajectory import Trajectory, read_tum
+from flockmap.mappers.common import ALIGNMENT_WINDOW_S
+from flockmap.pipeline import run_dataset
+from flockmap.registration.deskew import deskew
+from flockmap.simulator import build_scenario, simulate
+
+FRAMES = 80
+
+
+@pytest.fixture(scope="module")
+def sim_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim") / "sim50"
+    simulate(flockmap.load_config().simulator, out, max_frames=FRAMES, progress=False)
+    return out
+
+
+def _imu_array(samples) -> np.ndarray:
+    return np.column_stack([samples.t, samples.gyro, samples.accel])
+
+
+def test_lidar_mapper_tracks_the_simulator_from_bare_arrays():
+    """No dataset, no IMU: scans straight from the simulator's ray caster, one call each."""
+    cfg = flockmap.load_config()
+    scen = build_scenario(cfg.simulator)
+    times = scen.scan_times(FRAMES)
+    mapper = flockmap.LidarMapper()
+    live = [mapper.register_frame(scen.scan(k).points, t) for k, t in enumerate(times)]
+    assert all(T.shape == (4, 4) and se3.is_rigid(T) for T in live)
+    traj = mapper.finish()
+    assert len(traj) == FRAMES and not mapper.use_imu
+    gt = Trajectory(scen.T_world_lidar(times), times)
+    ev = evaluate(gt, traj)
+    assert ev.ate.rmse < 0.03 and ev.rpe_trans_rmse < 0.02, ev.to_json()  # measured: 0.011 m, 0.0096 m
+    assert len(mapper.map_points()) > 10_000
+
+
+def test_streaming_with_imu_arrays_equals_the_batch_run(sim_dir, tmp_path):
+    """(N, 7) IMU arrays from a user's loop give what ``flockmap run`` computes; ``save`` writes its files."""
+    cfg = flockmap.load_config()
+    batch = run_dataset(open_dataset(sim_dir, cfg.dataset), cfg, progress=False)
+    ds = open_dataset(sim_dir, cfg.dataset)
+    info = ds.info
+    mapper = flockmap.LidarMapper(cfg, T_imu_sensor=info.T_imu_sensor, imu_noise=info.imu_noise)
+    for k, frame in enumerate(ds):
+        t = frame.timestamp
+        imu = info.imu.between(t - ALIGNMENT_WINDOW_S, t + ALIGNMENT_WINDOW_S) if k == 0 else frame.imu
+        mapper.register_frame(frame.points, t, imu=_imu_array(imu))
+    traj = mapper.finish()
+    assert mapper.use_imu and mapper.gravity_aligned
+    np.testing.assert_allclose(traj.poses, batch.trajectory.poses, atol=1e-6)
+    report = mapper.save(tmp_path / "out", ground_truth=batch.gt, snapshot=False)
+    for name in ("trajectory_tum.txt", "trajectory_kitti.txt", "map.ply", "report.json", "config.yaml"):
+        assert (tmp_path / "out" / name).is_file(), name
+    assert json.loads((tmp_path / "out" / "report.json").read_text())["ate"]["rmse"] == report["ate"]["rmse"] < 0.05
+    np.testing.assert_allclose(read_tum(tmp_path / "out" / "trajectory_tum.txt").poses, traj.poses, atol=1e-6)
+
+
+def test_deskew_undoes_a_constant_velocity_sweep():
+    """Points seen over a 0.1 s sweep from a moving sensor land where a still sensor sees them."""
+    rng = np.random.default_rng(0)
+    world = rng.uniform(-30, 30, (2000, 3))
+    dt = 0.1
+    T_prev_curr = se3.from_rotvec_translation([0.0, 0.02, 0.3], [1.2, 0.1, 0.0])  # 12 m/s, 17 deg/s
+    s = rng.uniform(-dt, 0.0, len(world))  # each point's time from the scan's timestamp
+    T_then = se3.interpolate(np.eye(4), T_prev_curr, s / dt)  # T_sensor(t)_sensor(t + s)
+    measured = np.einsum("nij,nj->ni", np.linalg.inv(T_then)[:, :3, :3], world) + np.linalg.inv(T_then)[:, :3, 3]
+    assert np.abs(measured - world).max() > 0.3  # the sweep is smeared by decimetres
+    np.testing.assert_allclose(deskew(measured, s, T_prev_curr, dt), world, atol=1e-9)
+
+
+@pytest.mark.parametrize("points, timestamp, imu, message", [
+    (np.zeros((10, 2)), 0.2, None, r"shape \(N, 3\)"),
+    (np.full((10, 3), np.nan), 0.2, None, "non-finite"),
+    (np.ones((10, 3)), 0.05, None, "not after the previous"),
+    (np.ones((10, 3)), float("nan"), None, "not finite"),
+    (np.ones((10, 3)), 0.2, np.zeros((5, 6)), r"shape \(N, 7\)"),
+])
+def test_bad_frames_get_one_clear_error(points, timestamp, imu, message):
+    mapper = flockmap.LidarMapper()
+    mapper.register_frame(np.random.default_rng(0).uniform(-20, 20, (3000, 3)), 0.1)
+    with pytest.raises(FlockmapError, match=message):
+        mapper.register_frame(points, timestamp, imu=imu)
+    assert len(mapper.trajectory) == 1  # nothing half-registered
+
+
+def test_finish_closes_the_mapper():
+    mapper = flockmap.LidarMapper()
+    with pytest.raises(FlockmapError, match="before any frame"):
+        mapper.finish()
+    mapper.register_frame(np.random.default_rng(0).uniform(-20, 20, (3000, 3)), 0.0)
+    assert len(mapper.finish()) == 1
+    with pytest.raises(FlockmapError, match="after finish"):
+        mapper.register_frame(np.ones((10, 3)), 1.0)
