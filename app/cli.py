@@ -1,8 +1,12 @@
 """flockmap's command line: a thin layer over library functions.
 
-Each sub-command lives in ``app/commands/<name>.py`` and exposes ``add_parser(subparsers)``,
-which registers its flags and sets ``func``. Expected errors (``FlockmapError``) become one line
-on stderr and exit code 1; argparse usage errors exit 2.
+Each sub-command lives in ``flockmap/commands/<name>.py`` (folder ``app/commands/``) and exposes
+``add_parser(subparsers)``, which registers its flags and sets ``func``.
+
+Exit codes: 0 success; 1 an expected error (a :class:`FlockmapError`: bad input, a file, a setting),
+printed as one line (``-v`` adds where it was raised); 2 a usage error (argparse); 70 an internal
+error (any other exception: a bug), printed as one line saying so, with the traceback under ``-v``;
+130 interrupted.
 """
 
 from __future__ import annotations
@@ -11,8 +15,11 @@ import argparse
 import importlib
 import logging
 import sys
+import traceback
 
 from flockmap.errors import FlockmapError
+
+EXIT_INTERNAL = 70  # sysexits' EX_SOFTWARE
 
 COMMANDS = ["simulate", "inspect", "run", "compare", "evaluate", "render", "register", "demo", "experiment", "bench", "tune"]
 
@@ -39,11 +46,21 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except FlockmapError as exc:
+        if args.verbose:
+            traceback.print_exc(file=sys.stderr)
         print(f"flockmap: error: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("flockmap: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # noqa: BLE001 - the last line of defence: say it is a bug, not bad input
+        if args.verbose:
+            traceback.print_exc(file=sys.stderr)
+            print(f"flockmap: internal error (a bug in flockmap): {type(exc).__name__}: {exc}", file=sys.stderr)
+        else:
+            print(f"flockmap: internal error (a bug in flockmap): {type(exc).__name__}: {exc} "
+                  "(run with -v for the traceback)", file=sys.stderr)
+        return EXIT_INTERNAL
 
 
 if __name__ == "__main__":

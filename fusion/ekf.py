@@ -197,7 +197,7 @@ class PoseEkf:
     def predict(self, imu: ImuSamples, t: float, max_imu_gap: float = 0.05) -> Prediction:
         """Propagate to time ``t`` with the IMU samples of the interval (``self.t < t_i <= t``)."""
         if self.t is None:
-            raise FusionError("PoseEkf.predict called before initialize")
+            raise RuntimeError("PoseEkf.predict called before initialize")  # a programming error
         if t <= self.t:
             raise FusionError(f"predict to t={t:.6f} s is not after the filter time {self.t:.6f} s")
         cv = False
@@ -242,7 +242,7 @@ class PoseEkf:
     def update(self, T_world_imu_meas: np.ndarray, R_meas: np.ndarray) -> UpdateOutcome:
         """Fuse a pose measurement with covariance ``R_meas`` (6x6 over [dp world, dtheta imu])."""
         if self.t is None:
-            raise FusionError("PoseEkf.update called before initialize")
+            raise RuntimeError("PoseEkf.update called before initialize")  # a programming error
         if T_world_imu_meas.shape != (4, 4) or not np.all(np.isfinite(T_world_imu_meas)):
             raise FusionError("pose measurement must be a finite 4x4 matrix")
         z = np.r_[T_world_imu_meas[:3, 3] - self.p, se3.so3_log(self.R.T @ T_world_imu_meas[:3, :3])]

@@ -283,3 +283,37 @@ def test_allow_imu_gaps(tmp_path, run_cli, capsys, caplog):
     assert "2 gaps" in out and "0.100 s at t=0.100 s" in out and "0.060 s at t=0.300 s" in out
     gap_warnings = [r for r in caplog.records if "IMU gap" in r.getMessage()]
     assert len(gap_warnings) == 2
+
+
+def test_a_bug_is_an_internal_error_not_bad_input(run_cli, tmp_path, capsys, monkeypatch):
+    """An unexpected exception says it is flockmap's fault (exit 70); -v shows its traceback.
+    Bad input stays one line at exit 1, and -v adds where it was raised."""
+    def broken(args):
+        raise ZeroDivisionError("float division by zero")
+
+    real_build = cli.build_parser
+
+    def build_with_a_bug():
+        parser = real_build()
+        for action in parser._subparsers._group_actions:
+            action.choices["inspect"].set_defaults(func=broken)
+        return parser
+
+    data = make_sim(tmp_path / "sim")
+    monkeypatch.setattr(cli, "build_parser", build_with_a_bug)
+    assert run_cli(["inspect", str(data)]) == cli.EXIT_INTERNAL
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and err.strip().splitlines() == [
+        "flockmap: internal error (a bug in flockmap): ZeroDivisionError: float division by zero "
+        "(run with -v for the traceback)"]
+    assert run_cli(["-v", "inspect", str(data)]) == cli.EXIT_INTERNAL
+    err = capsys.readouterr().err
+    assert "Traceback" in err and "in broken" in err and "internal error" in err.splitlines()[-1]
+    # bad input: one line at exit 1; under -v the same last line, after the traceback
+    monkeypatch.setattr(cli, "build_parser", real_build)
+    assert run_cli(["inspect", str(tmp_path / "nowhere")]) == 1
+    quiet = capsys.readouterr().err.strip().splitlines()
+    assert len(quiet) == 1 and quiet[0].startswith("flockmap: error: ")
+    assert run_cli(["-v", "inspect", str(tmp_path / "nowhere")]) == 1
+    loud = capsys.readouterr().err.strip().splitlines()
+    assert loud[-1] == quiet[0] and any(line.startswith("Traceback") for line in loud)
