@@ -3,11 +3,11 @@ PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
-# Open3D needs libusb/libgomp/libgl/libegl; headless rendering (pyvista via EGL, Open3D's
-# OffscreenRenderer via Vulkan/lavapipe) needs Mesa's DRI and Vulkan drivers.
-SYSLIBS := libusb-1.0-0 libgomp1 libgl1 libegl1 libgl1-mesa-dri libvulkan1 mesa-vulkan-drivers
+# Open3D needs libusb/libgomp/libgl; headless snapshots (pyvista off-screen through EGL) need
+# libegl1 and Mesa's DRI drivers. No code path uses Open3D's OffscreenRenderer, so no Vulkan.
+SYSLIBS := libusb-1.0-0 libgomp1 libgl1 libegl1 libgl1-mesa-dri
 
-.PHONY: all demo test bench install syslibs clean
+.PHONY: all demo test bench install syslibs clean defaults
 
 all: test
 
@@ -46,6 +46,10 @@ demo: install
 
 test: install
 	$(PY) -m pytest -q
+
+# assets/default.yaml is generated from the config's declarations (tests/test_config.py checks it).
+defaults: install
+	$(PY) -m flockmap.config assets/default.yaml
 
 # Heavy comparisons, not part of the test suite: the 100 m world (plain and repetitive), the real
 # KITTI scans, the simulated RGB-D room (with and without the IMU) and the real ICL-NUIM frames.

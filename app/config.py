@@ -1,48 +1,101 @@
-"""One typed config tree. Defaults live in ``assets/default.yaml``; user YAML merges over it.
+"""One typed config tree, with one source of defaults: the code.
 
-The models carry types and cross-field rules only, never default values, so the defaults have
-one home. ``load_config(path)`` returns a validated :class:`FlockmapConfig`; ``dump_config``
-writes the resolved tree (atomically) into a results folder.
+Every setting is declared once, as ``name: type = default  # what it means``: in the library's own
+parameter dataclass where one exists (``OdometryParams``, ``BackendParams``, ``VoParams``,
+``RgbdBackendParams``, ``TsdfParams``, ``EkfParams``, ``ImuNoise``, ``CameraIntrinsics.primesense``),
+whose sections here are generated from its fields, defaults and checks; else in the models below.
+``assets/default.yaml`` is generated from this tree (``defaults_yaml()``, ``make defaults``), with
+each declaration's comment; ``tests/test_config.py`` proves the shipped file is what the code says.
+
+``load_config(path, overrides)`` validates a user YAML (and CLI overrides) over the defaults:
+unknown keys, wrong types, NaN or infinite numbers and broken cross-field rules are one
+:class:`ConfigError` naming the file and the key. A configured value is used as it is, never
+swapped for a default. ``dump_config`` writes the resolved tree (atomically) into a results folder.
 """
 
 from __future__ import annotations
 
 import copy
 import dataclasses
+import inspect
+import re
 import typing
-from importlib import resources
 from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, ValidationError, create_model, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model, model_validator
 
-from flockmap.errors import ConfigError
+from flockmap.errors import ConfigError, FlockmapError
+from flockmap.fusion.ekf import EkfParams
+from flockmap.fusion.imu import ImuNoise
+from flockmap.geometry.camera import CameraIntrinsics
 from flockmap.io.atomic import atomic_write_text
 from flockmap.mapping.backend import BackendParams
 from flockmap.mapping.rgbd_backend import RgbdBackendParams
 from flockmap.mapping.tsdf import TsdfParams
-from flockmap.geometry.camera import CameraIntrinsics
-from flockmap.errors import FlockmapError
 from flockmap.registration.odometry import OdometryParams
 from flockmap.registration.visual_odometry import VoParams
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # allow_inf_nan=False: a YAML `.nan` or `.inf` is an error, not a silent garbage run
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+def _default_of(f: dataclasses.Field):
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return Field(default_factory=f.default_factory)
+    return ...
+
+
+def _fields_of(dataclass_type, exclude: tuple[str, ...] = (), only: tuple[str, ...] | None = None,
+               checked: bool = False) -> type[_Strict]:
+    """A strict model with the fields, types and defaults of a library dataclass: one declaration.
+
+    ``checked``: the dataclass's own ``__post_init__`` checks validate the section at load time
+    (the section must then hold every field the dataclass needs).
+    """
+    hints = typing.get_type_hints(dataclass_type)
+    chosen = [f for f in dataclasses.fields(dataclass_type)
+              if f.name not in exclude and (only is None or f.name in only)]
+    fields = {f.name: (hints[f.name], _default_of(f)) for f in chosen}
+    model = create_model(f"_{dataclass_type.__name__}Fields", __base__=_Strict, __doc__=dataclass_type.__doc__, **fields)
+    model.__source_class__ = dataclass_type  # where defaults_yaml() finds each field's comment
+    if not checked:
+        return model
+
+    class _Checked(model):
+        @model_validator(mode="after")
+        def _library_checks(self):
+            try:
+                dataclass_type(**{f.name: getattr(self, f.name) for f in chosen})
+            except FlockmapError as exc:
+                raise ValueError(str(exc)) from None
+            return self
+
+    _Checked.__source_class__ = dataclass_type
+    return _Checked
+
+
+# ------------------------------------------------------------------------------------- sections
 
 
 class DatasetConfig(_Strict):
-    format: Literal["auto", "flockmap-sim", "flockmap-sim-rgbd", "kitti", "generic", "icl", "tum"]
-    skip_bad_frames: bool
-    allow_imu_gaps: bool
-    imu_gap_factor: float
-    kitti_sequence: str | None
-    default_rate_hz: float
-    depth_scale: float | None
-    depth_max: float
-    rgbd_rate_hz: float
-    rgbd_cloud_stride: int
+    """Reading datasets (formats, tolerance of bad frames and IMU gaps, RGB-D depth)."""
+
+    format: Literal["auto", "flockmap-sim", "flockmap-sim-rgbd", "kitti", "generic", "icl", "tum"] = "auto"  # auto | flockmap-sim | flockmap-sim-rgbd | kitti | generic | icl | tum
+    skip_bad_frames: bool = False  # true: skip unreadable/empty/non-finite scans with a warning each
+    allow_imu_gaps: bool = False  # true: run through IMU gaps, predicting with constant velocity
+    imu_gap_factor: float = 10.0  # a gap is an IMU interval longer than this many nominal periods
+    kitti_sequence: str | None = None  # pick a sequence when a KITTI root holds several
+    default_rate_hz: float = 10.0  # generic folders with no timestamps at all
+    depth_scale: float | None = None  # RGB-D depth PNG units per metre; null: the format's (icl 1000, tum 5000, flockmap-sim-rgbd meta.yaml)
+    depth_max: float = 4.0  # m, RGB-D depth beyond this is invalid (0 in Frame.depth, not in Frame.points)
+    rgbd_rate_hz: float = 30.0  # icl: frame k at t = k / rgbd_rate_hz (the layout has no timestamps)
+    rgbd_cloud_stride: int = 4  # RGB-D Frame.points: every stride-th depth pixel in both directions, back-projected
 
     @model_validator(mode="after")
     def _rgbd(self):
@@ -53,9 +106,8 @@ class DatasetConfig(_Strict):
         return self
 
 
-class PreprocessConfig(_Strict):
-    min_range: float
-    max_range: float
+class PreprocessConfig(_fields_of(OdometryParams, only=("min_range", "max_range"))):
+    """The range crop of every LiDAR scan (``OdometryParams.min_range``/``max_range``)."""
 
     @model_validator(mode="after")
     def _ranges(self):
@@ -64,15 +116,8 @@ class PreprocessConfig(_Strict):
         return self
 
 
-def _fields_of(dataclass_type, exclude: tuple[str, ...] = ()) -> type[_Strict]:
-    """A strict model with the fields (and types) of a library dataclass: one list of fields."""
-    hints = typing.get_type_hints(dataclass_type)
-    fields = {f.name: (hints[f.name], ...) for f in dataclasses.fields(dataclass_type) if f.name not in exclude}
-    return create_model(f"_{dataclass_type.__name__}Fields", __base__=_Strict, **fields)
-
-
 class OdometryConfig(_fields_of(OdometryParams, exclude=("min_range", "max_range"))):
-    """``flockmap.registration.odometry.OdometryParams`` less the range crop (``preprocess``)."""
+    """LiDAR scan-to-map ICP odometry (registration/odometry.py ``OdometryParams``, less the range crop)."""
 
     @model_validator(mode="after")
     def _checks(self):
@@ -90,22 +135,19 @@ class OdometryConfig(_fields_of(OdometryParams, exclude=("min_range", "max_range
         return self
 
 
-class EkfConfig(_Strict):
-    use_imu: bool
-    accel_noise_density: float | None
-    gyro_noise_density: float | None
-    accel_bias_random_walk: float | None
-    gyro_bias_random_walk: float | None
-    q_scale: float
-    cv_accel_sigma: float
-    cv_gyro_sigma: float
-    r_trans_floor: float
-    r_rot_floor_deg: float
-    r_rmse_scale: float
-    nis_gate_probability: float
-    max_consecutive_rejections: int
-    adaptive_r: bool
-    adaptive_window: int
+class EkfConfig(_fields_of(EkfParams, exclude=("imu_noise", "gravity_m_s2"))):
+    """The EKF (fusion/ekf.py ``EkfParams``), its IMU noise and the odometry updates' R."""
+
+    use_imu: bool = True  # false: constant-velocity model even when the data has an IMU
+    accel_noise_density: float | None = None  # null: from the dataset's metadata, else ImuNoise's MEMS defaults
+    gyro_noise_density: float | None = None
+    accel_bias_random_walk: float | None = None
+    gyro_bias_random_walk: float | None = None
+    r_trans_floor: float = 0.02  # m, smallest standard deviation of an odometry position update
+    r_rot_floor_deg: float = 0.2  # deg, smallest standard deviation of an odometry rotation update
+    r_rmse_scale: float = 1.0  # R = floor^2 + scale * rmse^2 * inv(information)
+    adaptive_r: bool = False  # innovation-based (windowed covariance matching) scaling of R
+    adaptive_window: int = 30  # updates in the matching window
 
     @model_validator(mode="after")
     def _checks(self):
@@ -115,20 +157,26 @@ class EkfConfig(_Strict):
             raise ValueError("nis_gate_probability must be in (0.5, 1)")
         if self.r_trans_floor <= 0 or self.r_rot_floor_deg <= 0:
             raise ValueError("r_trans_floor and r_rot_floor_deg must be > 0")
+        noise = ("accel_noise_density", "gyro_noise_density", "accel_bias_random_walk", "gyro_bias_random_walk")
+        bad = [k for k in noise if getattr(self, k) is not None and not getattr(self, k) > 0]
+        if bad:
+            raise ValueError(f"{', '.join(bad)} must be > 0 or null (null: the data's, else the defaults)")
         return self
 
 
 class MapConfig(_Strict):
-    voxel_size: float
-    keyframe_distance: float
-    keyframe_angle_deg: float
+    """The exported voxel map (LiDAR)."""
+
+    voxel_size: float = 0.2  # m, exported voxel point map (first point per voxel kept)
+    keyframe_distance: float = 1.0  # m, without a back end a scan joins the map after this much travel ...
+    keyframe_angle_deg: float = 10.0  # ... or this much rotation since the last scan that joined it
 
 
 class BackendConfig(_fields_of(BackendParams)):
-    """``flockmap.mapping.backend.BackendParams`` (every field) plus the on/off switch."""
+    """The LiDAR back end (mapping/backend.py ``BackendParams``): keyframes, loop closure, gtsam graph."""
 
-    enabled: bool
-    loop_kernel: Literal["cauchy", "huber"] | None
+    enabled: bool = True  # keyframes, loop closure (ICP / PSO->ICP verified), gtsam pose graph
+    loop_kernel: Literal["cauchy", "huber"] | None = BackendParams.loop_kernel  # cauchy | huber | null
 
     @model_validator(mode="after")
     def _checks(self):
@@ -142,18 +190,22 @@ class BackendConfig(_fields_of(BackendParams)):
 
 
 class EvaluationConfig(_Strict):
-    max_time_diff: float
-    rpe_delta: int
+    """ATE/RPE as evo computes them."""
+
+    max_time_diff: float = 0.01  # s, TUM association (evo's default)
+    rpe_delta: int = 1  # frames
 
 
 class SimLidarConfig(_Strict):
-    beams: int
-    columns: int
-    fov_up_deg: float
-    fov_down_deg: float
-    max_range: float
-    range_noise_sigma: float
-    mount_height: float
+    """The simulated spinning LiDAR."""
+
+    beams: int = 32
+    columns: int = 1024
+    fov_up_deg: float = 15.0
+    fov_down_deg: float = -15.0
+    max_range: float = 80.0
+    range_noise_sigma: float = 0.02  # m, Gaussian
+    mount_height: float = 1.8  # m above the ground
 
     @model_validator(mode="after")
     def _fov(self):
@@ -164,30 +216,37 @@ class SimLidarConfig(_Strict):
         return self
 
 
-class SimImuConfig(_Strict):
-    rate_hz: float
-    accel_noise_density: float
-    gyro_noise_density: float
-    accel_bias_random_walk: float
-    gyro_bias_random_walk: float
-    accel_bias_initial_sigma: float
-    gyro_bias_initial_sigma: float
+class SimImuConfig(_fields_of(ImuNoise)):
+    """The simulated IMU: ``ImuNoise``'s densities (fusion/imu.py), its rate and initial biases."""
+
+    rate_hz: float = 200.0
+    accel_bias_initial_sigma: float = 0.05  # m/s^2
+    gyro_bias_initial_sigma: float = 0.003  # rad/s
+
+
+_PRIMESENSE = CameraIntrinsics.primesense()
 
 
 class SimRgbdConfig(_fields_of(CameraIntrinsics)):
-    """The camera's ``flockmap.geometry.camera.CameraIntrinsics`` (every field), its rate, noise and motion."""
+    """flockmap simulate --sensor rgbd: a handheld RGB-D camera (+ the IMU) in a room."""
 
-    rate_hz: float
-    duration_s: float | None
-    speed_m_s: float
-    depth_scale: float
-    depth_min: float
-    depth_max: float
-    depth_sigma_a: float
-    depth_sigma_b: float
-    depth_sigma_c: float
-    edge_dropout: float
-    color_noise_sigma: float
+    width: int = _PRIMESENSE.width  # px; the intrinsics are for this size (--width/--height rescale them)
+    height: int = _PRIMESENSE.height
+    fx: float = _PRIMESENSE.fx  # px, PrimeSense / Kinect v1 (CameraIntrinsics.primesense)
+    fy: float = _PRIMESENSE.fy
+    cx: float = _PRIMESENSE.cx
+    cy: float = _PRIMESENSE.cy
+    rate_hz: float = 30.0
+    duration_s: float | None = None  # s; null: the whole loop, back at rest at the start (a loop closure)
+    speed_m_s: float = 0.6  # nominal speed along the loop (the actual speed varies by about +-25%)
+    depth_scale: float = 5000.0  # depth PNG units per metre (TUM)
+    depth_min: float = 0.3  # m, nearer reads invalid (0)
+    depth_max: float = 6.0  # m, farther reads invalid (0)
+    depth_sigma_a: float = 0.0012  # m: axial depth noise sigma(z) = a + b (z - c)^2 (Nguyen et al. 2012, Kinect)
+    depth_sigma_b: float = 0.0019  # 1/m
+    depth_sigma_c: float = 0.4  # m
+    edge_dropout: float = 0.5  # probability that a pixel at a depth discontinuity reads invalid
+    color_noise_sigma: float = 2.0  # grey levels, Gaussian per channel
 
     @model_validator(mode="after")
     def _checks(self):
@@ -205,15 +264,17 @@ class SimRgbdConfig(_fields_of(CameraIntrinsics)):
 
 
 class SimulatorConfig(_Strict):
-    size: Literal[50, 100, 150]
-    seed: int
-    repetitive: bool
-    rate_hz: float
-    stationary_s: float
-    speed_m_s: float | None
-    lidar: SimLidarConfig
-    imu: SimImuConfig
-    rgbd: SimRgbdConfig
+    """flockmap simulate: seeded worlds with ground truth."""
+
+    size: Literal[50, 100, 150] = 50  # m, world side: 50 | 100 | 150 (the paper's three map scales)
+    seed: int = 0
+    repetitive: bool = False  # true: identical blocks and street furniture on a regular grid (place-recognition stress test)
+    rate_hz: float = 10.0
+    stationary_s: float = 1.0  # the robot stands still first (IMU alignment), then accelerates
+    speed_m_s: float | None = None  # null: 5, 7 or 9 m/s for the 50, 100 and 150 m worlds
+    lidar: SimLidarConfig = Field(default_factory=SimLidarConfig)
+    imu: SimImuConfig = Field(default_factory=SimImuConfig)
+    rgbd: SimRgbdConfig = Field(default_factory=SimRgbdConfig)
 
     @model_validator(mode="after")
     def _rates(self):
@@ -226,41 +287,27 @@ class SimulatorConfig(_Strict):
         return self
 
 
-def _checked_by(dataclass_type):
-    """A strict model of a library dataclass whose own checks (``__post_init__``) validate it."""
-
-    class _Checked(_fields_of(dataclass_type)):
-        @model_validator(mode="after")
-        def _library_checks(self):
-            try:
-                dataclass_type(**{f.name: getattr(self, f.name) for f in dataclasses.fields(dataclass_type)})
-            except FlockmapError as exc:
-                raise ValueError(str(exc)) from None
-            return self
-
-    _Checked.__name__ = f"{dataclass_type.__name__}Config"
-    return _Checked
+class VoConfig(_fields_of(VoParams, checked=True)):
+    """ORB visual odometry (registration/visual_odometry.py ``VoParams`` documents every key)."""
 
 
-class VoConfig(_checked_by(VoParams)):
-    """``flockmap.registration.visual_odometry.VoParams``: ORB, matching, PnP, refinement, keyframes, fallback."""
+class TsdfConfig(_fields_of(TsdfParams, checked=True)):
+    """The TSDF (mapping/tsdf.py ``TsdfParams``, Open3D VoxelBlockGrid)."""
 
 
-class TsdfConfig(_checked_by(TsdfParams)):
-    """``flockmap.mapping.tsdf.TsdfParams``."""
+class RgbdBackendConfig(_fields_of(RgbdBackendParams, checked=True)):
+    """The RGB-D back end (mapping/rgbd_backend.py ``RgbdBackendParams``): ORB places, PnP + ICP loops."""
 
-
-class RgbdBackendConfig(_checked_by(RgbdBackendParams)):
-    """``flockmap.mapping.rgbd_backend.RgbdBackendParams`` plus the on/off switch."""
-
-    enabled: bool
-    loop_kernel: Literal["cauchy", "huber"] | None
+    enabled: bool = True
+    loop_kernel: Literal["cauchy", "huber"] | None = RgbdBackendParams.loop_kernel  # cauchy | huber | null
 
 
 class RgbdFusionConfig(_Strict):
-    r_trans_floor: float
-    r_rot_floor_deg: float
-    r_scale: float
+    """The visual odometry's pose as an EKF update (with an IMU)."""
+
+    r_trans_floor: float = 0.002  # m, smallest standard deviation of a visual position update
+    r_rot_floor_deg: float = 0.1  # deg
+    r_scale: float = 1.0  # R = floor^2 + r_scale * inv(information)
 
     @model_validator(mode="after")
     def _checks(self):
@@ -270,22 +317,26 @@ class RgbdFusionConfig(_Strict):
 
 
 class RgbdConfig(_Strict):
-    vo: VoConfig
-    fusion: RgbdFusionConfig
-    backend: RgbdBackendConfig
-    tsdf: TsdfConfig
+    """The RGB-D path: ORB visual odometry, EKF with the IMU, ORB loops, TSDF."""
+
+    vo: VoConfig = Field(default_factory=VoConfig)
+    fusion: RgbdFusionConfig = Field(default_factory=RgbdFusionConfig)
+    backend: RgbdBackendConfig = Field(default_factory=RgbdBackendConfig)
+    tsdf: TsdfConfig = Field(default_factory=TsdfConfig)
 
 
 class FlockmapConfig(_Strict):
-    dataset: DatasetConfig
-    preprocess: PreprocessConfig
-    odometry: OdometryConfig
-    ekf: EkfConfig
-    map: MapConfig
-    backend: BackendConfig
-    rgbd: RgbdConfig
-    evaluation: EvaluationConfig
-    simulator: SimulatorConfig
+    """flockmap's whole config tree."""
+
+    dataset: DatasetConfig = Field(default_factory=DatasetConfig)
+    preprocess: PreprocessConfig = Field(default_factory=PreprocessConfig)
+    odometry: OdometryConfig = Field(default_factory=OdometryConfig)
+    ekf: EkfConfig = Field(default_factory=EkfConfig)
+    map: MapConfig = Field(default_factory=MapConfig)
+    backend: BackendConfig = Field(default_factory=BackendConfig)
+    rgbd: RgbdConfig = Field(default_factory=RgbdConfig)
+    evaluation: EvaluationConfig = Field(default_factory=EvaluationConfig)
+    simulator: SimulatorConfig = Field(default_factory=SimulatorConfig)
 
     @model_validator(mode="after")
     def _cross(self):
@@ -294,36 +345,32 @@ class FlockmapConfig(_Strict):
         return self
 
 
-def default_config_dict() -> dict[str, Any]:
-    text = resources.files("flockmap.assets").joinpath("default.yaml").read_text()
-    return yaml.safe_load(text)
+# ---------------------------------------------------------------------------------- loading
 
 
-def _merge(base: dict, over: dict, where: str = "") -> dict:
+def merge(base: dict, over: dict) -> dict:
+    """``over`` merged into a copy of ``base``, key by key (nested mappings merge, the rest replaces)."""
     out = copy.deepcopy(base)
     for key, value in over.items():
-        if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = _merge(out[key], value, f"{where}{key}.")
-        else:
-            out[key] = value
+        out[key] = merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
     return out
 
 
 def build_config(overrides: dict[str, Any] | None = None, source: str = "<overrides>") -> FlockmapConfig:
-    """Merge ``overrides`` over the defaults and validate; errors name ``source`` and the key."""
-    merged = _merge(default_config_dict(), overrides or {})
+    """The defaults with ``overrides`` over them, validated; errors name ``source`` and the key."""
     try:
-        return FlockmapConfig.model_validate(merged)
+        return FlockmapConfig.model_validate(overrides or {})
     except ValidationError as exc:
         problems = []
         for err in exc.errors():
             loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
-            problems.append(f"{loc}: {err['msg']}")
+            value = f" (got {err['input']!r})" if err["type"] in ("finite_number",) else ""
+            problems.append(f"{loc}: {err['msg']}{value}")
         raise ConfigError(f"{source}: invalid config: " + "; ".join(problems)) from None
 
 
 def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> FlockmapConfig:
-    """Defaults, then the YAML file at ``path`` (if any), then ``overrides`` (from CLI flags)."""
+    """The defaults, then the YAML file at ``path`` (if any), then ``overrides`` (from CLI flags)."""
     user: dict[str, Any] = {}
     source = "defaults"
     if path is not None:
@@ -338,7 +385,7 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
         if not isinstance(user, dict):
             raise ConfigError(f"{path}: a config file must hold a mapping at the top level")
     if overrides:
-        user = _merge(user, overrides)
+        user = merge(user, overrides)
     return build_config(user, source)
 
 
@@ -349,3 +396,90 @@ def config_to_dict(cfg: FlockmapConfig) -> dict[str, Any]:
 def dump_config(cfg: FlockmapConfig, path: str | Path) -> Path:
     """Write the resolved config as YAML, atomically. It loads back to an equal config."""
     return atomic_write_text(Path(path), yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
+
+
+# ------------------------------------------------------------------- the shipped default YAML
+
+_FIELD_LINE = re.compile(r"^(\s+)(\w+)\s*:[^#]*?(?:#\s?(.*))?$")
+
+
+def _field_comments(cls) -> dict[str, str]:
+    """Each field's comment in ``cls``'s source: its trailing ``# ...`` (with continuation lines
+    ``#   ...``, indented after the hash) or a ``#:`` block right above it."""
+    comments: dict[str, str] = {}
+    seen = set()
+    for klass in reversed(cls.__mro__):
+        source_class = klass.__dict__.get("__source_class__", klass)
+        if source_class in seen or source_class in (object, BaseModel, _Strict) or source_class.__module__.startswith("pydantic"):
+            continue
+        seen.add(source_class)
+        try:
+            lines = inspect.getsource(source_class).splitlines()
+        except (OSError, TypeError):
+            continue
+        above: list[str] = []
+        last = None
+        for line in lines[1:]:
+            stripped = line.strip()
+            if stripped.startswith("#:"):
+                above.append(stripped[2:].strip())
+                continue
+            if stripped.startswith("#  ") and last is not None and not above:  # an indented continuation
+                comments[last] = (comments.get(last, "") + " " + stripped.lstrip("#").strip()).strip()
+                continue
+            m = _FIELD_LINE.match(line)
+            if m and len(m.group(1)) == 4:  # a declaration in the class body
+                name, trailing = m.group(2), (m.group(3) or "").strip()
+                text = " ".join(above + ([trailing] if trailing else []))
+                if text:
+                    comments[name] = text
+                elif name not in comments:
+                    comments[name] = ""
+                last = name
+            else:
+                last = None
+            above = []
+    return comments
+
+
+def _first_line(doc: str | None) -> str:
+    return (doc or "").strip().splitlines()[0].strip() if (doc or "").strip() else ""
+
+
+def _emit(model: type[BaseModel], values: dict, indent: int, out: list[str]) -> None:
+    comments = _field_comments(model)
+    pad = " " * indent
+    for name, field in model.model_fields.items():
+        value = values[name]
+        sub = field.annotation if inspect.isclass(field.annotation) and issubclass(field.annotation, BaseModel) else None
+        if sub is not None:
+            doc = _first_line(sub.__doc__)
+            out.append(f"{pad}{name}:" + (f"  # {doc}" if doc else ""))
+            _emit(sub, value, indent + 2, out)
+            continue
+        text = yaml.safe_dump({name: value}, default_flow_style=True, width=10_000).strip()
+        if text.startswith("{") and text.endswith("}"):
+            text = text[1:-1]
+        comment = comments.get(name, "")
+        out.append(f"{pad}{text}" + (f"  # {comment}" if comment else ""))
+
+
+def defaults_yaml() -> str:
+    """The text of ``assets/default.yaml``: every default of the tree, with its declaration's comment."""
+    out = [
+        "# flockmap defaults, generated from the code by `make defaults` (flockmap.config.defaults_yaml):",
+        "# edit the declarations, not this file. A user config holds only what it changes; it is merged",
+        "# over these key by key and validated (unknown keys, NaN and broken rules are errors).",
+    ]
+    _emit(FlockmapConfig, config_to_dict(FlockmapConfig()), 0, out)
+    return "\n".join(out) + "\n"
+
+
+def write_defaults(path: str | Path) -> Path:
+    return atomic_write_text(Path(path), defaults_yaml())
+
+
+if __name__ == "__main__":  # make defaults
+    import sys
+
+    print(write_defaults(sys.argv[1] if len(sys.argv) > 1 else Path(__file__).resolve().parents[1] / "assets" / "default.yaml"))

@@ -42,12 +42,14 @@ _H[3:6, TH_] = np.eye(3)
 
 @dataclass(frozen=True)
 class EkfParams:
-    imu_noise: ImuNoise
-    q_scale: float  # multiplies every IMU noise density (unmodelled effects)
-    cv_accel_sigma: float  # m/s^2/sqrt(Hz), constant-velocity process noise
-    cv_gyro_sigma: float  # rad/s/sqrt(Hz)
-    nis_gate_probability: float
-    max_consecutive_rejections: int
+    """The filter's noise model and gate (``imu_noise``: the IMU's densities, fusion/imu.py)."""
+
+    imu_noise: ImuNoise = ImuNoise()
+    q_scale: float = 5.0  # multiplies the IMU noise densities in the filter (unmodelled effects)
+    cv_accel_sigma: float = 3.0  # m/s^2/sqrt(Hz), process noise of the constant-velocity model
+    cv_gyro_sigma: float = 0.5  # rad/s/sqrt(Hz)
+    nis_gate_probability: float = 0.999  # chi-square gate on the 6-dof innovation
+    max_consecutive_rejections: int = 3  # then the filter re-anchors on the odometry pose
     gravity_m_s2: float = GRAVITY_M_S2
 
 

@@ -29,20 +29,22 @@ reg = o3d.pipelines.registration
 
 @dataclass(frozen=True)
 class OdometryParams:
-    min_range: float
-    max_range: float
-    voxel_size: float
-    map_voxel_size: float
-    local_map_radius: float
-    normal_radius: float
-    normal_max_nn: int
-    icp_max_iterations: int
-    icp_relative_rmse: float
-    threshold_initial: float
-    threshold_min: float
-    threshold_max: float
-    threshold_sigma_scale: float
-    min_fitness: float
+    """LiDAR scan-to-map ICP odometry; lengths in metres."""
+
+    min_range: float = 1.0  # m, drop returns closer than this (the vehicle itself)
+    max_range: float = 80.0  # m
+    voxel_size: float = 1.0  # m, downsampling of the scan that is registered
+    map_voxel_size: float = 0.8  # m, one point per voxel in the local map
+    local_map_radius: float = 80.0  # m, map points kept around the sensor
+    normal_radius: float = 1.6  # m, normals of map points come from the scan they were added with
+    normal_max_nn: int = 20
+    icp_max_iterations: int = 30
+    icp_relative_rmse: float = 1.0e-4
+    threshold_initial: float = 2.0  # m, correspondence distance before motion statistics exist
+    threshold_min: float = 0.3  # m
+    threshold_max: float = 5.0  # m
+    threshold_sigma_scale: float = 3.0  # threshold = scale * sigma of recent prediction errors
+    min_fitness: float = 0.3  # below this fraction of matched points a registration is a failure
 
 
 @dataclass(frozen=True)

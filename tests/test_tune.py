@@ -58,13 +58,13 @@ def test_unknown_tunable_is_a_clear_error(tmp_path, capsys):
 def test_orb_thresholds_map_to_the_rgbd_config_and_round_trip():
     import math
 
-    from flockmap.config import build_config, config_to_dict, load_config
-    from flockmap.experiments.tune import _merge, overrides_for
+    from flockmap.config import build_config, config_to_dict, load_config, merge
+    from flockmap.experiments.tune import overrides_for
 
     base = load_config()
     over = overrides_for(("orb_nfeatures", "orb_fast_threshold", "ekf_r_scale"),
                          np.array([math.log10(812.4), 12.6, math.log10(2.0)]), base)
     assert over["rgbd"]["vo"] == {"nfeatures": 812, "fast_threshold": 13}
     assert over["rgbd"]["fusion"]["r_trans_floor"] == pytest.approx(2.0 * base.rgbd.fusion.r_trans_floor)
-    cfg = build_config(_merge(config_to_dict(base), over), "tuned")
+    cfg = build_config(merge(config_to_dict(base), over), "tuned")
     assert cfg.rgbd.vo.nfeatures == 812 and cfg.ekf.r_trans_floor == pytest.approx(2.0 * base.ekf.r_trans_floor)

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from flockmap.config import FlockmapConfig, build_config, config_to_dict
+from flockmap.config import FlockmapConfig, build_config, config_to_dict, merge
 from flockmap.errors import ConfigError
 
 log = logging.getLogger(__name__)
@@ -93,13 +93,6 @@ def overrides_for(names: tuple[str, ...], values: np.ndarray, base: FlockmapConf
     return {k: v for k, v in out.items() if v}
 
 
-def _merge(base: dict, over: dict) -> dict:
-    out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in base.items()}
-    for k, v in over.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
-
-
 def evaluate_config(data: str, config: dict) -> float:
     """One pipeline run; its cost (see the module docstring). Runs in a worker process."""
     from flockmap.datasets.registry import open_dataset
@@ -158,7 +151,7 @@ def tune(data: str | Path, base: FlockmapConfig, names: tuple[str, ...] = DEFAUL
 
     with ProcessPoolExecutor(max_workers=max(1, workers), initializer=_quiet_worker) as pool:
         def objective(x: np.ndarray) -> np.ndarray:
-            configs = [_merge(base_dict, overrides_for(names, xi, base)) for xi in x]
+            configs = [merge(base_dict, overrides_for(names, xi, base)) for xi in x]
             costs = []
             for c in pool.map(evaluate_config, [data] * len(configs), configs):
                 costs.append(c)
@@ -174,7 +167,7 @@ def tune(data: str | Path, base: FlockmapConfig, names: tuple[str, ...] = DEFAUL
     return {
         "params": {n: TUNABLES[n].value(float(u)) for n, u in zip(names, result.x)},
         "overrides": best_over,
-        "config": _merge(base_dict, best_over),
+        "config": merge(base_dict, best_over),
         "cost": result.f,
         "default_cost": default_cost,
         "objective": "ATE RMSE [m]" if _has_gt(data, base) else "|log(mean NIS / 6)|",
