@@ -314,12 +314,4 @@ def static_alignment(imu: ImuSamples, gravity_m_s2: float = GRAVITY_M_S2) -> tup
     if np.max(np.std(imu.accel, axis=0)) > 0.5:
         return None
     up_imu = f / np.linalg.norm(f)  # at rest the specific force points up
-    # Smallest rotation taking up_imu to world +z (a half turn about x when upside down).
-    z = np.array([0.0, 0.0, 1.0])
-    axis = np.cross(up_imu, z)
-    s, c = np.linalg.norm(axis), float(up_imu @ z)
-    if s < 1e-12:
-        rotvec = np.zeros(3) if c > 0 else np.array([np.pi, 0.0, 0.0])
-    else:
-        rotvec = axis / s * np.arctan2(s, c)
-    return se3.so3_exp(rotvec), imu.gyro.mean(axis=0)
+    return se3.rotation_between(up_imu, [0.0, 0.0, 1.0]), imu.gyro.mean(axis=0)  # yaw stays 0

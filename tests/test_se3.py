@@ -114,3 +114,14 @@ def test_rotation_zyx_and_body_rates():
     lo, hi = se3.rotation_zyx(*(ang - h * rate).T), se3.rotation_zyx(*(ang + h * rate).T)
     w = np.array([se3.so3_log(a.T @ b) for a, b in zip(lo, hi)]) / (2 * h)
     assert np.allclose(w, se3.zyx_body_rates(ang[:, 1], ang[:, 2], *rate.T), atol=1e-8)
+
+
+def test_rotation_between_is_the_shortest_arc():
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        u, v = (x / np.linalg.norm(x) for x in rng.normal(size=(2, 3)))
+        R = se3.rotation_between(u, v)
+        np.testing.assert_allclose(R @ u, v, atol=1e-12)
+        angle = np.arccos(np.clip(u @ v, -1, 1))
+        assert se3.rotation_angle(R) == pytest.approx(angle, abs=1e-9)  # no more turn than needed
+    np.testing.assert_allclose(se3.rotation_between([0, 0, -1.0], [0, 0, 1.0]) @ [0, 0, -1.0], [0, 0, 1.0], atol=1e-12)

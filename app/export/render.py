@@ -50,9 +50,10 @@ def camera_up_vector(T_world_camera: np.ndarray, mesh=None, seed: int = 0) -> np
     First guess: the mean of the cameras' up directions, ``-R_world_camera[:, 1]`` (OpenCV, y
     down). Cameras are held roughly upright but pitch down on average (11 degrees on ICL-NUIM
     living room 1), so with ``mesh`` the guess is levelled on the scene: the normal of the
-    largest plane (RANSAC, 1 cm) among the triangles within 30 degrees of level, which is the floor
-    in a room scan, refined by a least-squares fit to its points. Without such a plane (under 5%
-    of the mesh's area) the camera guess stands.
+    largest plane (Open3D's RANSAC ``segment_plane``, 1 cm, on area-weighted samples of the
+    triangles within 30 degrees of level), which is the floor in a room scan, refined by a
+    least-squares fit to its points. Without such a plane (under 5% of the mesh's area) the camera
+    guess stands.
     """
     T = np.asarray(T_world_camera, dtype=np.float64).reshape(-1, 4, 4)
     up = -T[:, :3, 1].sum(axis=0)
@@ -71,26 +72,23 @@ def camera_up_vector(T_world_camera: np.ndarray, mesh=None, seed: int = 0) -> np
     level = np.abs(cross @ up) > np.cos(np.radians(30.0)) * area
     if area[level].sum() < 0.05 * max(area.sum(), 1e-12):
         return up
+    import open3d as o3d
+
+    # Open3D's RANSAC plane on the level triangles' centroids, drawn in proportion to their area,
+    # so the plane that wins is the one with the most surface (the floor), not the most triangles.
     rng = np.random.default_rng(seed)
-    centroids = ((a + b + c) / 3.0)[level]
-    weights = area[level]
-    if len(centroids) > 20000:
-        keep = rng.choice(len(centroids), 20000, replace=False)
-        centroids, weights = centroids[keep], weights[keep]
-    best, best_score = None, 0.0
-    for _ in range(200):
-        p = centroids[rng.choice(len(centroids), 3, replace=False)]
-        n = np.cross(p[1] - p[0], p[2] - p[0])
-        if np.linalg.norm(n) < 1e-12 or abs(n @ up) < np.cos(np.radians(30.0)) * np.linalg.norm(n):
-            continue
-        n /= np.linalg.norm(n)
-        inliers = np.abs((centroids - p[0]) @ n) < 0.01
-        score = weights[inliers].sum()
-        if score > best_score:
-            best, best_score = inliers, score
-    # The plane's share of the whole mesh's area (the centroids may be a subsample of the level ones).
-    if best is None or best_score / weights.sum() * area[level].sum() < 0.05 * area.sum():
+    level_centroids, level_area = ((a + b + c) / 3.0)[level], area[level]
+    draw = rng.choice(len(level_centroids), min(20000, 4 * len(level_centroids)), p=level_area / level_area.sum())
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(level_centroids[draw]))
+    o3d.utility.random.seed(seed)
+    plane, inliers = cloud.segment_plane(distance_threshold=0.01, ransac_n=3, num_iterations=200)
+    n = np.asarray(plane[:3]) / np.linalg.norm(plane[:3])
+    # The plane's share of the whole mesh's area, and it must be level.
+    if len(inliers) / len(draw) * level_area.sum() < 0.05 * area.sum() or abs(n @ up) < np.cos(np.radians(30.0)):
         return up
+    up = n if n @ up > 0 else -n
+    centroids = level_centroids
+    best = np.abs((centroids - np.asarray(cloud.points)[inliers].mean(axis=0)) @ up) < 0.01
     for _ in range(2):  # least-squares plane through the inliers, then re-select them
         pts = centroids[best]
         if len(pts) < 3:

@@ -41,6 +41,14 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     return Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_rotvec()
 
 
+def rotation_between(u_a: np.ndarray, u_b: np.ndarray) -> np.ndarray:
+    """``R_b_a``: the shortest-arc rotation taking direction ``u_a`` onto ``u_b`` (scipy's
+    single-pair ``align_vectors``; for opposite directions, some half turn)."""
+    R, _ = Rotation.align_vectors(np.atleast_2d(np.asarray(u_b, dtype=np.float64)),
+                                  np.atleast_2d(np.asarray(u_a, dtype=np.float64)))
+    return R.as_matrix()
+
+
 def rotation_angle(R: np.ndarray) -> float:
     """Angle of a rotation matrix in radians, in [0, pi]."""
     return float(np.linalg.norm(so3_log(R)))
