@@ -14,10 +14,13 @@ import pytest
 
 from conftest import require
 from flockmap.geometry import se3
-from flockmap.registration import visual_odometry as vo_mod
+from flockmap.bench.vo_refinements import REFINEMENTS, refinement
 from flockmap.geometry.camera import CameraIntrinsics
+from flockmap.registration.depth_maps import depth_points
 from flockmap.registration.orb_features import OrbDetector, hamming, match
-from flockmap.registration.visual_odometry import RgbdOdometry, VisualOdometryError, VoParams, VoResult
+from flockmap.registration.visual_odometry import RgbdOdometry, VoResult
+from flockmap.registration.vo_params import VisualOdometryError, VoParams
+from flockmap.registration.vo_refine import plane_residuals, reprojection_residuals
 
 CAM = CameraIntrinsics.primesense()
 T_B = se3.from_rotvec_translation(np.radians([1.0, -2.5, 1.5]), [0.05, -0.02, 0.04])  # 6.7 cm, 3.1 deg
@@ -99,19 +102,41 @@ def test_relative_pose_on_textured_room(frames):
     np.testing.assert_allclose(res.covariance @ res.information, np.eye(6), atol=1e-6)
 
 
-@pytest.mark.parametrize("params", [VoParams(guided_radius_px=20.0), VoParams(grid=(4, 4)),
-                                    VoParams(refinement="pnp-lm"), VoParams(refinement="icp")],
+@pytest.mark.parametrize("params, refine", [(VoParams(guided_radius_px=20.0), "joint"), (VoParams(grid=(4, 4)), "joint"),
+                                            (VoParams(), "pnp-lm"), (VoParams(), "icp")],
                          ids=["guided", "grid", "pnp-lm", "icp"])
-def test_variants_and_prior(frames, params):
-    """Guided matching (with a prior off by 1 cm / 0.5 deg), bucketing and two other refinements."""
-    vo = RgbdOdometry(params, CAM)
+def test_variants_and_prior(frames, params, refine):
+    """Guided matching (with a prior off by 1 cm / 0.5 deg), bucketing and two of the benchmark's
+    other refinements, injected."""
+    vo = RgbdOdometry(params, CAM, refinement(refine))
     vo.track(*frames["A"], 0.0)
     prior = T_B @ se3.from_rotvec_translation(np.radians([0.5, 0.0, 0.0]), [0.01, 0.0, 0.0])
     res = vo.track(*frames["B"], 0.1, T_world_camera_prior=prior)
     assert res.method == "orb-pnp", res.reason
-    tol = (0.01, 0.3) if params.refinement == "pnp-lm" else (1e-3, 0.05)  # PnP alone is ~mm from features
+    tol = (0.01, 0.3) if refine == "pnp-lm" else (1e-3, 0.05)  # PnP alone is ~mm from features
     _assert_pose(T_B, res.T_world_camera, *tol)
     _assert_spd(res.information)
+
+
+@pytest.mark.parametrize("name", REFINEMENTS)
+def test_benchmark_refinements_run_injected(frames, name):
+    """Every refinement ``flockmap bench rgbd --refinements`` offers runs inside the library's
+    odometry as an injected strategy, and ``joint`` is what the odometry does by default."""
+    vo = RgbdOdometry(VoParams(), CAM, refinement(name))
+    vo.track(*frames["A"], 0.0)
+    res = vo.track(*frames["B"], 0.1)
+    assert res.method == "orb-pnp", res.reason
+    # measured: joint and icp 0.02 mm; o3d-icp 0.44 mm, o3d-rgbd 0.56 mm (0.01 deg); none 2.4 mm,
+    # pnp-lm 2.6 mm (0.05 deg): the features alone are ~mm
+    tol = (5e-3, 0.1) if name in ("none", "pnp-lm") else (1e-3, 0.03)
+    _assert_pose(T_B, res.T_world_camera, *tol)
+    _assert_spd(res.information)
+    if name == "joint":
+        default = RgbdOdometry(VoParams(), CAM)
+        default.track(*frames["A"], 0.0)
+        same = default.track(*frames["B"], 0.1)
+        np.testing.assert_array_equal(same.T_world_camera, res.T_world_camera)
+        np.testing.assert_array_equal(same.information, res.information)
 
 
 def test_joint_refinement_fixes_a_single_wall():
@@ -166,7 +191,7 @@ def test_relocalization_against_a_map(room, frames):
 
     views = [se3.from_rotvec_translation(np.radians([0.0, yaw, 0.0]), [0.0, 0.0, z])
              for z in (0.0, 2.0) for yaw in range(0, 360, 45)]
-    cloud = [se3.transform_points(T, vo_mod._points(render(room, T, textured=False)[1], CAM, 8, 0.1, 4.0))
+    cloud = [se3.transform_points(T, depth_points(render(room, T, textured=False)[1], CAM, 8, 0.1, 4.0))
              for T in views]
     vo = RgbdOdometry(VoParams(), CAM)
     vo.set_relocalization_map(downsample(np.vstack(cloud), 0.03))
@@ -193,8 +218,8 @@ def test_jacobians_are_over_a_right_perturbation():
     uv = CAM.project(p_cam) + rng.normal(0, 0.5, size=(50, 2))
     xi = np.r_[1e-4 * rng.normal(size=3), 1e-4 * rng.normal(size=3)]
     step = se3.make_T(se3.so3_exp(xi[:3]), xi[3:])
-    for residuals in (lambda T_: vo_mod._plane_residuals(T_, p_cam, q, n),
-                      lambda T_: vo_mod._reprojection_residuals(T_, X_kf, uv, CAM)):
+    for residuals in (lambda T_: plane_residuals(T_, p_cam, q, n),
+                      lambda T_: reprojection_residuals(T_, X_kf, uv, CAM)):
         r0, J = residuals(T)
         predicted = J @ xi
         right = residuals(T @ step)[0] - r0
@@ -215,7 +240,9 @@ def test_bad_input_is_a_flockmap_error(frames):
     with pytest.raises(VisualOdometryError, match="rigid"):
         vo.track(rgb, depth, 0.0, T_world_camera_prior=np.ones((4, 4)))
     with pytest.raises(VisualOdometryError, match="refinement"):
-        VoParams(refinement="magic")
+        refinement("magic")
+    with pytest.raises(TypeError, match="refinement"):  # a benchmark choice, not a library setting
+        VoParams(refinement="joint")
     with pytest.raises(VisualOdometryError, match="fast_threshold"):
         VoParams(fast_threshold=300)
     with pytest.raises(VisualOdometryError, match="Nx3"):

@@ -7,7 +7,8 @@ frame in turn, so a busy machine slows both alike. A frame's time includes decod
 colour and 16-bit PNG depth (OpenCV, decoded once and charged to both):
 
 * ``flockmap``: :class:`flockmap.registration.visual_odometry.RgbdOdometry` with its defaults (one row
-  per refinement given with ``--refinements``, the default ``joint`` first);
+  per refinement given with ``--refinements``, the default ``joint`` first; the others, injected
+  into it, are in :mod:`flockmap.bench.vo_refinements`);
 * ``open3d``: Open3D's ``compute_rgbd_odometry`` frame to frame (hybrid Jacobian, the default
   ``OdometryOption``), from the identity, chained; its time includes building the RGBDImage.
 
@@ -39,7 +40,9 @@ from flockmap.errors import DatasetError
 from flockmap.evaluation.metrics import evaluate
 from flockmap.io.trajectory import Trajectory, read_log, write_log
 from flockmap.geometry.camera import CameraIntrinsics
-from flockmap.registration.visual_odometry import REFINEMENTS, RgbdOdometry, VoParams
+from flockmap.bench.vo_refinements import refinement
+from flockmap.registration.visual_odometry import RgbdOdometry
+from flockmap.registration.vo_params import VoParams
 
 DATASET = "icl_nuim_livingroom1_clean_micro"
 FRAME_RATE = 30.0
@@ -156,8 +159,8 @@ def run_bench(root: Path, frames: int | None = None, refinements: tuple[str, ...
     gt = read_log(gt_file) if gt_file.is_file() else None
 
     names = ["flockmap" if r == "joint" else f"flockmap-{r}" for r in refinements]
-    vos = {name: RgbdOdometry(VoParams(refinement=r), cam) for name, r in zip(names, refinements)}
     params = VoParams()
+    vos = {name: RgbdOdometry(params, cam, refinement(r)) for name, r in zip(names, refinements)}
     open3d = _Open3dOdometry(cam, depth_trunc=params.max_depth)
     systems = names + ["open3d"]
     poses = {s: [] for s in systems}

@@ -75,7 +75,8 @@ def run_registration_bench(args: argparse.Namespace) -> int:
 
 
 def run_rgbd_bench(args: argparse.Namespace) -> int:
-    from flockmap.bench.rgbd import DATASET, REFINEMENTS, bench_markdown, bench_table, run_bench
+    from flockmap.bench.rgbd import DATASET, bench_markdown, bench_table, run_bench
+    from flockmap.bench.vo_refinements import REFINEMENTS
     from flockmap.datasets.paths import shared_data_root
     from flockmap.errors import DatasetError
     from flockmap.io.atomic import atomic_write_json, atomic_write_text
