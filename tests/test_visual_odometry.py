@@ -163,7 +163,7 @@ def test_textureless_frames_use_the_rgbd_fallback(frames):
     _assert_spd(res.information)
 
 
-def test_lost_keeps_the_prior_and_reports_no_information(frames):
+def test_lost_keeps_the_prior_and_reports_no_information(room, frames):
     rng = np.random.default_rng(0)
     vo = RgbdOdometry(VoParams(restart_after_lost=2), CAM)
     vo.track(*frames["A"], 0.0)
@@ -176,14 +176,22 @@ def test_lost_keeps_the_prior_and_reports_no_information(frames):
     np.testing.assert_array_equal(res.information, np.zeros((6, 6)))
     assert not res.new_keyframe and res.keyframe_id == 0
     assert "relocalization: no map" in res.reason
-    # without a prior: the last tracked pose; the second lost frame in a row restarts there
-    res = vo.track(noise, no_depth, 0.2)
-    assert res.method == "lost"
+    # without a prior: the last tracked pose; the second lost frame in a row restarts there. The
+    # camera has turned round (nothing in common with keyframe 0), so that frame is lost too, but
+    # it has features and depth to track against
+    T_back = se3.from_rotvec_translation(np.radians([0.0, 180.0, 0.0]), [0.0, 0.0, 0.5])
+    res = vo.track(*render(room, T_back), 0.2)
+    assert res.method == "lost", res.reason
     np.testing.assert_array_equal(res.T_world_camera, np.eye(4))
     assert res.new_keyframe and res.new_keyframe_id == 1 and vo.keyframe_id == 1
-    # and tracking goes on against the new keyframe
-    res = vo.track(*frames["B"], 0.3, T_world_camera_prior=T_B)
-    assert res.keyframe_id == 1 and res.method in ("orb-pnp", "rgbd-fallback", "lost")
+    assert "restarted: keyframe 1 at the last pose" in res.reason
+    # and tracking goes on against the new keyframe: it sits at the last pose (the identity) while
+    # the camera was at T_back, so the pose from there on is the true motion since, T_B
+    res = vo.track(*render(room, T_back @ T_B), 0.3)
+    assert res.method == "orb-pnp" and res.keyframe_id == 1, res.reason
+    _assert_pose(T_B, res.T_keyframe_camera, 1e-3, 0.05)  # measured: 0.24 mm, 0.016 deg
+    _assert_pose(T_B, res.T_world_camera, 1e-3, 0.05)
+    _assert_spd(res.information)
 
 
 def test_relocalization_against_a_map(room, frames):
