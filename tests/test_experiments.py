@@ -72,20 +72,48 @@ def test_bench_pose_graph_cli(tmp_path, capsys):
 
 
 def test_adaptive_noise_experiment_runs_both_ways_on_the_same_data(tmp_path, capsys):
+    """Adaptive R where it has work to do: an R ten times too confident (the registration term scaled
+    by 0.1, floors near zero), so the innovations exceed what the filter predicts and the
+    inflate-only adapter raises R. With the default R (2 cm / 0.2 deg floors) this data's NIS
+    median is 0.19, below the consistent value, and the switch changes nothing (checked last)."""
     from flockmap.config import load_config
+    from flockmap.datasets.registry import open_dataset
+    from flockmap.export.results import evaluate_against_gt
+    from flockmap.pipeline import run_dataset
     from flockmap.simulator import simulate
 
     data = tmp_path / "sim"
     simulate(load_config().simulator, data, max_frames=40, progress=False)
-    assert main(["experiment", "adaptive-noise", str(data), "--out", str(tmp_path / "out"), "--frames", "40"]) == 0
+    overconfident = tmp_path / "overconfident_r.yaml"
+    overconfident.write_text("ekf:\n  r_trans_floor: 0.0001\n  r_rot_floor_deg: 0.001\n  r_rmse_scale: 0.1\n")
+    assert main(["experiment", "adaptive-noise", str(data), "--out", str(tmp_path / "out"), "--frames", "40",
+                 "--config", str(overconfident)]) == 0
     summary = json.loads((tmp_path / "out" / "adaptive_noise.json").read_text())
     off, on = summary["runs"]
     assert (off["adaptive_r"], on["adaptive_r"]) == (False, True)
     for run in (off, on):
         assert run["frames"] == 40 and 0 < run["rpe_trans_m"] < 0.05 and 0 < run["ate_m"] < 0.2
-    assert summary["rpe_ratio_on_off"] > 0
+    # the rows are the two runs: the same config run here, switch off and on, gives the same RPE and NIS
+    for row in (off, on):
+        cfg = load_config(overconfident, {"ekf": {"adaptive_r": row["adaptive_r"]}})
+        res = run_dataset(open_dataset(data, cfg.dataset), cfg, progress=False, max_frames=40)
+        assert row["rpe_trans_m"] == pytest.approx(evaluate_against_gt(res.gt, res.trajectory, cfg).rpe_trans_rmse,
+                                                   rel=1e-9)
+        assert row["nis_median"] == pytest.approx(float(np.median(res.stats.nis)), rel=1e-9)
+        assert row["nis_rejections"] == res.stats.nis_rejections
+    assert summary["rpe_ratio_on_off"] == pytest.approx(on["rpe_trans_m"] / off["rpe_trans_m"], rel=1e-12)
+    # what adaptive R does here (measured: NIS median 9.27 -> 4.24, NIS rejections 4 -> 1,
+    # RPE 3.52 -> 3.21 mm, ratio 0.912): the filter gets consistent and rejects less
+    assert on["nis_median"] < 0.7 * off["nis_median"], (off["nis_median"], on["nis_median"])
+    assert on["nis_rejections"] < off["nis_rejections"]
+    assert summary["rpe_ratio_on_off"] < 0.97
     assert (tmp_path / "out" / "adaptive_noise.md").is_file() and (tmp_path / "out" / "config.yaml").is_file()
     assert "adaptive R on" in capsys.readouterr().out
+    # inflate-only: with the default R, already larger than this data needs, on and off are one run
+    assert main(["experiment", "adaptive-noise", str(data), "--out", str(tmp_path / "default"), "--frames", "40"]) == 0
+    off, on = json.loads((tmp_path / "default" / "adaptive_noise.json").read_text())["runs"]
+    assert off["nis_median"] < 1.0 and on["nis_median"] == pytest.approx(off["nis_median"], rel=1e-9)
+    assert on["rpe_trans_m"] == pytest.approx(off["rpe_trans_m"], rel=1e-9)
 
 
 def test_imu_fusion_experiment_reports_both_runs(tmp_path, capsys):
