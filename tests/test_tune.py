@@ -38,14 +38,24 @@ def test_tune_cli_end_to_end_and_tuned_config_round_trips(tmp_path, capsys):
                  "--iterations", "1", "--workers", "2", "--out", str(out), "--no-progress"]) == 0
     report = json.loads((out / "tune.json").read_text())
     assert set(report["params"]) == {"ekf_q_scale", "keyframe_dist"}
-    assert report["cost"] <= report["default_cost"] + 1e-12  # the default is one of the particles
     assert report["evaluations"] == 2 * 2 + 1 and (out / "convergence.png").is_file()
+    history = np.asarray(report["history"])
+    assert len(history) == 2 and np.all(np.diff(history) <= 0) and history[-1] == report["cost"]
     tuned = load_config(out / "tuned.yaml")  # usable by `flockmap run --config`
     assert tuned.ekf.q_scale == pytest.approx(report["params"]["ekf_q_scale"])
     assert tuned.backend.keyframe_distance == pytest.approx(report["params"]["keyframe_dist"])
     capsys.readouterr()
+    # the reported costs are what the configs cost: `flockmap run` with tuned.yaml, and with the
+    # defaults, on the same data, give those ATEs (measured: 0.006211 and 0.006542 m, equal to the
+    # report's to 1e-16)
     assert main(["run", str(data), "--config", str(out / "tuned.yaml"), "--out", str(tmp_path / "run"),
                  "--no-progress", "--no-snapshot"]) == 0
+    assert main(["run", str(data), "--out", str(tmp_path / "default"), "--no-progress", "--no-snapshot"]) == 0
+    ate = {k: json.loads((tmp_path / k / "report.json").read_text())["ate"]["rmse"] for k in ("run", "default")}
+    assert report["objective"] == "ATE RMSE [m]"
+    assert report["cost"] == pytest.approx(ate["run"], rel=1e-9)
+    assert report["default_cost"] == pytest.approx(ate["default"], rel=1e-9)
+    assert report["cost"] != pytest.approx(report["default_cost"], rel=1e-6)  # the two configs differ in effect
 
 
 def test_unknown_tunable_is_a_clear_error(tmp_path, capsys):
