@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from flockmap.config import FlockmapConfig, dump_config
+from flockmap.evaluation.loops import loop_audit
 from flockmap.evaluation.metrics import EvalResult, evaluate
 from flockmap.io.atomic import atomic_write_json, finite_or_none
 from flockmap.mappers.lidar import RunResult
@@ -15,7 +16,6 @@ from flockmap.export.render import camera_up_vector, render_map, render_mesh
 from flockmap.mappers.rgbd import RgbdRunResult
 from flockmap.io.trajectory import Trajectory, write_kitti, write_log, write_tum
 from flockmap.mapping.voxel_map import VoxelMap
-from flockmap.geometry import se3
 
 log = logging.getLogger(__name__)
 
@@ -24,32 +24,6 @@ def evaluate_against_gt(gt: Trajectory | None, est: Trajectory, cfg: FlockmapCon
     if gt is None or len(gt) < 3:
         return None
     return evaluate(gt, est, align="se3", delta=cfg.evaluation.rpe_delta, max_time_diff=cfg.evaluation.max_time_diff)
-
-
-
-#: A loop whose T_i_j is this far from the ground truth's (m, deg) is false: city scale for LiDAR,
-#: room scale for RGB-D.
-FALSE_LOOP_BOUNDS = {"lidar": (0.5, 2.0), "rgbd": (0.05, 2.0)}
-
-
-def loop_audit(result: RunResult) -> dict:
-    """Accepted loops, judged by the ground truth when the run has it: ``{"accepted", "rejected",
-    "keyframes", "map_rebuilds", "pairs": [{"keyframes", "frames", "gt_error_m", "gt_error_deg"}],
-    "false"}`` (``false`` and the errors are null without ground truth; see FALSE_LOOP_BOUNDS)."""
-    backend, st = result.backend, result.backend.stats
-    max_m, max_deg = FALSE_LOOP_BOUNDS["rgbd" if isinstance(result, RgbdRunResult) else "lidar"]
-    gt = result.gt.poses if result.gt is not None else None
-    pairs, false = [], 0 if gt is not None else None
-    for (i, j), T_i_j in zip(st.accepted_pairs, st.accepted_T):
-        fi, fj = backend.keyframes[i].frame_index, backend.keyframes[j].frame_index
-        entry = {"keyframes": [i, j], "frames": [fi, fj], "gt_error_m": None, "gt_error_deg": None}
-        if gt is not None:
-            trans, rot = se3.pose_error(se3.relative(gt[fi], gt[fj]), T_i_j)
-            entry.update(gt_error_m=trans, gt_error_deg=rot)
-            false += int(trans > max_m or rot > max_deg)
-        pairs.append(entry)
-    return {"accepted": st.loops_accepted, "rejected": st.loops_rejected, "keyframes": len(backend.keyframes),
-            "map_rebuilds": result.stats.map_rebuilds, "pairs": pairs, "false": false}
 
 
 def _run_report(out_dir: Path, result, cfg: FlockmapConfig, dataset_name: str) -> dict:
