@@ -2,9 +2,15 @@
 
 Each keyframe is a ``Pose3`` node tied to the previous one by an odometry edge: the front end's
 relative motion ``T_prev_cur``, with a sigma that grows with the square root of the distance
-travelled from a floor. The first keyframe is the prior. Loop edges come from the subclasses
-(:mod:`flockmap.mapping.backend` for LiDAR, :mod:`flockmap.mapping.rgbd_backend` for RGB-D); :meth:`add_loop`
-adds one with its robust kernel and optimises (Levenberg-Marquardt) right away.
+travelled from a floor. The first keyframe is the prior.
+
+Loops take one path for every back end (:meth:`_search_loops`): after an accepted loop the next
+``cooldown`` keyframes search none; otherwise the subclass's candidates (:meth:`_loop_candidates`:
+Scan Context and proximity in :mod:`flockmap.mapping.backend`, ORB places in
+:mod:`flockmap.mapping.rgbd_backend`) are registered the subclass's way (:meth:`_register_loop`)
+and judged by the shared rules of :mod:`flockmap.mapping.loop_acceptance`. The first that passes
+becomes a loop edge (:meth:`add_loop`: its robust kernel, then Levenberg-Marquardt right away);
+each one that fails is counted, and its neighbourhood waits ``retry_after`` keyframes.
 
 Every frame's optimised pose is its keyframe's optimised pose times the front end's motion since
 that keyframe (:meth:`reanchor`). A map built from keyframes is stale once an optimisation moved
@@ -14,11 +20,13 @@ some keyframe by more than ``map_rebuild_distance`` since it entered the map
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from flockmap.mapping.loop_acceptance import LoopCriteria, LoopMeasurement, judge, loop_information
 from flockmap.mapping.pose_graph import PoseGraph
 from flockmap.geometry import se3
 
@@ -40,7 +48,6 @@ class BackendStats:
     candidates: int = 0
     accepted_pairs: list[tuple[int, int]] = field(default_factory=list)
     accepted_T: list[np.ndarray] = field(default_factory=list)  # T_i_j of each accepted loop
-    accepted_info: list[np.ndarray] = field(default_factory=list)  # its edge's 6x6 information ([rot, trans])
 
 
 class KeyframeGraph:
@@ -54,6 +61,17 @@ class KeyframeGraph:
         self.keyframes: list[Keyframe] = []
         self.stats = BackendStats()
         self._mapped_at: list[np.ndarray] = []  # each keyframe's position when it last entered the map
+        self._cooldown = 0  # keyframes left without loop search
+        self._rejected_until: dict[int, int] = {}  # candidate key -> keyframe key before which it is skipped
+
+    #: The acceptance rules of this back end's loops (subclasses set it from their parameters).
+    loop_criteria: LoopCriteria | None = None
+    #: How the log names this back end's loops (the logger is the subclass's module's).
+    LOOP_NAME = "loop"
+
+    @property
+    def _log(self) -> logging.Logger:
+        return logging.getLogger(type(self).__module__)
 
     #: An odometry edge the front end could not measure (it was lost and guessed): this loose.
     WEAK_EDGE_SIGMAS = (np.radians(30.0), 0.5)  # rad, m
@@ -91,8 +109,52 @@ class KeyframeGraph:
         self.stats.loops_accepted += 1
         self.stats.accepted_pairs.append((i, j))
         self.stats.accepted_T.append(T_i_j.copy())
-        self.stats.accepted_info.append(np.array(information, dtype=np.float64))
         self.graph.optimize("lm")
+
+    # -- the loop-acceptance path ----------------------------------------------------------------
+
+    def _loop_candidates(self, kf: Keyframe) -> list[tuple[int, Any]]:
+        """(candidate key, whatever the registration needs of it), best first. Subclasses say how."""
+        return []
+
+    def _register_loop(self, kf: Keyframe, cand: int, hint: Any) -> LoopMeasurement | str:
+        """Register keyframe ``kf`` onto candidate ``cand``: a measurement, or why there is none."""
+        raise NotImplementedError
+
+    def _search_loops(self, kf: Keyframe) -> bool:
+        """Search, verify and add a loop for the new keyframe ``kf``; True when one was accepted."""
+        if self._cooldown > 0:
+            self._cooldown -= 1
+            return False
+        c = self.loop_criteria
+        for cand, hint in self._loop_candidates(kf):
+            if self._rejected_until.get(cand, -1) > kf.key:
+                continue  # just failed: the next keyframes would see the same thing
+            self.stats.candidates += 1
+            m = self._register_loop(kf, cand, hint)
+            if isinstance(m, str):
+                self._reject(kf, cand, m)
+                continue
+            estimate = se3.relative(self.graph.pose(cand), self.graph.pose(kf.key))
+            verdict = judge(c, m, estimate, kf.travelled_m - self.keyframes[cand].travelled_m)
+            if not verdict.accepted:
+                self._reject(kf, cand, verdict.reason)
+                continue
+            self.add_loop(cand, kf.key, m.T_i_j, loop_information(c, m))
+            self._log.info("%s %d-%d accepted: %sfitness %.2f, rmse %.1f mm, correction %.3f m / %.2f deg", self.LOOP_NAME,
+                     cand, kf.key, m.note + ", " if m.note else "", m.fitness, 1000 * m.inlier_rmse,
+                     verdict.correction_m, verdict.correction_deg)
+            self._cooldown = c.cooldown
+            return True
+        return False
+
+    def _reject(self, kf: Keyframe, cand: int, reason: str) -> None:
+        c = self.loop_criteria
+        self.stats.loops_rejected += 1
+        if c.retry_after > 0:
+            for k in range(cand - c.retry_half, cand + c.retry_half + 1):
+                self._rejected_until[k] = kf.key + c.retry_after
+        self._log.debug("%s %d-%d rejected: %s", self.LOOP_NAME, cand, kf.key, reason)
 
     # -- the map ---------------------------------------------------------------------------------
 
