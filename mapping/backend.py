@@ -10,12 +10,16 @@ whose uncertainty grows with the distance travelled. Loop candidates come from t
 
 A candidate is verified by registering the keyframe's scan onto a submap around the candidate
 (its neighbouring keyframes, in the candidate's frame) with ``register("pso-icp", ...)``, started
-from the current estimate (proximity) or the descriptor's yaw (Scan Context). It is accepted when
-the registration's fitness and RMSE pass their thresholds and the correction it implies is
+from the current estimate (proximity) or the descriptor's yaw (Scan Context). Finding and
+registering candidates is this module's; judging them is the path every back end shares
+(:meth:`flockmap.mapping.keyframe_graph.KeyframeGraph._search_loops` with the rules of
+:mod:`flockmap.mapping.loop_acceptance`, filled from the ``loop_*`` parameters): a loop is accepted
+when the registration's fitness and RMSE pass their thresholds and the correction it implies is
 within what the drift allows; accepted loops become robust (Cauchy) edges with the
 registration's information. Trigger: the graph is optimised (Levenberg-Marquardt) after each
-accepted loop, and at the end. Rejected candidates are counted. ``map_needs_rebuild`` tells the
-caller when an optimisation moved a keyframe far enough that a map built so far is stale.
+accepted loop, and at the end. Rejected candidates are counted, and their neighbourhood waits
+``loop_retry_after`` keyframes. ``map_needs_rebuild`` tells the caller when an optimisation moved
+a keyframe far enough that a map built so far is stale.
 
 Every frame's optimised pose is its keyframe's optimised pose times the front end's motion since
 that keyframe (``reanchor``).
@@ -23,20 +27,17 @@ that keyframe (``reanchor``).
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
 
 from flockmap.mapping.keyframe_graph import Keyframe, KeyframeGraph
 from flockmap.mapping.keyframes import KeyframeSelector
+from flockmap.mapping.loop_acceptance import LoopCriteria, LoopMeasurement, geometric_check, passes_check
 from flockmap.mapping.scan_context import ScanContextDatabase, scan_context
 from flockmap.geometry import se3
 from flockmap.registration.registrars import RegistrationParams, register
-from flockmap.registration.voxel import downsample, to_o3d
-
-log = logging.getLogger(__name__)
+from flockmap.registration.voxel import downsample
 
 
 @dataclass(frozen=True)
@@ -78,11 +79,16 @@ class LoopClosingBackend(KeyframeGraph):
         self.registration = registration or RegistrationParams(
             icp_voxel=1.0 / 100, icp_candidates=2, unsure_restarts=0, icp_accept_fitness=params.loop_min_fitness)
         self._fine = RegistrationParams(icp_voxel=1.0 / 400, icp_max_correspondence=1.5, icp_iterations=50)
-        self._rejected_until: dict[int, int] = {}  # candidate key -> keyframe key before which it is skipped
         self.scan_db = ScanContextDatabase()
         self._selector = KeyframeSelector(params.keyframe_distance, params.keyframe_angle_deg,
                                           params.keyframe_min_overlap, params.keyframe_overlap_voxel)
-        self._cooldown = 0
+        self.loop_criteria = LoopCriteria(
+            verify_distance=params.loop_verify_distance, min_fitness=params.loop_min_fitness,
+            max_rmse=params.loop_max_rmse, max_correction_m=params.loop_radius,
+            correction_per_m=params.loop_radius_per_m, max_correction_deg=params.loop_max_rot_deg,
+            correction_deg_per_m=params.loop_rot_per_m_deg, info_scale=params.loop_info_scale,
+            rmse_floor=params.rmse_floor, cooldown=params.loop_cooldown,
+            retry_after=params.loop_retry_after, retry_half=params.loop_submap_half)
 
     # -- keyframes -------------------------------------------------------------------------------
 
@@ -93,22 +99,16 @@ class LoopClosingBackend(KeyframeGraph):
 
     def add_keyframe(self, frame_index: int, T_world_sensor: np.ndarray, points_sensor: np.ndarray) -> bool:
         """Add a keyframe, search and verify loops for it; True when a loop was accepted."""
-        p = self.params
-        pts = downsample(points_sensor, p.keyframe_voxel).astype(np.float32)
-        kf = self._add_keyframe_node(frame_index, T_world_sensor, pts)
-        desc = scan_context(pts.astype(np.float64))
-        accepted = False
-        if self._cooldown > 0:
-            self._cooldown -= 1
-        else:
-            accepted = self._close_loops(kf, desc)
-        self.scan_db.add(kf.key, desc)
+        pts = downsample(points_sensor, self.params.keyframe_voxel).astype(np.float32)
+        kf = self._add_keyframe_node(frame_index, T_world_sensor, pts, place=scan_context(pts.astype(np.float64)))
+        accepted = self._search_loops(kf)
+        self.scan_db.add(kf.key, kf.place)
         return accepted
 
-    # -- loops ---------------------------------------------------------------------------------
+    # -- loops: what is LiDAR's own (the acceptance path is KeyframeGraph._search_loops) --------
 
-    def _candidates(self, kf: Keyframe, desc: np.ndarray) -> list[tuple[int, np.ndarray, str]]:
-        """(candidate key, initial T_candidate_current, source) from proximity, then Scan Context."""
+    def _loop_candidates(self, kf: Keyframe) -> list[tuple[int, tuple[np.ndarray, str]]]:
+        """(candidate key, (initial T_candidate_current, source)) from proximity, then Scan Context."""
         p = self.params
         last = kf.key - p.loop_min_separation
         if last < 0:
@@ -122,14 +122,14 @@ class LoopClosingBackend(KeyframeGraph):
         for i in np.argsort(dist)[:2]:
             if dist[i] <= radius[i]:
                 out[cands[i].key] = (se3.relative(self.graph.pose(cands[i].key), T_cur), "proximity")
-        found = self.scan_db.query(desc, exclude_recent=p.loop_min_separation, top_k=5, max_distance=1.0)
+        found = self.scan_db.query(kf.place, exclude_recent=p.loop_min_separation, top_k=5, max_distance=1.0)
         if found and found[0][1] <= p.loop_sc_max_distance:
             key, d, yaw = found[0]
             # a place must be distinctive: the best other place (beyond the submap) clearly worse
             others = [o for o in found[1:] if abs(o[0] - key) > p.loop_submap_half]
             if key not in out and not (others and d > p.loop_sc_ratio * others[0][1]):
                 out[key] = (se3.from_yaw(yaw), "scan-context")
-        return [(k, T, src) for k, (T, src) in out.items()]
+        return list(out.items())
 
     def _submap(self, center: int, dense: bool = False) -> np.ndarray:
         """Points of the keyframes around ``center``, in ``center``'s frame (current estimates).
@@ -145,59 +145,31 @@ class LoopClosingBackend(KeyframeGraph):
         points = np.concatenate(parts)
         return points if dense else downsample(points, self.params.keyframe_voxel)
 
-    def _close_loops(self, kf: Keyframe, desc: np.ndarray) -> bool:
-        p = self.params
-        accepted = False
-        for cand, T_init, origin in self._candidates(kf, desc):
-            if self._rejected_until.get(cand, -1) > kf.key:
-                continue  # just failed: the next keyframes would see the same thing
-            self.stats.candidates += 1
-            target = self._submap(cand)
-            source = kf.points.astype(np.float64)
-            # A proximity candidate starts close: ICP from the estimate first. PSO->ICP takes over when
-            # that fails, and for descriptor candidates, whose start is only a yaw.
-            res = check = None
-            if origin == "proximity":
-                res = register("icp", source, target, self.registration, T_init=T_init)
-                check = self._verify(source, target, res.T_target_source)
-            if check is None or not self._passes(check):
-                res = register("pso-icp", source, target, self.registration, T_init=T_init, seed=kf.key)
-                check = self._verify(source, target, res.T_target_source)
-            if res.converged and self._passes(check):  # refine at the stored resolution before use
-                dense = self._submap(cand, dense=True)
-                fine = register("icp", source, dense, self._fine, T_init=res.T_target_source)
-                fine_check = self._verify(source, dense, fine.T_target_source)
-                if fine.converged and fine_check.fitness >= check.fitness:
-                    res, check = fine, fine_check
-            T_c_k = res.T_target_source
-            travelled = kf.travelled_m - self.keyframes[cand].travelled_m
-            allowed = p.loop_radius + p.loop_radius_per_m * travelled
-            T_corr = se3.relative(se3.relative(self.graph.pose(cand), self.graph.pose(kf.key)), T_c_k)
-            correction = float(np.linalg.norm(T_corr[:3, 3]))
-            allowed_rot = p.loop_max_rot_deg + p.loop_rot_per_m_deg * travelled
-            ok = (res.converged and self._passes(check) and correction <= allowed
-                  and np.degrees(se3.rotation_angle(T_corr[:3, :3])) <= allowed_rot)
-            if not ok:
-                self.stats.loops_rejected += 1
-                for k in range(cand - p.loop_submap_half, cand + p.loop_submap_half + 1):
-                    self._rejected_until[k] = kf.key + p.loop_retry_after
-                log.debug("loop %d-%d rejected: fitness %.2f rmse %.3f correction %.2f m", cand, kf.key,
-                          check.fitness, check.inlier_rmse, correction)
-                continue
-            info = res.information * (p.loop_info_scale / max(check.inlier_rmse, p.rmse_floor) ** 2)
-            self.add_loop(cand, kf.key, T_c_k, info)
-            log.info("loop %d-%d accepted: fitness %.2f, rmse %.3f m, correction %.2f m", cand, kf.key,
-                     check.fitness, check.inlier_rmse, correction)
-            self._cooldown = p.loop_cooldown
-            accepted = True
-            break
-        return accepted
+    def _register_loop(self, kf: Keyframe, cand: int, hint: tuple[np.ndarray, str]) -> LoopMeasurement:
+        """The keyframe's scan onto the candidate's submap: ICP from the estimate for a proximity
+        candidate, PSO->ICP when that fails and for a descriptor candidate (whose start is only a
+        yaw); a result that passes the check is refined at the stored resolution."""
+        T_init, origin = hint
+        target = self._submap(cand)
+        source = kf.points.astype(np.float64)
+        res = check = None
+        if origin == "proximity":
+            res = register("icp", source, target, self.registration, T_init=T_init)
+            check = self._verify(source, target, res.T_target_source)
+        if check is None or not self._passes(check):
+            res = register("pso-icp", source, target, self.registration, T_init=T_init, seed=kf.key)
+            check = self._verify(source, target, res.T_target_source)
+        if res.converged and self._passes(check):  # refine at the stored resolution before use
+            dense = self._submap(cand, dense=True)
+            fine = register("icp", source, dense, self._fine, T_init=res.T_target_source)
+            fine_check = self._verify(source, dense, fine.T_target_source)
+            if fine.converged and fine_check.fitness >= check.fitness:
+                res, check = fine, fine_check
+        return LoopMeasurement(res.T_target_source, res.information, res.converged, check.fitness,
+                               check.inlier_rmse, note=origin)
 
     def _verify(self, source: np.ndarray, target: np.ndarray, T_target_source: np.ndarray):
-        """Geometric check at a fixed, tight distance on the stored points themselves (independent
-        of the registration's internal downsampling)."""
-        return o3d.pipelines.registration.evaluate_registration(
-            to_o3d(source), to_o3d(target), self.params.loop_verify_distance, T_target_source)
+        return geometric_check(source, target, T_target_source, self.loop_criteria.verify_distance)
 
     def _passes(self, check) -> bool:
-        return check.fitness >= self.params.loop_min_fitness and check.inlier_rmse <= self.params.loop_max_rmse
+        return passes_check(self.loop_criteria, check.fitness, check.inlier_rmse)

@@ -16,31 +16,29 @@ with the most matches (at least ``min_matches``) are verified in order of that c
    would move the current estimate (``max_correction_m`` plus ``correction_per_m`` per metre
    travelled since the candidate, and ``max_correction_deg``).
 
-An accepted loop becomes a robust edge (the shared ``loop_kernel``) with the ICP's information
-scaled by ``info_scale / rmse^2``, and the graph is optimised at once. Rejected candidates are
-counted.
+Steps 1-2 (and finding candidates) are this module's; step 3 and what follows is the path every
+back end shares (:meth:`flockmap.mapping.keyframe_graph.KeyframeGraph._search_loops`, the rules of
+:mod:`flockmap.mapping.loop_acceptance`). An accepted loop becomes a robust edge (the shared
+``loop_kernel``) with the ICP's information scaled by ``info_scale / rmse^2``, and the graph is
+optimised at once. Rejected candidates are counted.
 """
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
-import open3d as o3d
 
 from flockmap.mapping.errors import MappingError
 from flockmap.mapping.keyframe_graph import Keyframe, KeyframeGraph
+from flockmap.mapping.loop_acceptance import LoopCriteria, LoopMeasurement, geometric_check
 from flockmap.geometry import se3
 from flockmap.geometry.camera import CameraIntrinsics
 from flockmap.errors import FlockmapError
 from flockmap.registration.orb_features import Features, OrbDetector, match
-from flockmap.registration.pnp import pnp_ransac
 from flockmap.registration.registrars import RegistrationParams, diagonal, register
-from flockmap.registration.voxel import downsample, to_o3d
-
-log = logging.getLogger(__name__)
+from flockmap.registration.voxel import downsample
 
 
 @dataclass(frozen=True)
@@ -97,11 +95,17 @@ class RgbdPlace:
 
 
 class RgbdLoopBackend(KeyframeGraph):
+    LOOP_NAME = "rgbd loop"
+
     def __init__(self, params: RgbdBackendParams, intrinsics: CameraIntrinsics):
         super().__init__(params)
         self.cam = intrinsics
         self._detector = OrbDetector(params.nfeatures, params.fast_threshold)
-        self._cooldown = 0
+        self.loop_criteria = LoopCriteria(
+            verify_distance=params.verify_distance, min_fitness=params.min_fitness, max_rmse=params.max_rmse,
+            max_correction_m=params.max_correction_m, correction_per_m=params.correction_per_m,
+            max_correction_deg=params.max_correction_deg, correction_deg_per_m=0.0,
+            info_scale=params.info_scale, rmse_floor=params.rmse_floor, cooldown=params.cooldown)
 
     def place(self, rgb: np.ndarray, depth_m: np.ndarray) -> RgbdPlace:
         """The place descriptor of an RGB-D image: ORB features with the 3-D point under each."""
@@ -125,15 +129,12 @@ class RgbdLoopBackend(KeyframeGraph):
         pts = downsample(cloud, self.params.keyframe_voxel).astype(np.float32) if len(cloud) else cloud.astype(np.float32)
         kf = self._add_keyframe_node(frame_index, T_world_camera, pts, self.place(rgb, depth_m), measured)
         if len(kf.points) < self.params.min_cloud_points:
-            return False  # no depth to verify a loop with
-        if self._cooldown > 0:
-            self._cooldown -= 1
-            return False
-        return self._close_loops(kf)
+            return False  # no depth to verify a loop with (nor does it count towards the cooldown)
+        return self._search_loops(kf)
 
-    # -- loops ---------------------------------------------------------------------------------
+    # -- loops: what is RGB-D's own (the acceptance path is KeyframeGraph._search_loops) --------
 
-    def _candidates(self, kf: Keyframe) -> list[tuple[int, np.ndarray]]:
+    def _loop_candidates(self, kf: Keyframe) -> list[tuple[int, np.ndarray]]:
         """(candidate key, its matches with ``kf``) for the ``top_k`` keyframes with the most matches."""
         p = self.params
         q = kf.place.features.descriptors
@@ -155,48 +156,31 @@ class RgbdLoopBackend(KeyframeGraph):
         if ok.sum() < p.min_inliers:
             return None
         img = kf.place.features.uv[pairs[ok, 0]]
-        pnp = pnp_ransac(obj[ok], img, self.cam.K, p.pnp_reprojection_px, iterations=200, confidence=0.999,
-                         min_inliers=p.min_inliers, seed=0)
-        if pnp is None or len(pnp[1]) < p.min_inlier_ratio * len(pairs):
+        found, rvec, tvec, inliers = cv2.solvePnPRansac(
+            obj[ok].astype(np.float64), img.astype(np.float64), self.cam.K, None,
+            reprojectionError=p.pnp_reprojection_px, iterationsCount=200, confidence=0.999,
+            flags=cv2.SOLVEPNP_SQPNP)
+        n = 0 if inliers is None else len(inliers)
+        if not found or n < p.min_inliers or n < p.min_inlier_ratio * len(pairs):
             return None
-        return pnp[0]
+        T_cur_cand = se3.make_T(cv2.Rodrigues(rvec)[0], tvec.ravel())
+        return se3.inv(T_cur_cand)
 
-    def _close_loops(self, kf: Keyframe) -> bool:
+    def _register_loop(self, kf: Keyframe, cand_key: int, pairs: np.ndarray) -> LoopMeasurement | str:
+        """PnP of the matches, refined by a point-to-plane ICP of the two depth clouds; or why not."""
         p = self.params
-        for cand_key, pairs in self._candidates(kf):
-            cand = self.keyframes[cand_key]
-            self.stats.candidates += 1
-            T_init = self._pnp(kf, cand, pairs)
-            reason = "PnP failed"
-            if T_init is not None:
-                source, target = kf.points.astype(np.float64), cand.points.astype(np.float64)
-                diag = max(diagonal(target), 1e-6)  # registrars' lengths are fractions of it
-                icp = RegistrationParams(icp_voxel=p.keyframe_voxel / diag, icp_iterations=30,
-                                         icp_max_correspondence=p.icp_distance / p.keyframe_voxel)
-                try:
-                    res = register("icp", source, target, icp, T_init=T_init)
-                except FlockmapError as exc:  # a degenerate cloud: this candidate cannot be verified
-                    self.stats.loops_rejected += 1
-                    log.debug("rgbd loop %d-%d rejected: %s", cand_key, kf.key, exc)
-                    continue
-                check = o3d.pipelines.registration.evaluate_registration(
-                    to_o3d(source), to_o3d(target), p.verify_distance, res.T_target_source)
-                T_c_k = res.T_target_source
-                T_corr = se3.relative(se3.relative(self.graph.pose(cand_key), self.graph.pose(kf.key)), T_c_k)
-                travelled = kf.travelled_m - cand.travelled_m
-                correction = float(np.linalg.norm(T_corr[:3, 3]))
-                rot = float(np.degrees(se3.rotation_angle(T_corr[:3, :3])))
-                if not (res.converged and check.fitness >= p.min_fitness and check.inlier_rmse <= p.max_rmse):
-                    reason = f"geometric check: fitness {check.fitness:.2f}, rmse {1000 * check.inlier_rmse:.1f} mm"
-                elif correction > p.max_correction_m + p.correction_per_m * travelled or rot > p.max_correction_deg:
-                    reason = f"correction {correction:.2f} m / {rot:.1f} deg beyond what the drift allows"
-                else:
-                    info = res.information * (p.info_scale / max(check.inlier_rmse, p.rmse_floor) ** 2)
-                    self.add_loop(cand_key, kf.key, T_c_k, info)
-                    log.info("rgbd loop %d-%d accepted: %d matches, fitness %.2f, rmse %.1f mm, correction %.3f m",
-                             cand_key, kf.key, len(pairs), check.fitness, 1000 * check.inlier_rmse, correction)
-                    self._cooldown = p.cooldown
-                    return True
-            self.stats.loops_rejected += 1
-            log.debug("rgbd loop %d-%d rejected: %s", cand_key, kf.key, reason)
-        return False
+        cand = self.keyframes[cand_key]
+        T_init = self._pnp(kf, cand, pairs)
+        if T_init is None:
+            return "PnP failed"
+        source, target = kf.points.astype(np.float64), cand.points.astype(np.float64)
+        diag = max(diagonal(target), 1e-6)  # registrars' lengths are fractions of it
+        icp = RegistrationParams(icp_voxel=p.keyframe_voxel / diag, icp_iterations=30,
+                                 icp_max_correspondence=p.icp_distance / p.keyframe_voxel)
+        try:
+            res = register("icp", source, target, icp, T_init=T_init)
+        except FlockmapError as exc:  # a degenerate cloud: this candidate cannot be verified
+            return str(exc)
+        check = geometric_check(source, target, res.T_target_source, self.loop_criteria.verify_distance)
+        return LoopMeasurement(res.T_target_source, res.information, res.converged, check.fitness,
+                               check.inlier_rmse, note=f"{len(pairs)} matches")
