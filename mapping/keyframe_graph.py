@@ -48,6 +48,7 @@ class BackendStats:
     candidates: int = 0
     accepted_pairs: list[tuple[int, int]] = field(default_factory=list)
     accepted_T: list[np.ndarray] = field(default_factory=list)  # T_i_j of each accepted loop
+    accepted_info: list[np.ndarray] = field(default_factory=list)  # its edge's 6x6 information ([rot, trans])
 
 
 class KeyframeGraph:
@@ -109,6 +110,7 @@ class KeyframeGraph:
         self.stats.loops_accepted += 1
         self.stats.accepted_pairs.append((i, j))
         self.stats.accepted_T.append(T_i_j.copy())
+        self.stats.accepted_info.append(np.array(information, dtype=np.float64))
         self.graph.optimize("lm")
 
     # -- the loop-acceptance path ----------------------------------------------------------------
