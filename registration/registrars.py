@@ -144,13 +144,11 @@ def _uniform_rotations(half: np.ndarray, objective: RigidObjective, oversample: 
     scoring a larger uniform draw once (one batched evaluation) and keeping the best P starts
     the swarm in the right basins. Translations start at the centroid-aligned pose, jittered.
     """
-    from scipy.spatial.transform import Rotation
-
     screen = replace(objective, source=objective.source[:SCREEN_POINTS])  # a random subset already
 
     def sample(rng: np.random.Generator, n: int) -> np.ndarray:
         m = n * max(1, oversample)
-        rv = Rotation.random(m, random_state=rng).as_rotvec()
+        rv = se3.random_rotvecs(rng, m)
         x = np.c_[rv, rng.uniform(-0.25 * half[3:], 0.25 * half[3:], size=(m, 3))]
         if m == n:
             return x

@@ -14,18 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.ndimage import distance_transform_edt
 
-
-def rotvecs_to_matrices(rotvecs: np.ndarray) -> np.ndarray:
-    """(P, 3) rotation vectors -> (P, 3, 3) rotation matrices (vectorised Rodrigues)."""
-    theta = np.linalg.norm(rotvecs, axis=1)
-    small = theta < 1e-12
-    axis = rotvecs / np.where(small, 1.0, theta)[:, None]
-    x, y, z = axis[:, 0], axis[:, 1], axis[:, 2]
-    K = np.zeros((len(rotvecs), 3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -z, y, -x
-    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = z, -y, x
-    s, c = np.sin(theta)[:, None, None], (1.0 - np.cos(theta))[:, None, None]
-    return np.eye(3)[None] + s * K + c * (K @ K)
+from flockmap.geometry import se3
 
 
 class DistanceField:
@@ -92,7 +81,7 @@ class RigidObjective:
 
     def transforms(self, x: np.ndarray) -> np.ndarray:
         """(P, 4, 4) ``T_target_source`` of swarm positions (P, 6)."""
-        R = rotvecs_to_matrices(x[:, :3])
+        R = se3.so3_exp_batch(x[:, :3])
         T = np.tile(np.eye(4), (len(x), 1, 1))
         T[:, :3, :3] = R
         T[:, :3, 3] = self.pivot + self.offset + x[:, 3:6] - R @ self.pivot
@@ -102,7 +91,7 @@ class RigidObjective:
         return self.transforms(np.asarray(x, dtype=np.float64).reshape(1, 6))[0]
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
-        R = rotvecs_to_matrices(x[:, :3])
+        R = se3.so3_exp_batch(x[:, :3])
         t = self.pivot + self.offset + x[:, 3:6] - R @ self.pivot  # (P, 3)
         # Straight into grid coordinates: one batched BLAS product, then a gather.
         inv = 1.0 / self.field.voxel_size

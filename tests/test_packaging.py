@@ -6,6 +6,7 @@ import names; ``pip install .`` must put only ``flockmap`` into site-packages.
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -17,7 +18,14 @@ FOLDERS = {"app": "flockmap", "registration": "flockmap/registration", "mapping"
 
 
 def test_wheel_holds_one_namespace_and_every_module(tmp_path):
-    subprocess.run([sys.executable, "-m", "pip", "wheel", str(ROOT), "--no-deps", "--no-build-isolation",
+    # build from a copy: setuptools' build/ folder in the checkout would keep stale modules
+    src = tmp_path / "src"
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc")
+    for folder in FOLDERS:
+        shutil.copytree(ROOT / folder, src / folder, ignore=ignore)
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(ROOT / name, src / name)
+    subprocess.run([sys.executable, "-m", "pip", "wheel", str(src), "--no-deps", "--no-build-isolation",
                     "-q", "-w", str(tmp_path)], check=True, cwd=tmp_path)
     (wheel,) = tmp_path.glob("flockmap-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
@@ -32,6 +40,8 @@ def test_wheel_holds_one_namespace_and_every_module(tmp_path):
                 expected.add(f"{package}/{path.relative_to(ROOT / folder).as_posix()}")
     missing = sorted(expected - names)
     assert not missing, f"not in the wheel: {missing}"
+    extra = sorted(n for n in names - expected if n.endswith((".py", ".yaml")))
+    assert not extra, f"in the wheel but not in the source: {extra}"
     assert "flockmap/assets/default.yaml" in names
     entry = next(n for n in names if n.endswith("entry_points.txt"))
     assert "flockmap = flockmap.cli:main" in zipfile.ZipFile(wheel).read(entry).decode()

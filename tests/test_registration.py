@@ -22,7 +22,7 @@ from flockmap.geometry import se3
 from flockmap.io.clouds import read_points, write_points_ply
 from flockmap.registration.errors import RegistrationError
 from flockmap.registration.registrars import RegistrationParams, diagonal, register
-from flockmap.registration.rigid_objective import DistanceField, rotvecs_to_matrices
+from flockmap.registration.rigid_objective import DistanceField
 from conftest import require
 
 BUNNY = Path("registration_pairs/stanford_bunny/bun_zipper_res3.ply")
@@ -172,13 +172,13 @@ def test_distance_field_against_a_kdtree():
     assert field(queries.reshape(-1, 2, 3)).shape == (len(queries) // 2, 2)  # any leading shape
 
 
-def test_rotvecs_to_matrices_matches_so3_exp():
+def test_so3_exp_batch_matches_so3_exp():
     rng = np.random.default_rng(0)
     axes = rng.normal(size=(40, 3))
     axes /= np.linalg.norm(axes, axis=1, keepdims=True)
     angles = np.r_[0.0, 1e-14, 1e-9, 1e-6, rng.uniform(0, np.pi, 30), np.pi - 1e-9, np.pi, 4.0, 7.5, 12.0, 20.0]
     rotvecs = axes * angles[:, None]
-    got = rotvecs_to_matrices(rotvecs)
+    got = se3.so3_exp_batch(rotvecs)
     assert got.shape == (40, 3, 3)
     for rv, R in zip(rotvecs, got):
         np.testing.assert_allclose(R, se3.so3_exp(rv), atol=1e-12)

@@ -36,6 +36,25 @@ def so3_exp(rotvec: np.ndarray) -> np.ndarray:
     return np.eye(3) + (np.sin(theta) / theta) * K + ((1.0 - np.cos(theta)) / theta2) * (K @ K)
 
 
+def so3_exp_batch(rotvecs: np.ndarray) -> np.ndarray:
+    """(P, 3) rotation vectors -> (P, 3, 3) rotation matrices (vectorised Rodrigues, the swarm's hot path)."""
+    rotvecs = np.asarray(rotvecs, dtype=np.float64)
+    theta = np.linalg.norm(rotvecs, axis=1)
+    small = theta < 1e-12
+    axis = rotvecs / np.where(small, 1.0, theta)[:, None]
+    x, y, z = axis[:, 0], axis[:, 1], axis[:, 2]
+    K = np.zeros((len(rotvecs), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -z, y, -x
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = z, -y, x
+    s, c = np.sin(theta)[:, None, None], (1.0 - np.cos(theta))[:, None, None]
+    return np.eye(3)[None] + s * K + c * (K @ K)
+
+
+def random_rotvecs(rng: np.random.Generator, n: int) -> np.ndarray:
+    """(n, 3) rotation vectors of rotations drawn uniformly on SO(3) (Haar measure)."""
+    return Rotation.random(n, random_state=rng).as_rotvec()
+
+
 def so3_log(R: np.ndarray) -> np.ndarray:
     """Rotation vector of a rotation matrix; the inverse of :func:`so3_exp` for angles < pi."""
     return Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_rotvec()
