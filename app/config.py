@@ -35,7 +35,7 @@ from flockmap.mapping.backend import BackendParams
 from flockmap.mapping.rgbd_backend import RgbdBackendParams
 from flockmap.mapping.tsdf import TsdfParams
 from flockmap.registration.odometry import OdometryParams
-from flockmap.registration.visual_odometry import VoParams
+from flockmap.registration.vo_params import VoParams
 
 
 class _Strict(BaseModel):
@@ -288,7 +288,7 @@ class SimulatorConfig(_Strict):
 
 
 class VoConfig(_fields_of(VoParams, checked=True)):
-    """ORB visual odometry (registration/visual_odometry.py ``VoParams`` documents every key)."""
+    """ORB visual odometry (registration/vo_params.py ``VoParams`` documents every key)."""
 
 
 class TsdfConfig(_fields_of(TsdfParams, checked=True)):

@@ -78,7 +78,7 @@ backend:  # The LiDAR back end (mapping/backend.py ``BackendParams``): keyframes
   map_rebuild_distance: 0.2  # m, rebuild the map when optimisation moved a keyframe this far (one map voxel)
   enabled: true  # keyframes, loop closure (ICP / PSO->ICP verified), gtsam pose graph
 rgbd:  # The RGB-D path: ORB visual odometry, EKF with the IMU, ORB loops, TSDF.
-  vo:  # ORB visual odometry (registration/visual_odometry.py ``VoParams`` documents every key).
+  vo:  # ORB visual odometry (registration/vo_params.py ``VoParams`` documents every key).
     nfeatures: 1000  # keypoints per image
     fast_threshold: 20  # FAST corner threshold (grey levels); lower finds more, weaker corners
     orb_scale_factor: 1.2  # pyramid decimation ratio
@@ -151,7 +151,7 @@ rgbd:  # The RGB-D path: ORB visual odometry, EKF with the IMU, ORB loops, TSDF.
     max_correction_m: 0.3  # a loop may move the estimate this far ...
     correction_per_m: 0.05  # ... plus this per metre travelled since the candidate
     max_correction_deg: 10.0
-    info_scale: 0.1  # multiplies the loop edges. information
+    info_scale: 0.1  # multiplies the loop edges' information
     rmse_floor: 0.003  # m, the smallest residual sigma the information is scaled by
     loop_kernel: cauchy  # cauchy | huber | null
     loop_kernel_scale: 3.0

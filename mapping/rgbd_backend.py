@@ -33,10 +33,10 @@ import numpy as np
 from flockmap.mapping.errors import MappingError
 from flockmap.mapping.keyframe_graph import Keyframe, KeyframeGraph
 from flockmap.mapping.loop_acceptance import LoopCriteria, LoopMeasurement, geometric_check
-from flockmap.geometry import se3
 from flockmap.geometry.camera import CameraIntrinsics
 from flockmap.errors import FlockmapError
 from flockmap.registration.orb_features import Features, OrbDetector, match
+from flockmap.registration.pnp import pnp_ransac
 from flockmap.registration.registrars import RegistrationParams, diagonal, register
 from flockmap.registration.voxel import downsample
 
@@ -65,7 +65,7 @@ class RgbdBackendParams:
     max_correction_m: float = 0.3  # a loop may move the estimate this far ...
     correction_per_m: float = 0.05  # ... plus this per metre travelled since the candidate
     max_correction_deg: float = 10.0
-    info_scale: float = 0.1  # multiplies the loop edges. information
+    info_scale: float = 0.1  # multiplies the loop edges' information
     rmse_floor: float = 0.003  # m, the smallest residual sigma the information is scaled by
     loop_kernel: str | None = "cauchy"
     loop_kernel_scale: float = 3.0
@@ -156,15 +156,11 @@ class RgbdLoopBackend(KeyframeGraph):
         if ok.sum() < p.min_inliers:
             return None
         img = kf.place.features.uv[pairs[ok, 0]]
-        found, rvec, tvec, inliers = cv2.solvePnPRansac(
-            obj[ok].astype(np.float64), img.astype(np.float64), self.cam.K, None,
-            reprojectionError=p.pnp_reprojection_px, iterationsCount=200, confidence=0.999,
-            flags=cv2.SOLVEPNP_SQPNP)
-        n = 0 if inliers is None else len(inliers)
-        if not found or n < p.min_inliers or n < p.min_inlier_ratio * len(pairs):
+        pnp = pnp_ransac(obj[ok], img, self.cam.K, p.pnp_reprojection_px, iterations=200, confidence=0.999,
+                         min_inliers=p.min_inliers, seed=0)
+        if pnp is None or len(pnp[1]) < p.min_inlier_ratio * len(pairs):
             return None
-        T_cur_cand = se3.make_T(cv2.Rodrigues(rvec)[0], tvec.ravel())
-        return se3.inv(T_cur_cand)
+        return pnp[0]
 
     def _register_loop(self, kf: Keyframe, cand_key: int, pairs: np.ndarray) -> LoopMeasurement | str:
         """PnP of the matches, refined by a point-to-plane ICP of the two depth clouds; or why not."""

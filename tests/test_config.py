@@ -18,7 +18,7 @@ from flockmap.mapping.rgbd_backend import RgbdBackendParams
 from flockmap.mapping.tsdf import TsdfParams
 from flockmap.mappers.common import ekf_params
 from flockmap.registration.odometry import OdometryParams
-from flockmap.registration.visual_odometry import VoParams
+from flockmap.registration.vo_params import VoParams
 
 
 def test_shipped_default_yaml_is_generated_from_the_code():

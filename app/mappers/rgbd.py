@@ -39,6 +39,7 @@ from flockmap.fusion.imu import ImuNoise, ImuSamples
 from flockmap.fusion.measurement import pose_measurement_covariance
 from flockmap.geometry import se3
 from flockmap.geometry.camera import CameraIntrinsics
+from flockmap.export.results import write_rgbd_run
 from flockmap.io.trajectory import Trajectory
 from flockmap.mappers.common import (
     ALIGNMENT_WINDOW_S, ImuClock, MapperInputError, Throughput, check_timestamp, imu_samples, make_filter,
@@ -46,7 +47,8 @@ from flockmap.mappers.common import (
 )
 from flockmap.mapping.rgbd_backend import RgbdBackendParams, RgbdLoopBackend
 from flockmap.mapping.tsdf import TsdfMap, TsdfParams
-from flockmap.registration.visual_odometry import RgbdOdometry, VoParams
+from flockmap.registration.visual_odometry import RgbdOdometry
+from flockmap.registration.vo_params import VoParams
 
 log = logging.getLogger(__name__)
 
@@ -259,6 +261,4 @@ class RgbdMapper:
     def save(self, out_dir, ground_truth: Trajectory | None = None, name: str = "flockmap",
              snapshot: bool = True) -> dict:
         """Write the files of ``flockmap run`` (trajectories, mesh, map, snapshot, report) into ``out_dir``."""
-        from flockmap.export.results import write_run
-
-        return write_run(out_dir, self.result(ground_truth), self.config, name, snapshot=snapshot)
+        return write_rgbd_run(out_dir, self.result(ground_truth), self.config, name, snapshot=snapshot)
