@@ -12,6 +12,7 @@ from tqdm import tqdm
 
 from flockmap.config import FlockmapConfig
 from flockmap.datasets.base import Dataset
+from flockmap.export.results import write_lidar_run, write_rgbd_run
 from flockmap.io.trajectory import Trajectory
 from flockmap.mappers.common import ALIGNMENT_WINDOW_S, imu_rate_hz
 
@@ -64,3 +65,11 @@ def run_dataset(dataset: Dataset, cfg: FlockmapConfig, progress: bool = True, de
     traj = mapper.finish()
     ground_truth = Trajectory(np.array(gt), traj.timestamps) if gt and len(gt) == len(traj) else None
     return mapper.result(ground_truth)
+
+
+def write_run(out_dir, result, cfg: FlockmapConfig, dataset_name: str, snapshot: bool = True) -> dict:
+    """Every file of ``flockmap run`` for a result of :func:`run_dataset`, LiDAR or RGB-D."""
+    from flockmap.mappers.rgbd import RgbdRunResult
+
+    writer = write_rgbd_run if isinstance(result, RgbdRunResult) else write_lidar_run
+    return writer(out_dir, result, cfg, dataset_name, snapshot=snapshot)

@@ -112,7 +112,7 @@ def test_icl_frames_against_ground_truth_and_redwood_log(shared_data, tmp_path):
     res = run_dataset(open_dataset(root, cfg.dataset), cfg, progress=False, max_frames=30)
     assert res.frame_indexed and not res.gravity_aligned
     gt = read_log(root / "gt_frames_0-4" / "trajectory.log")
-    from flockmap.export.results import write_run
+    from flockmap.pipeline import write_run
     from flockmap.io.trajectory import Trajectory
 
     write_run(tmp_path, res, cfg, "icl", snapshot=False)

@@ -20,8 +20,7 @@ def add_parser(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from flockmap.datasets.registry import open_dataset
-    from flockmap.export.results import write_run
-    from flockmap.pipeline import run_dataset
+    from flockmap.pipeline import run_dataset, write_run
 
     cfg = config_from_args(args)
     dataset = open_dataset(args.data, cfg.dataset)

@@ -13,8 +13,8 @@ from flockmap.datasets.registry import open_dataset
 from flockmap.errors import EvaluationError
 from flockmap.evaluation.metrics import evaluate
 from flockmap.io.atomic import atomic_path, atomic_write_json, atomic_write_text
-from flockmap.export.results import evaluate_against_gt, write_run
-from flockmap.pipeline import is_rgbd, run_dataset
+from flockmap.export.results import evaluate_against_gt
+from flockmap.pipeline import is_rgbd, run_dataset, write_run
 from flockmap.io.trajectory import Trajectory, read_trajectory, write_tum
 
 log = logging.getLogger(__name__)

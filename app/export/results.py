@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -11,11 +12,13 @@ from flockmap.config import FlockmapConfig, dump_config
 from flockmap.evaluation.loops import loop_audit
 from flockmap.evaluation.metrics import EvalResult, evaluate
 from flockmap.io.atomic import atomic_write_json, finite_or_none
-from flockmap.mappers.lidar import RunResult
 from flockmap.export.render import camera_up_vector, render_map, render_mesh
-from flockmap.mappers.rgbd import RgbdRunResult
 from flockmap.io.trajectory import Trajectory, write_kitti, write_log, write_tum
 from flockmap.mapping.voxel_map import VoxelMap
+
+if TYPE_CHECKING:  # the mappers call these writers; this module never imports them
+    from flockmap.mappers.lidar import RunResult
+    from flockmap.mappers.rgbd import RgbdRunResult
 
 log = logging.getLogger(__name__)
 
@@ -46,11 +49,10 @@ def _run_report(out_dir: Path, result, cfg: FlockmapConfig, dataset_name: str) -
     return report
 
 
-def write_run(out_dir: Path, result: RunResult, cfg: FlockmapConfig, dataset_name: str,
-              snapshot: bool = True) -> dict:
-    """Write every file of a ``flockmap run`` into ``out_dir`` and return the report dict."""
-    if isinstance(result, RgbdRunResult):
-        return write_rgbd_run(out_dir, result, cfg, dataset_name, snapshot)
+def write_lidar_run(out_dir: Path, result: RunResult, cfg: FlockmapConfig, dataset_name: str,
+                    snapshot: bool = True) -> dict:
+    """Write every file of a LiDAR ``flockmap run`` into ``out_dir`` and return the report dict:
+    the trajectories, ``map.ply``, the snapshots (before and after loop closure) and the report."""
     report = _run_report(out_dir, result, cfg, dataset_name)
     map_path = result.voxel_map.write_ply(out_dir / "map.ply")
     report["map"] = {"points": len(result.voxel_map), "path": str(map_path)}

@@ -34,6 +34,7 @@ from flockmap.config import FlockmapConfig, load_config
 from flockmap.fusion.imu import ImuNoise, ImuSamples
 from flockmap.fusion.measurement import pose_measurement_covariance
 from flockmap.geometry import se3
+from flockmap.export.results import write_lidar_run
 from flockmap.io.trajectory import Trajectory
 from flockmap.mappers.common import (
     ALIGNMENT_WINDOW_S, ImuClock, MapperInputError, Throughput, check_points, check_timestamp,
@@ -263,6 +264,4 @@ class LidarMapper:
     def save(self, out_dir, ground_truth: Trajectory | None = None, name: str = "flockmap",
              snapshot: bool = True) -> dict:
         """Write the files of ``flockmap run`` into ``out_dir``; returns the report."""
-        from flockmap.export.results import write_run
-
-        return write_run(out_dir, self.result(ground_truth), self.config, name, snapshot=snapshot)
+        return write_lidar_run(out_dir, self.result(ground_truth), self.config, name, snapshot=snapshot)
