@@ -36,30 +36,31 @@ def test_accepted_loops_agree_with_ground_truth(full_tour):
         # measured: 2 loops, 7.5 and 9.4 mm, 0.12 and 0.03 deg
         assert trans < 0.03 and rot < 0.5, (i, j, trans, rot)
     assert backend.stats.loops_rejected >= 1  # the repetitive street grid offers wrong candidates
-    from flockmap.evaluation.loops import loop_gate
-    from flockmap.export.results import loop_audit
+    from flockmap.evaluation.loops import chi2_gate, loop_audit
 
-    audit = loop_audit(result)  # what report.json says: the same judgement
+    audit = loop_audit(result, cfg.map.voxel_size)  # what report.json says: the same judgement
     assert audit["false"] == 0 and len(audit["pairs"]) == backend.stats.loops_accepted
-    assert audit["bound"]["gate"] == pytest.approx(22.458, abs=1e-3)  # chi-square, 6 dof, 0.999
-    # each loop's ground-truth error is well inside its edge's information (measured chi2 1.02, 0.86)
-    assert all(p["chi2"] < 0.25 * audit["bound"]["gate"] and not p["false"] for p in audit["pairs"]), audit["pairs"]
+    assert audit["bound"]["map_voxel_m"] == 0.2 and audit["bound"]["chi2_gate"] == pytest.approx(22.458, abs=1e-3)
+    # each loop moves its keyframe's points by centimetres, and its edge's information was honest
+    assert all(p["displacement_m"] < 0.05 and p["chi2"] < 0.25 * chi2_gate() and not p["false"]
+               for p in audit["pairs"]), audit["pairs"]
     # the same loops, each moved 0.3 m sideways (within the old fixed 0.5 m bound): all false now
     moved = [T @ se3.make_T(t=[0.0, 0.3, 0.0]) for T in backend.stats.accepted_T]
     wrong = SimpleNamespace(backend=SimpleNamespace(keyframes=backend.keyframes, stats=replace(backend.stats, accepted_T=moved)),
                             gt=result.gt, stats=result.stats)
-    bad = loop_audit(wrong)
-    assert bad["false"] == len(moved) and all(p["chi2"] > 10 * loop_gate() for p in bad["pairs"]), bad["pairs"]
+    bad = loop_audit(wrong, cfg.map.voxel_size)
+    assert bad["false"] == len(moved) and all(p["displacement_m"] > 0.25 for p in bad["pairs"]), bad["pairs"]
     # loop closure improves the trajectory (measured: ATE 17.0 mm before, 13.0 mm after, ratio 0.76)
     ate_odom = evaluate(result.gt, result.odometry).ate.rmse
     ate_loop = evaluate(result.gt, result.trajectory).ate.rmse
     assert ate_loop < 0.9 * ate_odom, (ate_odom, ate_loop)
 
 
-def test_loop_audit_flags_a_loop_outside_its_own_information():
-    """Keyframes at known poses, one right loop and one 5 cm / 1 deg off, both claiming 1 cm / 0.1 deg
-    (sigma): the right one passes the chi-square gate, the wrong one is false, 4.7 cm is the gate."""
-    from flockmap.evaluation.loops import gate_translation_m, loop_audit, loop_gate
+def test_loop_audit_flags_a_loop_that_misplaces_the_map():
+    """Keyframes at known poses seeing points 10 m away; one loop 5 mm / 0.05 deg off (invisible in a
+    2 cm map), one 1 cm / 0.5 deg off (moves those points about 9 cm): only the second is false.
+    Both claim 1 mm / 0.01 deg, so the chi2 calls both overconfident: a diagnostic, not the rule."""
+    from flockmap.evaluation.loops import chi2_gate, loop_audit
     from flockmap.io.trajectory import Trajectory
     from flockmap.mapping.backend import BackendParams
     from flockmap.mapping.keyframe_graph import KeyframeGraph
@@ -67,21 +68,22 @@ def test_loop_audit_flags_a_loop_outside_its_own_information():
     rng = np.random.default_rng(7)
     gt = np.array([se3.from_yaw(0.3 * k, [2.0 * np.cos(0.3 * k), 2.0 * np.sin(0.3 * k), 0.0]) for k in range(22)])
     graph = KeyframeGraph(BackendParams())
+    ring = np.c_[10.0 * np.cos(np.linspace(0, 2 * np.pi, 200)), 10.0 * np.sin(np.linspace(0, 2 * np.pi, 200)),
+                 rng.uniform(-1, 1, 200)].astype(np.float32)
     for k, T in enumerate(gt):
-        graph._add_keyframe_node(k, T, np.zeros((0, 3), np.float32))
-    info = np.diag([np.radians(0.1) ** -2] * 3 + [0.01**-2] * 3)
-    right = se3.relative(gt[0], gt[20]) @ se3.from_rotvec_translation(rng.normal(0, np.radians(0.05), 3),
-                                                                     rng.normal(0, 0.005, 3))
-    wrong = se3.relative(gt[1], gt[21]) @ se3.from_rotvec_translation(np.radians([0.0, 0.0, 1.0]), [0.05, 0.0, 0.0])
+        graph._add_keyframe_node(k, T, ring)
+    info = np.diag([np.radians(0.01) ** -2] * 3 + [0.001**-2] * 3)
+    right = se3.relative(gt[0], gt[20]) @ se3.from_rotvec_translation(np.radians([0.0, 0.0, 0.05]), [0.005, 0.0, 0.0])
+    wrong = se3.relative(gt[1], gt[21]) @ se3.from_rotvec_translation(np.radians([0.0, 0.0, 0.5]), [0.01, 0.0, 0.0])
     graph.add_loop(0, 20, right, info)
     graph.add_loop(1, 21, wrong, info)
     result = SimpleNamespace(backend=graph, gt=Trajectory(gt), stats=SimpleNamespace(map_rebuilds=0))
-    audit = loop_audit(result)
+    audit = loop_audit(result, map_voxel_m=0.02)
     assert audit["false"] == 1 and [p["false"] for p in audit["pairs"]] == [False, True]
     ok, bad = audit["pairs"]
-    assert ok["chi2"] < loop_gate() < bad["chi2"] and bad["gt_error_m"] == pytest.approx(0.05, abs=1e-3)
-    assert ok["gate_trans_m"] == pytest.approx(0.01 * np.sqrt(loop_gate())) == gate_translation_m(info, loop_gate())
-    assert loop_audit(SimpleNamespace(backend=graph, gt=None, stats=result.stats))["false"] is None  # no truth
+    assert ok["displacement_m"] < 0.02 < 0.08 < bad["displacement_m"] < 0.1, (ok, bad)  # 10 m x 0.5 deg = 8.7 cm
+    assert min(ok["chi2"], bad["chi2"]) > chi2_gate()  # both overconfident, only one false
+    assert loop_audit(SimpleNamespace(backend=graph, gt=None, stats=result.stats), 0.02)["false"] is None  # no truth
 
 
 def test_reanchoring_without_loops_reproduces_odometry():

@@ -29,8 +29,9 @@ def evaluate_against_gt(gt: Trajectory | None, est: Trajectory, cfg: FlockmapCon
     return evaluate(gt, est, align="se3", delta=cfg.evaluation.rpe_delta, max_time_diff=cfg.evaluation.max_time_diff)
 
 
-def _run_report(out_dir: Path, result, cfg: FlockmapConfig, dataset_name: str) -> dict:
-    """What every run writes: the resolved config, the trajectories, accuracy and loop closure."""
+def _run_report(out_dir: Path, result, cfg: FlockmapConfig, dataset_name: str, map_voxel_m: float) -> dict:
+    """What every run writes: the resolved config, the trajectories, accuracy and loop closure
+    (loops judged against the map's resolution, ``map_voxel_m``)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     dump_config(cfg, out_dir / "config.yaml")
     write_tum(out_dir / "trajectory_tum.txt", result.trajectory)
@@ -42,18 +43,19 @@ def _run_report(out_dir: Path, result, cfg: FlockmapConfig, dataset_name: str) -
         j = ev.to_json()
         report["ate"], report["rpe"], report["pairs"] = j["ate"], j["rpe"], j["pairs"]
     if result.backend is not None:
-        report["loops"] = loop_audit(result)
+        report["loops"] = loop_audit(result, map_voxel_m)
         ev_odom = evaluate_against_gt(result.gt, result.odometry, cfg)
         if ev_odom is not None:
             report["ate_before_loop_closure"] = ev_odom.to_json()["ate"]
     return report
 
 
-def write_lidar_run(out_dir: Path, result: RunResult, cfg: FlockmapConfig, dataset_name: str,
+def write_lidar_run(out_dir: str | Path, result: RunResult, cfg: FlockmapConfig, dataset_name: str,
                     snapshot: bool = True) -> dict:
     """Write every file of a LiDAR ``flockmap run`` into ``out_dir`` and return the report dict:
     the trajectories, ``map.ply``, the snapshots (before and after loop closure) and the report."""
-    report = _run_report(out_dir, result, cfg, dataset_name)
+    out_dir = Path(out_dir)
+    report = _run_report(out_dir, result, cfg, dataset_name, cfg.map.voxel_size)
     map_path = result.voxel_map.write_ply(out_dir / "map.ply")
     report["map"] = {"points": len(result.voxel_map), "path": str(map_path)}
     report["odometry"] = {
@@ -77,11 +79,12 @@ def write_lidar_run(out_dir: Path, result: RunResult, cfg: FlockmapConfig, datas
     return report
 
 
-def write_rgbd_run(out_dir: Path, result: RgbdRunResult, cfg: FlockmapConfig, dataset_name: str,
+def write_rgbd_run(out_dir: str | Path, result: RgbdRunResult, cfg: FlockmapConfig, dataset_name: str,
                    snapshot: bool = True) -> dict:
     """An RGB-D run: also ``trajectory.log`` (frame-indexed datasets), the TSDF's ``mesh.ply``,
     ``mesh.obj`` and ``map.ply``, and a snapshot of the mesh."""
-    report = _run_report(out_dir, result, cfg, dataset_name)
+    out_dir = Path(out_dir)
+    report = _run_report(out_dir, result, cfg, dataset_name, cfg.rgbd.tsdf.voxel_length)
     if result.frame_indexed:
         write_log(out_dir / "trajectory.log", result.trajectory, result.frame_indices)
         report["trajectory_log"] = str(out_dir / "trajectory.log")
