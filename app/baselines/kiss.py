@@ -1,4 +1,6 @@
-"""kiss-icp, the comparison baseline, through its Python API with its default config."""
+"""kiss-icp, the comparison baseline, through its Python API: its default config on LiDAR scans; on
+RGB-D depth clouds the ranges and the voxel are scaled to the room (see ``kiss_config``), the rest
+(``initial_threshold`` 2 m, ``min_motion_th`` 0.1 m) stays at kiss-icp's defaults."""
 
 from __future__ import annotations
 

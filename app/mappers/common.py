@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 
 import numpy as np
 
@@ -17,6 +18,7 @@ from flockmap.fusion.adaptive import WindowedNoiseAdapter
 from flockmap.fusion.ekf import EkfParams, PoseEkf, static_alignment
 from flockmap.fusion.imu import ImuNoise, ImuSamples
 from flockmap.geometry import se3
+from flockmap.io.trajectory import Trajectory
 
 log = logging.getLogger(__name__)
 
@@ -149,3 +151,61 @@ def imu_rate_hz(imu: ImuSamples | None) -> float | None:
     if imu is None or len(imu) < 2:
         return None
     return 1.0 / float(np.median(np.diff(imu.t)))
+
+
+class FrameLog:
+    """What both mappers keep per frame and how they end: stamps, poses, the per-frame work time,
+    and the result ``finish()`` closes the run into (a subclass's ``_close``)."""
+
+    #: writes a result's files (``export.results.write_lidar_run`` / ``write_rgbd_run``)
+    _writer = None
+
+    def __init__(self):
+        self._stamps: list[float] = []
+        self._poses: list[np.ndarray] = []
+        self._busy = 0.0  # s of per-frame work (and the end's optimisation), loading excluded
+        self._result = None
+
+    def _next_timestamp(self, timestamp) -> float:
+        if self._result is not None:
+            raise MapperInputError(f"register_frame after finish(): make a new {type(self).__name__}")
+        return check_timestamp(timestamp, self._stamps[-1] if self._stamps else None)
+
+    def _log(self, t: float, T_world_sensor: np.ndarray, t_start: float) -> np.ndarray:
+        self._busy += time.perf_counter() - t_start
+        self._stamps.append(t)
+        self._poses.append(T_world_sensor)
+        return np.array(T_world_sensor, dtype=np.float64)
+
+    def _close(self, traj: Trajectory):
+        raise NotImplementedError
+
+    def finish(self) -> Trajectory:
+        """Close the run (optimise, re-anchor every frame, rebuild the map); returns the trajectory,
+        ``T_world_sensor`` per frame. Idempotent."""
+        if self._result is None:
+            if not self._poses:
+                raise MapperInputError("finish() before any frame")
+            self._result = self._close(Trajectory(np.array(self._poses), np.array(self._stamps)))
+        return self._result.trajectory
+
+    @property
+    def trajectory(self) -> Trajectory:
+        """The poses so far (the front end's until ``finish()``, the optimised ones after)."""
+        if self._result is not None:
+            return self._result.trajectory
+        return Trajectory(np.array(self._poses).reshape(-1, 4, 4), np.array(self._stamps))
+
+    def result(self, ground_truth: Trajectory | None = None):
+        """Everything the run produced (``finish()`` first if needed), with the caller's ground truth
+        of the same frames for evaluation."""
+        self.finish()
+        if ground_truth is not None and len(ground_truth) != self._result.frames:
+            raise MapperInputError(f"ground truth has {len(ground_truth)} poses for {self._result.frames} frames")
+        self._result.gt = ground_truth
+        return self._result
+
+    def save(self, out_dir, ground_truth: Trajectory | None = None, name: str = "flockmap",
+             snapshot: bool = True) -> dict:
+        """Write the files of ``flockmap run`` into ``out_dir``; returns the report."""
+        return type(self)._writer(out_dir, self.result(ground_truth), self.config, name, snapshot=snapshot)

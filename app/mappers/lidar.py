@@ -37,8 +37,8 @@ from flockmap.geometry import se3
 from flockmap.export.results import write_lidar_run
 from flockmap.io.trajectory import Trajectory
 from flockmap.mappers.common import (
-    ALIGNMENT_WINDOW_S, ImuClock, MapperInputError, Throughput, check_points, check_timestamp,
-    imu_samples, make_filter, start_filter,
+    ALIGNMENT_WINDOW_S, FrameLog, ImuClock, MapperInputError, Throughput, check_points, imu_samples,
+    make_filter, start_filter,
 )
 from flockmap.mapping.backend import BackendParams, LoopClosingBackend
 from flockmap.mapping.keyframes import KeyframeSelector
@@ -87,7 +87,7 @@ def odometry_params(cfg: FlockmapConfig) -> OdometryParams:
     )
 
 
-class LidarMapper:
+class LidarMapper(FrameLog):
     """LiDAR(-inertial) odometry, loop closure and a voxel map, fed one frame at a time.
 
     ``config``: a :class:`flockmap.config.FlockmapConfig` (``flockmap.load_config(...)``), or None
@@ -102,8 +102,11 @@ class LidarMapper:
     frames pass the samples since the previous frame (older ones are ignored).
     """
 
+    _writer = staticmethod(write_lidar_run)
+
     def __init__(self, config: FlockmapConfig | None = None, *, T_imu_sensor: np.ndarray | None = None,
                  imu_noise: ImuNoise | None = None, imu_rate_hz: float | None = None):
+        super().__init__()
         self.config = cfg = config if config is not None else load_config()
         self._T_imu_sensor_given = np.eye(4) if T_imu_sensor is None else np.asarray(T_imu_sensor, dtype=np.float64)
         if self._T_imu_sensor_given.shape != (4, 4) or not se3.is_rigid(self._T_imu_sensor_given):
@@ -119,10 +122,6 @@ class LidarMapper:
         self._ekf = None
         self.use_imu = False
         self.gravity_aligned = False
-        self._stamps: list[float] = []
-        self._poses: list[np.ndarray] = []
-        self._busy = 0.0
-        self._result: RunResult | None = None
 
     # ---------------------------------------------------------------------------------- per frame
     def register_frame(self, points: np.ndarray, timestamp: float, imu=None, point_times=None) -> np.ndarray:
@@ -132,9 +131,7 @@ class LidarMapper:
         samples since the previous frame, or None. ``point_times``: (N,) seconds of each point
         from ``timestamp`` (negative: before it), for deskewing.
         """
-        if self._result is not None:
-            raise MapperInputError("register_frame after finish(): make a new LidarMapper")
-        t = check_timestamp(timestamp, self._stamps[-1] if self._stamps else None)
+        t = self._next_timestamp(timestamp)
         pts = check_points(points)
         samples = None if imu is None else imu_samples(imu)
         t_start = time.perf_counter()
@@ -148,10 +145,7 @@ class LidarMapper:
         T_world_sensor = self._ekf.T_world_imu @ self._T_imu_sensor
         self._odom.update_map(scan, T_world_sensor)
         self._map(scan, T_world_sensor)
-        self._busy += time.perf_counter() - t_start
-        self._stamps.append(t)
-        self._poses.append(T_world_sensor)
-        return T_world_sensor.copy()
+        return self._log(t, T_world_sensor, t_start)
 
     def _start(self, t: float, samples) -> None:
         self.use_imu = self.config.ekf.use_imu and samples is not None
@@ -224,44 +218,16 @@ class LidarMapper:
         self._backend.mark_map_rebuilt()
 
     # --------------------------------------------------------------------------------- the end
-    def finish(self) -> Trajectory:
-        """Close the run: optimise, re-anchor every frame, rebuild the map. Returns the trajectory
-        (``T_world_sensor`` per frame). Idempotent."""
-        if self._result is None:
-            if not self._poses:
-                raise MapperInputError("finish() before any frame")
-            traj = Trajectory(np.array(self._poses), np.array(self._stamps))
-            odometry = None
-            if self._backend is not None:
-                t_start = time.perf_counter()
-                self._backend.finish()
-                odometry, traj = traj, Trajectory(self._backend.reanchor(traj.poses), traj.timestamps)
-                self._rebuild_map()
-                self._busy += time.perf_counter() - t_start
-            self._result = RunResult(traj, None, self._busy, self._vmap, self.stats, odometry, self._backend)
-        return self._result.trajectory
-
-    @property
-    def trajectory(self) -> Trajectory:
-        """The poses so far (the front end's until ``finish()``, the optimised ones after)."""
-        if self._result is not None:
-            return self._result.trajectory
-        return Trajectory(np.array(self._poses).reshape(-1, 4, 4), np.array(self._stamps))
+    def _close(self, traj: Trajectory) -> RunResult:
+        odometry = None
+        if self._backend is not None:
+            t_start = time.perf_counter()
+            self._backend.finish()
+            odometry, traj = traj, Trajectory(self._backend.reanchor(traj.poses), traj.timestamps)
+            self._rebuild_map()
+            self._busy += time.perf_counter() - t_start
+        return RunResult(traj, None, self._busy, self._vmap, self.stats, odometry, self._backend)
 
     def map_points(self) -> np.ndarray:
         """(N, 3) world points of the voxel map as it stands (optimised after ``finish()``)."""
         return self._vmap.points
-
-    def result(self, ground_truth: Trajectory | None = None) -> RunResult:
-        """Everything the run produced (``finish()`` first if needed), with the caller's ground truth
-        of the same frames for evaluation."""
-        self.finish()
-        if ground_truth is not None and len(ground_truth) != self._result.frames:
-            raise MapperInputError(f"ground truth has {len(ground_truth)} poses for {self._result.frames} frames")
-        self._result.gt = ground_truth
-        return self._result
-
-    def save(self, out_dir, ground_truth: Trajectory | None = None, name: str = "flockmap",
-             snapshot: bool = True) -> dict:
-        """Write the files of ``flockmap run`` into ``out_dir``; returns the report."""
-        return write_lidar_run(out_dir, self.result(ground_truth), self.config, name, snapshot=snapshot)

@@ -42,8 +42,7 @@ from flockmap.geometry.camera import CameraIntrinsics
 from flockmap.export.results import write_rgbd_run
 from flockmap.io.trajectory import Trajectory
 from flockmap.mappers.common import (
-    ALIGNMENT_WINDOW_S, ImuClock, MapperInputError, Throughput, check_timestamp, imu_samples, make_filter,
-    start_filter,
+    ALIGNMENT_WINDOW_S, FrameLog, ImuClock, MapperInputError, Throughput, imu_samples, make_filter, start_filter,
 )
 from flockmap.mapping.rgbd_backend import RgbdBackendParams, RgbdLoopBackend
 from flockmap.mapping.tsdf import TsdfMap, TsdfParams
@@ -99,7 +98,7 @@ def rgbd_backend_params(cfg: FlockmapConfig) -> RgbdBackendParams:
     return _dataclass_from(RgbdBackendParams, cfg.rgbd.backend)
 
 
-class RgbdMapper:
+class RgbdMapper(FrameLog):
     """RGB-D(-inertial) odometry, loop closure and a TSDF, fed one frame at a time.
 
     ``config``: a :class:`flockmap.config.FlockmapConfig`, or None for the packaged defaults.
@@ -109,11 +108,14 @@ class RgbdMapper:
     (ICL-NUIM), so ``save`` also writes a Redwood ``trajectory.log``.
     """
 
+    _writer = staticmethod(write_rgbd_run)
+
     def __init__(self, config: FlockmapConfig | None = None, *, intrinsics: CameraIntrinsics,
                  T_imu_camera: np.ndarray | None = None, imu_noise: ImuNoise | None = None,
                  imu_rate_hz: float | None = None, frame_indexed: bool = False):
         if not isinstance(intrinsics, CameraIntrinsics):
             raise MapperInputError(f"intrinsics must be a CameraIntrinsics, got {type(intrinsics).__name__}")
+        super().__init__()
         self.config = cfg = config if config is not None else load_config()
         self.intrinsics = intrinsics
         self._T_imu_cam_given = np.eye(4) if T_imu_camera is None else np.asarray(T_imu_camera, dtype=np.float64)
@@ -135,11 +137,7 @@ class RgbdMapper:
         self._started = False
         self.use_imu = False
         self.gravity_aligned = False
-        self._stamps: list[float] = []
-        self._poses: list[np.ndarray] = []
         self._indices: list[int] = []
-        self._busy = 0.0
-        self._result: RgbdRunResult | None = None
 
     def register_frame(self, rgb: np.ndarray, depth: np.ndarray, timestamp: float, imu=None,
                        frame_index: int | None = None) -> np.ndarray:
@@ -149,9 +147,7 @@ class RgbdMapper:
         the colour image. ``imu``: (M, 7) ``[t, gx, gy, gz, ax, ay, az]`` samples since the previous
         frame, or None. ``frame_index``: the data's index of this frame (default: the count so far).
         """
-        if self._result is not None:
-            raise MapperInputError("register_frame after finish(): make a new RgbdMapper")
-        t = check_timestamp(timestamp, self._stamps[-1] if self._stamps else None)
+        t = self._next_timestamp(timestamp)
         samples = None if imu is None else imu_samples(imu)
         cfg, st, fc = self.config, self.stats, self.config.rgbd.fusion
         t_start = time.perf_counter()
@@ -186,11 +182,8 @@ class RgbdMapper:
             self._add_keyframe(rgb, depth, T_world_cam, measured=res.method not in ("lost",))
             st.tsdf_ms.append(1000 * (time.perf_counter() - t_map))
         st.frame_ms.append(1000 * (time.perf_counter() - t_start))
-        self._busy += time.perf_counter() - t_start
-        self._stamps.append(t)
-        self._poses.append(T_world_cam)
         self._indices.append(len(self._indices) if frame_index is None else int(frame_index))
-        return np.array(T_world_cam, dtype=np.float64)
+        return self._log(t, T_world_cam, t_start)
 
     def _start(self, t: float, samples) -> None:
         self._started = True
@@ -220,45 +213,18 @@ class RgbdMapper:
             backend.mark_map_rebuilt()
             self.stats.map_rebuilds += 1
 
-    def finish(self) -> Trajectory:
-        """Close the run: optimise, re-anchor every frame, re-integrate the TSDF. Returns the
-        trajectory (``T_world_camera`` per frame). Idempotent."""
-        if self._result is None:
-            if not self._poses:
-                raise MapperInputError("finish() before any frame")
-            traj = Trajectory(np.array(self._poses), np.array(self._stamps))
-            odometry, backend = None, self._backend
-            if backend is not None and backend.keyframes:
-                t_start = time.perf_counter()
-                backend.finish()
-                odometry, traj = traj, Trajectory(backend.reanchor(traj.poses), traj.timestamps)
-                self._tsdf.reintegrate(backend.keyframe_poses())
-                backend.mark_map_rebuilt()
-                self._busy += time.perf_counter() - t_start
-            self._result = RgbdRunResult(traj, None, self._busy, self.stats, self._tsdf, np.array(self._indices),
-                                         self._frame_indexed, self.gravity_aligned, odometry, backend)
-        return self._result.trajectory
-
-    @property
-    def trajectory(self) -> Trajectory:
-        """The poses so far (the front end's until ``finish()``, the optimised ones after)."""
-        if self._result is not None:
-            return self._result.trajectory
-        return Trajectory(np.array(self._poses).reshape(-1, 4, 4), np.array(self._stamps))
+    def _close(self, traj: Trajectory) -> RgbdRunResult:
+        odometry, backend = None, self._backend
+        if backend is not None and backend.keyframes:
+            t_start = time.perf_counter()
+            backend.finish()
+            odometry, traj = traj, Trajectory(backend.reanchor(traj.poses), traj.timestamps)
+            self._tsdf.reintegrate(backend.keyframe_poses())
+            backend.mark_map_rebuilt()
+            self._busy += time.perf_counter() - t_start
+        return RgbdRunResult(traj, None, self._busy, self.stats, self._tsdf, np.array(self._indices),
+                             self._frame_indexed, self.gravity_aligned, odometry, backend)
 
     def map_points(self) -> np.ndarray:
         """(N, 3) world points of the TSDF's surface as it stands (optimised after ``finish()``)."""
         return np.asarray(self._tsdf.extract_point_cloud().points, dtype=np.float64)
-
-    def result(self, ground_truth: Trajectory | None = None) -> RgbdRunResult:
-        """Everything the run produced (``finish()`` first if needed), with the caller's ground truth."""
-        self.finish()
-        if ground_truth is not None and len(ground_truth) != self._result.frames:
-            raise MapperInputError(f"ground truth has {len(ground_truth)} poses for {self._result.frames} frames")
-        self._result.gt = ground_truth
-        return self._result
-
-    def save(self, out_dir, ground_truth: Trajectory | None = None, name: str = "flockmap",
-             snapshot: bool = True) -> dict:
-        """Write the files of ``flockmap run`` (trajectories, mesh, map, snapshot, report) into ``out_dir``."""
-        return write_rgbd_run(out_dir, self.result(ground_truth), self.config, name, snapshot=snapshot)
