@@ -36,6 +36,7 @@ from flockmap.mapping.rgbd_backend import RgbdBackendParams
 from flockmap.mapping.tsdf import TsdfParams
 from flockmap.registration.odometry import OdometryParams
 from flockmap.registration.vo_params import VoParams
+from flockmap.ranges import AboveOne, Count, Degrees, Elevation, Fraction, NonNegative, NonNegativeInt, Positive, describe
 
 
 class _Strict(BaseModel):
@@ -58,7 +59,7 @@ def _fields_of(dataclass_type, exclude: tuple[str, ...] = (), only: tuple[str, .
     ``checked``: the dataclass's own ``__post_init__`` checks validate the section at load time
     (the section must then hold every field the dataclass needs).
     """
-    hints = typing.get_type_hints(dataclass_type)
+    hints = typing.get_type_hints(dataclass_type, include_extras=True)  # with the declared ranges
     chosen = [f for f in dataclasses.fields(dataclass_type)
               if f.name not in exclude and (only is None or f.name in only)]
     fields = {f.name: (hints[f.name], _default_of(f)) for f in chosen}
@@ -89,13 +90,13 @@ class DatasetConfig(_Strict):
     format: Literal["auto", "flockmap-sim", "flockmap-sim-rgbd", "kitti", "generic", "icl", "tum"] = "auto"  # auto | flockmap-sim | flockmap-sim-rgbd | kitti | generic | icl | tum
     skip_bad_frames: bool = False  # true: skip unreadable/empty/non-finite scans with a warning each
     allow_imu_gaps: bool = False  # true: run through IMU gaps, predicting with constant velocity
-    imu_gap_factor: float = 10.0  # a gap is an IMU interval longer than this many nominal periods
+    imu_gap_factor: AboveOne = 10.0  # a gap is an IMU interval longer than this many nominal periods
     kitti_sequence: str | None = None  # pick a sequence when a KITTI root holds several
-    default_rate_hz: float = 10.0  # generic folders with no timestamps at all
-    depth_scale: float | None = None  # RGB-D depth PNG units per metre; null: the format's (icl 1000, tum 5000, flockmap-sim-rgbd meta.yaml)
-    depth_max: float = 4.0  # m, RGB-D depth beyond this is invalid (0 in Frame.depth, not in Frame.points)
-    rgbd_rate_hz: float = 30.0  # icl: frame k at t = k / rgbd_rate_hz (the layout has no timestamps)
-    rgbd_cloud_stride: int = 4  # RGB-D Frame.points: every stride-th depth pixel in both directions, back-projected
+    default_rate_hz: Positive = 10.0  # generic folders with no timestamps at all
+    depth_scale: Positive | None = None  # RGB-D depth PNG units per metre; null: the format's (icl 1000, tum 5000, flockmap-sim-rgbd meta.yaml)
+    depth_max: Positive = 4.0  # m, RGB-D depth beyond this is invalid (0 in Frame.depth, not in Frame.points)
+    rgbd_rate_hz: Positive = 30.0  # icl: frame k at t = k / rgbd_rate_hz (the layout has no timestamps)
+    rgbd_cloud_stride: Count = 4  # RGB-D Frame.points: every stride-th depth pixel in both directions, back-projected
 
     @model_validator(mode="after")
     def _rgbd(self):
@@ -139,15 +140,15 @@ class EkfConfig(_fields_of(EkfParams, exclude=("imu_noise", "gravity_m_s2"))):
     """The EKF (fusion/ekf.py ``EkfParams``), its IMU noise and the odometry updates' R."""
 
     use_imu: bool = True  # false: constant-velocity model even when the data has an IMU
-    accel_noise_density: float | None = None  # null: from the dataset's metadata, else ImuNoise's MEMS defaults
-    gyro_noise_density: float | None = None
-    accel_bias_random_walk: float | None = None
-    gyro_bias_random_walk: float | None = None
-    r_trans_floor: float = 0.02  # m, smallest standard deviation of an odometry position update
-    r_rot_floor_deg: float = 0.2  # deg, smallest standard deviation of an odometry rotation update
-    r_rmse_scale: float = 1.0  # R = floor^2 + scale * rmse^2 * inv(information)
+    accel_noise_density: Positive | None = None  # null: from the dataset's metadata, else ImuNoise's MEMS defaults
+    gyro_noise_density: Positive | None = None
+    accel_bias_random_walk: Positive | None = None
+    gyro_bias_random_walk: Positive | None = None
+    r_trans_floor: Positive = 0.02  # m, smallest standard deviation of an odometry position update
+    r_rot_floor_deg: Positive = 0.2  # deg, smallest standard deviation of an odometry rotation update
+    r_rmse_scale: NonNegative = 1.0  # R = floor^2 + scale * rmse^2 * inv(information)
     adaptive_r: bool = False  # innovation-based (windowed covariance matching) scaling of R
-    adaptive_window: int = 30  # updates in the matching window
+    adaptive_window: Count = 30  # updates in the matching window
 
     @model_validator(mode="after")
     def _checks(self):
@@ -157,19 +158,15 @@ class EkfConfig(_fields_of(EkfParams, exclude=("imu_noise", "gravity_m_s2"))):
             raise ValueError("nis_gate_probability must be in (0.5, 1)")
         if self.r_trans_floor <= 0 or self.r_rot_floor_deg <= 0:
             raise ValueError("r_trans_floor and r_rot_floor_deg must be > 0")
-        noise = ("accel_noise_density", "gyro_noise_density", "accel_bias_random_walk", "gyro_bias_random_walk")
-        bad = [k for k in noise if getattr(self, k) is not None and not getattr(self, k) > 0]
-        if bad:
-            raise ValueError(f"{', '.join(bad)} must be > 0 or null (null: the data's, else the defaults)")
         return self
 
 
 class MapConfig(_Strict):
     """The exported voxel map (LiDAR)."""
 
-    voxel_size: float = 0.2  # m, exported voxel point map (first point per voxel kept)
-    keyframe_distance: float = 1.0  # m, without a back end a scan joins the map after this much travel ...
-    keyframe_angle_deg: float = 10.0  # ... or this much rotation since the last scan that joined it
+    voxel_size: Positive = 0.2  # m, exported voxel point map (first point per voxel kept)
+    keyframe_distance: Positive = 1.0  # m, without a back end a scan joins the map after this much travel ...
+    keyframe_angle_deg: Degrees = 10.0  # ... or this much rotation since the last scan that joined it
 
 
 class BackendConfig(_fields_of(BackendParams)):
@@ -192,20 +189,20 @@ class BackendConfig(_fields_of(BackendParams)):
 class EvaluationConfig(_Strict):
     """ATE/RPE as evo computes them."""
 
-    max_time_diff: float = 0.01  # s, TUM association (evo's default)
-    rpe_delta: int = 1  # frames
+    max_time_diff: NonNegative = 0.01  # s, TUM association (evo's default)
+    rpe_delta: Count = 1  # frames
 
 
 class SimLidarConfig(_Strict):
     """The simulated spinning LiDAR."""
 
-    beams: int = 32
-    columns: int = 1024
-    fov_up_deg: float = 15.0
-    fov_down_deg: float = -15.0
-    max_range: float = 80.0
-    range_noise_sigma: float = 0.02  # m, Gaussian
-    mount_height: float = 1.8  # m above the ground
+    beams: Count = 32
+    columns: Count = 1024
+    fov_up_deg: Elevation = 15.0
+    fov_down_deg: Elevation = -15.0
+    max_range: Positive = 80.0
+    range_noise_sigma: NonNegative = 0.02  # m, Gaussian
+    mount_height: Positive = 1.8  # m above the ground
 
     @model_validator(mode="after")
     def _fov(self):
@@ -219,9 +216,9 @@ class SimLidarConfig(_Strict):
 class SimImuConfig(_fields_of(ImuNoise)):
     """The simulated IMU: ``ImuNoise``'s densities (fusion/imu.py), its rate and initial biases."""
 
-    rate_hz: float = 200.0
-    accel_bias_initial_sigma: float = 0.05  # m/s^2
-    gyro_bias_initial_sigma: float = 0.003  # rad/s
+    rate_hz: Positive = 200.0
+    accel_bias_initial_sigma: NonNegative = 0.05  # m/s^2
+    gyro_bias_initial_sigma: NonNegative = 0.003  # rad/s
 
 
 _PRIMESENSE = CameraIntrinsics.primesense()
@@ -230,23 +227,23 @@ _PRIMESENSE = CameraIntrinsics.primesense()
 class SimRgbdConfig(_fields_of(CameraIntrinsics)):
     """flockmap simulate --sensor rgbd: a handheld RGB-D camera (+ the IMU) in a room."""
 
-    width: int = _PRIMESENSE.width  # px; the intrinsics are for this size (--width/--height rescale them)
-    height: int = _PRIMESENSE.height
-    fx: float = _PRIMESENSE.fx  # px, PrimeSense / Kinect v1 (CameraIntrinsics.primesense)
-    fy: float = _PRIMESENSE.fy
-    cx: float = _PRIMESENSE.cx
-    cy: float = _PRIMESENSE.cy
-    rate_hz: float = 30.0
-    duration_s: float | None = None  # s; null: the whole loop, back at rest at the start (a loop closure)
-    speed_m_s: float = 0.6  # nominal speed along the loop (the actual speed varies by about +-25%)
-    depth_scale: float = 5000.0  # depth PNG units per metre (TUM)
-    depth_min: float = 0.3  # m, nearer reads invalid (0)
-    depth_max: float = 6.0  # m, farther reads invalid (0)
-    depth_sigma_a: float = 0.0012  # m: axial depth noise sigma(z) = a + b (z - c)^2 (Nguyen et al. 2012, Kinect)
-    depth_sigma_b: float = 0.0019  # 1/m
-    depth_sigma_c: float = 0.4  # m
-    edge_dropout: float = 0.5  # probability that a pixel at a depth discontinuity reads invalid
-    color_noise_sigma: float = 2.0  # grey levels, Gaussian per channel
+    width: Count = _PRIMESENSE.width  # px; the intrinsics are for this size (--width/--height rescale them)
+    height: Count = _PRIMESENSE.height
+    fx: Positive = _PRIMESENSE.fx  # px, PrimeSense / Kinect v1 (CameraIntrinsics.primesense)
+    fy: Positive = _PRIMESENSE.fy
+    cx: NonNegative = _PRIMESENSE.cx
+    cy: NonNegative = _PRIMESENSE.cy
+    rate_hz: Positive = 30.0
+    duration_s: Positive | None = None  # s; null: the whole loop, back at rest at the start (a loop closure)
+    speed_m_s: Positive = 0.6  # nominal speed along the loop (the actual speed varies by about +-25%)
+    depth_scale: Positive = 5000.0  # depth PNG units per metre (TUM)
+    depth_min: Positive = 0.3  # m, nearer reads invalid (0)
+    depth_max: Positive = 6.0  # m, farther reads invalid (0)
+    depth_sigma_a: NonNegative = 0.0012  # m: axial depth noise sigma(z) = a + b (z - c)^2 (Nguyen et al. 2012, Kinect)
+    depth_sigma_b: NonNegative = 0.0019  # 1/m
+    depth_sigma_c: NonNegative = 0.4  # m
+    edge_dropout: Fraction = 0.5  # probability that a pixel at a depth discontinuity reads invalid
+    color_noise_sigma: NonNegative = 2.0  # grey levels, Gaussian per channel
 
     @model_validator(mode="after")
     def _checks(self):
@@ -267,11 +264,11 @@ class SimulatorConfig(_Strict):
     """flockmap simulate: seeded worlds with ground truth."""
 
     size: Literal[50, 100, 150] = 50  # m, world side: 50 | 100 | 150 (the paper's three map scales)
-    seed: int = 0
+    seed: NonNegativeInt = 0
     repetitive: bool = False  # true: identical blocks and street furniture on a regular grid (place-recognition stress test)
-    rate_hz: float = 10.0
-    stationary_s: float = 1.0  # the robot stands still first (IMU alignment), then accelerates
-    speed_m_s: float | None = None  # null: 5, 7 or 9 m/s for the 50, 100 and 150 m worlds
+    rate_hz: Positive = 10.0
+    stationary_s: NonNegative = 1.0  # the robot stands still first (IMU alignment), then accelerates
+    speed_m_s: Positive | None = None  # null: 5, 7 or 9 m/s for the 50, 100 and 150 m worlds
     lidar: SimLidarConfig = Field(default_factory=SimLidarConfig)
     imu: SimImuConfig = Field(default_factory=SimImuConfig)
     rgbd: SimRgbdConfig = Field(default_factory=SimRgbdConfig)
@@ -305,9 +302,9 @@ class RgbdBackendConfig(_fields_of(RgbdBackendParams, checked=True)):
 class RgbdFusionConfig(_Strict):
     """The visual odometry's pose as an EKF update (with an IMU)."""
 
-    r_trans_floor: float = 0.002  # m, smallest standard deviation of a visual position update
-    r_rot_floor_deg: float = 0.1  # deg
-    r_scale: float = 1.0  # R = floor^2 + r_scale * inv(information)
+    r_trans_floor: Positive = 0.002  # m, smallest standard deviation of a visual position update
+    r_rot_floor_deg: Positive = 0.1  # deg
+    r_scale: Positive = 1.0  # R = floor^2 + r_scale * inv(information)
 
     @model_validator(mode="after")
     def _checks(self):
@@ -364,7 +361,8 @@ def build_config(overrides: dict[str, Any] | None = None, source: str = "<overri
         problems = []
         for err in exc.errors():
             loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
-            value = f" (got {err['input']!r})" if err["type"] in ("finite_number",) else ""
+            scalar = isinstance(err.get("input"), (int, float, str, bool)) or err.get("input") is None
+            value = f" (got {err['input']!r})" if scalar and err["type"] != "missing" else ""
             problems.append(f"{loc}: {err['msg']}{value}")
         raise ConfigError(f"{source}: invalid config: " + "; ".join(problems)) from None
 
@@ -461,6 +459,10 @@ def _emit(model: type[BaseModel], values: dict, indent: int, out: list[str]) -> 
         if text.startswith("{") and text.endswith("}"):
             text = text[1:-1]
         comment = comments.get(name, "")
+        bounds = describe([m for arg in typing.get_args(field.annotation) for m in getattr(arg, "__metadata__", ())]
+                          or field.metadata)
+        if bounds:
+            comment = f"({bounds}) {comment}".strip()
         out.append(f"{pad}{text}" + (f"  # {comment}" if comment else ""))
 
 

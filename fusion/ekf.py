@@ -29,6 +29,7 @@ from flockmap.fusion.adaptive import WindowedNoiseAdapter
 from flockmap.fusion.errors import FusionError
 from flockmap.fusion.imu import GRAVITY_M_S2, ImuNoise, ImuSamples
 from flockmap.geometry import se3
+from flockmap.ranges import NonNegativeInt, Positive, Probability
 
 log = logging.getLogger(__name__)
 
@@ -45,12 +46,12 @@ class EkfParams:
     """The filter's noise model and gate (``imu_noise``: the IMU's densities, fusion/imu.py)."""
 
     imu_noise: ImuNoise = ImuNoise()
-    q_scale: float = 5.0  # multiplies the IMU noise densities in the filter (unmodelled effects)
-    cv_accel_sigma: float = 3.0  # m/s^2/sqrt(Hz), process noise of the constant-velocity model
-    cv_gyro_sigma: float = 0.5  # rad/s/sqrt(Hz)
-    nis_gate_probability: float = 0.999  # chi-square gate on the 6-dof innovation
-    max_consecutive_rejections: int = 3  # then the filter re-anchors on the odometry pose
-    gravity_m_s2: float = GRAVITY_M_S2
+    q_scale: Positive = 5.0  # multiplies the IMU noise densities in the filter (unmodelled effects)
+    cv_accel_sigma: Positive = 3.0  # m/s^2/sqrt(Hz), process noise of the constant-velocity model
+    cv_gyro_sigma: Positive = 0.5  # rad/s/sqrt(Hz)
+    nis_gate_probability: Probability = 0.999  # chi-square gate on the 6-dof innovation
+    max_consecutive_rejections: NonNegativeInt = 3  # then the filter re-anchors on the odometry pose
+    gravity_m_s2: Positive = GRAVITY_M_S2
 
 
 @dataclass(frozen=True)

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from flockmap.ranges import NonNegative
 
 GRAVITY_M_S2 = 9.80665
 
@@ -18,10 +19,10 @@ class ImuNoise:
     MEMS IMU (Bosch BMI088 class datasheet values, rounded up).
     """
 
-    accel_noise_density: float = 2.0e-3  # m/s^2/sqrt(Hz)
-    gyro_noise_density: float = 2.4e-4  # rad/s/sqrt(Hz)
-    accel_bias_random_walk: float = 3.0e-4  # m/s^3/sqrt(Hz)
-    gyro_bias_random_walk: float = 2.0e-5  # rad/s^2/sqrt(Hz)
+    accel_noise_density: NonNegative = 2.0e-3  # m/s^2/sqrt(Hz)
+    gyro_noise_density: NonNegative = 2.4e-4  # rad/s/sqrt(Hz)
+    accel_bias_random_walk: NonNegative = 3.0e-4  # m/s^3/sqrt(Hz)
+    gyro_bias_random_walk: NonNegative = 2.0e-5  # rad/s^2/sqrt(Hz)
 
 
 @dataclass(frozen=True)

@@ -38,37 +38,38 @@ from flockmap.mapping.scan_context import ScanContextDatabase, scan_context
 from flockmap.geometry import se3
 from flockmap.registration.registrars import RegistrationParams, register
 from flockmap.registration.voxel import downsample
+from flockmap.ranges import Count, Degrees, Fraction, NonNegative, NonNegativeInt, Positive, PositiveFraction
 
 
 @dataclass(frozen=True)
 class BackendParams:
-    keyframe_distance: float = 2.0  # m
-    keyframe_angle_deg: float = 15.0
-    keyframe_min_overlap: float = 0.5  # a keyframe also when less of the scan's voxels are shared with the last
-    keyframe_overlap_voxel: float = 1.0  # m, voxels of that overlap test
-    keyframe_voxel: float = 0.2  # m, stored keyframe scans (verification and map rebuild)
-    odom_sigma_trans_per_m: float = 0.01  # odometry edge: sigma grows with sqrt(distance)...
-    odom_sigma_rot_deg_per_m: float = 0.05
-    odom_sigma_trans_floor: float = 0.01  # ... from these floors (m, deg)
-    odom_sigma_rot_floor_deg: float = 0.05
-    loop_min_separation: int = 20  # keyframes between a candidate and the current one
-    loop_radius: float = 8.0  # m
-    loop_radius_per_m: float = 0.02  # m of extra radius per m travelled since the candidate
-    loop_max_rot_deg: float = 5.0  # a loop may correct the estimate's rotation by this much ...
-    loop_rot_per_m_deg: float = 0.02  # ... plus this per metre travelled since the candidate
-    loop_sc_max_distance: float = 0.15  # Scan Context distance of a candidate ...
-    loop_sc_ratio: float = 0.8  # ... at most this fraction of the next-best other place's (distinctive)
-    loop_verify_distance: float = 0.3  # m, correspondence distance of the geometric check ...
-    loop_min_fitness: float = 0.5  # ... the fraction of keyframe points within it ...
-    loop_max_rmse: float = 0.2  # m ... and their RMS distance
-    loop_submap_half: int = 3  # keyframes each side of the candidate in its submap
-    loop_info_scale: float = 0.01  # multiplies the loop edges' information
+    keyframe_distance: Positive = 2.0  # m
+    keyframe_angle_deg: Degrees = 15.0
+    keyframe_min_overlap: Fraction = 0.5  # a keyframe also when less of the scan's voxels are shared with the last
+    keyframe_overlap_voxel: Positive = 1.0  # m, voxels of that overlap test
+    keyframe_voxel: Positive = 0.2  # m, stored keyframe scans (verification and map rebuild)
+    odom_sigma_trans_per_m: NonNegative = 0.01  # odometry edge: sigma grows with sqrt(distance)...
+    odom_sigma_rot_deg_per_m: NonNegative = 0.05
+    odom_sigma_trans_floor: Positive = 0.01  # ... from these floors (m, deg)
+    odom_sigma_rot_floor_deg: Positive = 0.05
+    loop_min_separation: Count = 20  # keyframes between a candidate and the current one
+    loop_radius: NonNegative = 8.0  # m
+    loop_radius_per_m: NonNegative = 0.02  # m of extra radius per m travelled since the candidate
+    loop_max_rot_deg: NonNegative = 5.0  # a loop may correct the estimate's rotation by this much ...
+    loop_rot_per_m_deg: NonNegative = 0.02  # ... plus this per metre travelled since the candidate
+    loop_sc_max_distance: Fraction = 0.15  # Scan Context distance of a candidate ...
+    loop_sc_ratio: PositiveFraction = 0.8  # ... at most this fraction of the next-best other place's (distinctive)
+    loop_verify_distance: Positive = 0.3  # m, correspondence distance of the geometric check ...
+    loop_min_fitness: PositiveFraction = 0.5  # ... the fraction of keyframe points within it ...
+    loop_max_rmse: Positive = 0.2  # m ... and their RMS distance
+    loop_submap_half: NonNegativeInt = 3  # keyframes each side of the candidate in its submap
+    loop_info_scale: Positive = 0.01  # multiplies the loop edges' information
     loop_kernel: str | None = "cauchy"
-    loop_kernel_scale: float = 3.0  # in sigmas: a true loop's whitened residual is ~sqrt(6) = 2.4
-    loop_cooldown: int = 3  # keyframes without new loop search after an accepted loop
-    loop_retry_after: int = 5  # keyframes before a rejected candidate's neighbourhood is tried again
-    rmse_floor: float = 0.03  # m, the smallest residual sigma a loop's information is scaled by
-    map_rebuild_distance: float = 0.2  # m, rebuild the map when optimisation moved a keyframe this far (one map voxel)
+    loop_kernel_scale: Positive = 3.0  # in sigmas: a true loop's whitened residual is ~sqrt(6) = 2.4
+    loop_cooldown: NonNegativeInt = 3  # keyframes without new loop search after an accepted loop
+    loop_retry_after: NonNegativeInt = 5  # keyframes before a rejected candidate's neighbourhood is tried again
+    rmse_floor: Positive = 0.03  # m, the smallest residual sigma a loop's information is scaled by
+    map_rebuild_distance: Positive = 0.2  # m, rebuild the map when optimisation moved a keyframe this far (one map voxel)
 
 
 class LoopClosingBackend(KeyframeGraph):

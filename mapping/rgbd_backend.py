@@ -39,39 +39,40 @@ from flockmap.registration.orb_features import Features, OrbDetector, match
 from flockmap.registration.pnp import pnp_ransac
 from flockmap.registration.registrars import RegistrationParams, diagonal, register
 from flockmap.registration.voxel import downsample
+from flockmap.ranges import Byte, Count, Fraction, NonNegative, NonNegativeInt, Positive, PositiveFraction
 
 
 @dataclass(frozen=True)
 class RgbdBackendParams:
-    keyframe_voxel: float = 0.02  # m, the stored depth cloud of a keyframe
-    keyframe_max_depth: float = 4.0  # m, depth beyond this is not stored
-    odom_sigma_trans_per_m: float = 0.01  # odometry edges: sigma grows with sqrt(distance) ...
-    odom_sigma_rot_deg_per_m: float = 0.3
-    odom_sigma_trans_floor: float = 0.002  # ... from these floors (m, deg)
-    odom_sigma_rot_floor_deg: float = 0.1
-    nfeatures: int = 1000  # ORB keypoints of a keyframe's place descriptor
-    fast_threshold: int = 20
-    ratio: float = 0.75  # Lowe's ratio test of place matching
-    min_separation: int = 10  # keyframes between a loop's ends
-    top_k: int = 3  # candidates verified per keyframe, most matches first
-    min_matches: int = 40  # descriptor matches for a keyframe to be a candidate
-    pnp_reprojection_px: float = 3.0
-    min_inliers: int = 30
-    min_inlier_ratio: float = 0.25
-    icp_distance: float = 0.05  # m, correspondence distance of the refining ICP
-    verify_distance: float = 0.02  # m, the geometric check: points within this distance ...
-    min_fitness: float = 0.5  # ... must be this fraction of the keyframe's depth cloud ...
-    max_rmse: float = 0.012  # ... at this RMS distance (m) at most
-    max_correction_m: float = 0.3  # a loop may move the estimate this far ...
-    correction_per_m: float = 0.05  # ... plus this per metre travelled since the candidate
-    max_correction_deg: float = 10.0
-    info_scale: float = 0.1  # multiplies the loop edges' information
-    rmse_floor: float = 0.003  # m, the smallest residual sigma the information is scaled by
+    keyframe_voxel: Positive = 0.02  # m, the stored depth cloud of a keyframe
+    keyframe_max_depth: Positive = 4.0  # m, depth beyond this is not stored
+    odom_sigma_trans_per_m: NonNegative = 0.01  # odometry edges: sigma grows with sqrt(distance) ...
+    odom_sigma_rot_deg_per_m: NonNegative = 0.3
+    odom_sigma_trans_floor: Positive = 0.002  # ... from these floors (m, deg)
+    odom_sigma_rot_floor_deg: Positive = 0.1
+    nfeatures: Count = 1000  # ORB keypoints of a keyframe's place descriptor
+    fast_threshold: Byte = 20
+    ratio: PositiveFraction = 0.75  # Lowe's ratio test of place matching
+    min_separation: Count = 10  # keyframes between a loop's ends
+    top_k: Count = 3  # candidates verified per keyframe, most matches first
+    min_matches: Count = 40  # descriptor matches for a keyframe to be a candidate
+    pnp_reprojection_px: Positive = 3.0
+    min_inliers: Count = 30
+    min_inlier_ratio: Fraction = 0.25
+    icp_distance: Positive = 0.05  # m, correspondence distance of the refining ICP
+    verify_distance: Positive = 0.02  # m, the geometric check: points within this distance ...
+    min_fitness: PositiveFraction = 0.5  # ... must be this fraction of the keyframe's depth cloud ...
+    max_rmse: Positive = 0.012  # ... at this RMS distance (m) at most
+    max_correction_m: NonNegative = 0.3  # a loop may move the estimate this far ...
+    correction_per_m: NonNegative = 0.05  # ... plus this per metre travelled since the candidate
+    max_correction_deg: NonNegative = 10.0
+    info_scale: Positive = 0.1  # multiplies the loop edges' information
+    rmse_floor: Positive = 0.003  # m, the smallest residual sigma the information is scaled by
     loop_kernel: str | None = "cauchy"
-    loop_kernel_scale: float = 3.0
-    cooldown: int = 2  # keyframes without loop search after an accepted loop
-    map_rebuild_distance: float = 0.02  # m: the TSDF is re-integrated when a keyframe moved this far
-    min_cloud_points: int = 100  # a keyframe with a smaller depth cloud takes no part in loops
+    loop_kernel_scale: Positive = 3.0
+    cooldown: NonNegativeInt = 2  # keyframes without loop search after an accepted loop
+    map_rebuild_distance: Positive = 0.02  # m: the TSDF is re-integrated when a keyframe moved this far
+    min_cloud_points: Count = 100  # a keyframe with a smaller depth cloud takes no part in loops
 
     def __post_init__(self) -> None:
         positive = ("keyframe_voxel", "keyframe_max_depth", "icp_distance", "verify_distance", "max_rmse",

@@ -46,6 +46,7 @@ from flockmap.geometry import se3
 from flockmap.io.atomic import atomic_path
 from flockmap.geometry.camera import CameraIntrinsics
 from flockmap.errors import FlockmapError
+from flockmap.ranges import Count, Percent, Positive
 
 log = logging.getLogger(__name__)
 
@@ -65,20 +66,20 @@ class TsdfError(FlockmapError):
 class TsdfParams:
     """TSDF settings. Lengths in metres."""
 
-    voxel_length: float = 0.01
-    sdf_trunc: float = 0.04
-    depth_max: float = 4.0
+    voxel_length: Positive = 0.01
+    sdf_trunc: Positive = 0.04
+    depth_max: Positive = 4.0
     #: Voxels per block edge. 8 measured faster than Open3D's default 16 (fewer empty voxels in the
     #: frustum's blocks).
-    block_resolution: int = 8
+    block_resolution: Count = 8
     #: Blocks allocated up front (20 bytes a voxel: 8,192 blocks of 8^3 are 84 MB). The hash map
     #: doubles when full, and that rehash stalls one integration (0.3-0.9 s at 12k blocks), so
     #: size it for the scene: the ICL-NUIM living-room sequence fills 4,244 blocks at 1 cm.
-    initial_blocks: int = 8192
+    initial_blocks: Count = 8192
     #: A voxel is part of the extracted surface when at least this many frames observed it.
-    min_observations: int = 1
+    min_observations: Count = 1
     keyframe_codec: str = "compressed"
-    jpeg_quality: int = 95
+    jpeg_quality: Percent = 95
 
     def __post_init__(self) -> None:
         finite = all(np.isfinite(v) for v in (self.voxel_length, self.sdf_trunc, self.depth_max))

@@ -23,6 +23,7 @@ from flockmap.registration.normals import knn_normals
 from flockmap.registration.result import RegistrationResult
 from flockmap.registration.threshold import AdaptiveThreshold
 from flockmap.registration.voxel import crop_range, downsample, to_o3d
+from flockmap.ranges import Count, Fraction, NonNegative, Positive
 
 reg = o3d.pipelines.registration
 
@@ -31,20 +32,20 @@ reg = o3d.pipelines.registration
 class OdometryParams:
     """LiDAR scan-to-map ICP odometry; lengths in metres."""
 
-    min_range: float = 1.0  # m, drop returns closer than this (the vehicle itself)
-    max_range: float = 80.0  # m
-    voxel_size: float = 1.0  # m, downsampling of the scan that is registered
-    map_voxel_size: float = 0.8  # m, one point per voxel in the local map
-    local_map_radius: float = 80.0  # m, map points kept around the sensor
-    normal_radius: float = 1.6  # m, normals of map points come from the scan they were added with
-    normal_max_nn: int = 20
-    icp_max_iterations: int = 30
-    icp_relative_rmse: float = 1.0e-4
-    threshold_initial: float = 2.0  # m, correspondence distance before motion statistics exist
-    threshold_min: float = 0.3  # m
-    threshold_max: float = 5.0  # m
-    threshold_sigma_scale: float = 3.0  # threshold = scale * sigma of recent prediction errors
-    min_fitness: float = 0.3  # below this fraction of matched points a registration is a failure
+    min_range: NonNegative = 1.0  # m, drop returns closer than this (the vehicle itself)
+    max_range: Positive = 80.0  # m
+    voxel_size: Positive = 1.0  # m, downsampling of the scan that is registered
+    map_voxel_size: Positive = 0.8  # m, one point per voxel in the local map
+    local_map_radius: Positive = 80.0  # m, map points kept around the sensor
+    normal_radius: Positive = 1.6  # m, normals of map points come from the scan they were added with
+    normal_max_nn: Count = 20
+    icp_max_iterations: Count = 30
+    icp_relative_rmse: Positive = 1.0e-4
+    threshold_initial: Positive = 2.0  # m, correspondence distance before motion statistics exist
+    threshold_min: Positive = 0.3  # m
+    threshold_max: Positive = 5.0  # m
+    threshold_sigma_scale: Positive = 3.0  # threshold = scale * sigma of recent prediction errors
+    min_fitness: Fraction = 0.3  # below this fraction of matched points a registration is a failure
 
 
 @dataclass(frozen=True)

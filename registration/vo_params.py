@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from flockmap.errors import FlockmapError
+from flockmap.ranges import AboveOne, Byte, Count, Degrees, Fraction, HalfTurn, NonNegative, NonNegativeInt, Positive, PositiveFraction, Probability
 
 MOTION_MODELS = ("constant-velocity", "static")
 
@@ -27,62 +28,62 @@ class VoParams:
     """
 
     # --- ORB detection
-    nfeatures: int = 1000  # keypoints per image
-    fast_threshold: int = 20  # FAST corner threshold (grey levels); lower finds more, weaker corners
-    orb_scale_factor: float = 1.2  # pyramid decimation ratio
-    orb_levels: int = 8  # pyramid levels
-    grid: tuple[int, int] = (1, 1)  # (rows, cols) bucketing of keypoints; (1, 1) = none
+    nfeatures: Count = 1000  # keypoints per image
+    fast_threshold: Byte = 20  # FAST corner threshold (grey levels); lower finds more, weaker corners
+    orb_scale_factor: AboveOne = 1.2  # pyramid decimation ratio
+    orb_levels: Count = 8  # pyramid levels
+    grid: tuple[Count, Count] = (1, 1)  # (rows, cols) bucketing of keypoints; (1, 1) = none
     # --- matching
-    ratio: float = 0.8  # Lowe's ratio test on the two nearest Hamming distances
-    max_hamming: int = 80  # a match farther than this (of 256 bits) is rejected
-    guided_radius_px: float = 0.0  # > 0: only match within this radius of the predicted position
+    ratio: PositiveFraction = 0.8  # Lowe's ratio test on the two nearest Hamming distances
+    max_hamming: NonNegativeInt = 80  # a match farther than this (of 256 bits) is rejected
+    guided_radius_px: NonNegative = 0.0  # > 0: only match within this radius of the predicted position
     # --- depth
-    min_depth: float = 0.1  # m; nearer (and 0) is invalid
-    max_depth: float = 4.0  # m; farther is ignored
-    depth_edge: float = 0.03  # a keypoint whose 5x5 depth spread exceeds this fraction of its depth
+    min_depth: NonNegative = 0.1  # m; nearer (and 0) is invalid
+    max_depth: Positive = 4.0  # m; farther is ignored
+    depth_edge: Positive = 0.03  # a keypoint whose 5x5 depth spread exceeds this fraction of its depth
     #                           lies on an edge and gets no 3-D point
     # --- PnP
-    pnp_reprojection_px: float = 2.0  # RANSAC inlier threshold
-    pnp_iterations: int = 200
-    pnp_confidence: float = 0.999
-    min_inliers: int = 25  # fewer PnP inliers: the feature path failed, try the fallback
+    pnp_reprojection_px: Positive = 2.0  # RANSAC inlier threshold
+    pnp_iterations: Count = 200
+    pnp_confidence: Probability = 0.999
+    min_inliers: Count = 25  # fewer PnP inliers: the feature path failed, try the fallback
     # --- refinement
-    dense_stride: int = 8  # current-frame depth pixels used by the refinement: every n-th in x and y
-    map_stride: int = 2  # the keyframe's vertex/normal maps are at this stride
-    dense_iterations: int = 6
-    dense_max_distance: float = 0.05  # m, point-to-point gate of the projective association
-    pixel_sigma_floor: float = 0.5  # px, the reprojection noise never assumed below this
-    depth_sigma_floor: float = 0.001  # m, the point-to-plane noise never assumed below this
-    information_scale: float = 100.0  # every information is divided by this (see the module docstring)
+    dense_stride: Count = 8  # current-frame depth pixels used by the refinement: every n-th in x and y
+    map_stride: Count = 2  # the keyframe's vertex/normal maps are at this stride
+    dense_iterations: NonNegativeInt = 6
+    dense_max_distance: Positive = 0.05  # m, point-to-point gate of the projective association
+    pixel_sigma_floor: Positive = 0.5  # px, the reprojection noise never assumed below this
+    depth_sigma_floor: Positive = 0.001  # m, the point-to-plane noise never assumed below this
+    information_scale: Positive = 100.0  # every information is divided by this (see the module docstring)
     # --- keyframes
-    kf_min_inliers: int = 120  # fewer PnP inliers against the keyframe: this frame becomes one
-    kf_min_overlap: float = 0.7  # fraction of depth points associated with the keyframe
-    kf_max_translation: float = 0.3  # m from the keyframe
-    kf_max_rotation_deg: float = 20.0
+    kf_min_inliers: NonNegativeInt = 120  # fewer PnP inliers against the keyframe: this frame becomes one
+    kf_min_overlap: Fraction = 0.7  # fraction of depth points associated with the keyframe
+    kf_max_translation: Positive = 0.3  # m from the keyframe
+    kf_max_rotation_deg: Degrees = 20.0
     # --- fallback: Open3D RGB-D odometry
-    fallback_scale: float = 0.5  # images are resized by this for it (0.5: 320x240)
-    fallback_iterations: tuple[int, ...] = (10, 5)  # per pyramid level, coarse to fine
-    fallback_depth_diff: float = 0.03  # Open3D's depth_diff_max (m)
-    fallback_min_overlap: float = 0.6  # a fallback pose explaining less of the depth fails ...
-    fallback_max_rmse: float = 0.02  # ... and so does one with a larger point-to-plane RMS (m)
-    fallback_icp_iterations: int = 15  # the point-to-plane polish after Open3D ...
-    fallback_first_gate: float = 0.2  # ... starts with this association gate (m), halving to dense_max_distance
-    fallback_prior_m: float = 0.01  # the polish after Open3D is held to its answer by a prior this wide ...
-    fallback_prior_deg: float = 0.5  # ... in translation and rotation (directions the depth does not fix)
+    fallback_scale: PositiveFraction = 0.5  # images are resized by this for it (0.5: 320x240)
+    fallback_iterations: tuple[Count, ...] = (10, 5)  # per pyramid level, coarse to fine
+    fallback_depth_diff: Positive = 0.03  # Open3D's depth_diff_max (m)
+    fallback_min_overlap: Fraction = 0.6  # a fallback pose explaining less of the depth fails ...
+    fallback_max_rmse: Positive = 0.02  # ... and so does one with a larger point-to-plane RMS (m)
+    fallback_icp_iterations: NonNegativeInt = 15  # the point-to-plane polish after Open3D ...
+    fallback_first_gate: Positive = 0.2  # ... starts with this association gate (m), halving to dense_max_distance
+    fallback_prior_m: Positive = 0.01  # the polish after Open3D is held to its answer by a prior this wide ...
+    fallback_prior_deg: Positive = 0.5  # ... in translation and rotation (directions the depth does not fix)
     # --- relocalization: PSO->ICP against the caller's map
-    reloc_stride: int = 8  # depth pixels of the current frame used
-    reloc_voxel: float = 0.02  # m, the voxel of the final ICP (correspondences within 2 voxels) ...
-    reloc_min_fitness: float = 0.85  # ... whose fitness must reach this to accept the answer
-    reloc_attempts: int = 3  # swarms (seeds seed, seed+1, ...) tried before giving up
-    reloc_radius: float = 6.0  # m; the map is cropped to this around the last pose (0: not cropped)
-    reloc_rotation_bound: float = float(np.pi)  # rad, the swarm's rotation search range
-    reloc_translation_bound: float = 0.3  # fraction of the map's diagonal, per axis
-    restart_after_lost: int = 5  # after this many lost frames in a row, a new keyframe at the prior
+    reloc_stride: Count = 8  # depth pixels of the current frame used
+    reloc_voxel: Positive = 0.02  # m, the voxel of the final ICP (correspondences within 2 voxels) ...
+    reloc_min_fitness: Fraction = 0.85  # ... whose fitness must reach this to accept the answer
+    reloc_attempts: NonNegativeInt = 3  # swarms (seeds seed, seed+1, ...) tried before giving up
+    reloc_radius: NonNegative = 6.0  # m; the map is cropped to this around the last pose (0: not cropped)
+    reloc_rotation_bound: HalfTurn = float(np.pi)  # rad, the swarm's rotation search range
+    reloc_translation_bound: Positive = 0.3  # fraction of the map's diagonal, per axis
+    restart_after_lost: NonNegativeInt = 5  # after this many lost frames in a row, a new keyframe at the prior
     #                              (or the last pose) starts tracking again; 0: stay lost until
     #                              relocalization or reset()
     # --- prediction
     motion_model: str = "constant-velocity"  # prediction without a prior; or "static"
-    seed: int = 0  # OpenCV's RANSAC and the PSO are seeded from it
+    seed: NonNegativeInt = 0  # OpenCV's RANSAC and the PSO are seeded from it
 
     def __post_init__(self) -> None:
         if self.motion_model not in MOTION_MODELS:

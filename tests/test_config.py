@@ -4,6 +4,7 @@ dataclasses are the config's defaults, configured values are honoured or refused
 from __future__ import annotations
 
 import dataclasses
+import types
 from importlib import resources
 
 import pytest
@@ -51,7 +52,7 @@ def test_a_configured_noise_density_is_used_or_refused_never_swapped():
     """``value or default`` replaced a configured 0 with the default; now 0 is refused, null means
     the data's own densities, and any positive value is used as it is."""
     cfg = load_config(overrides={"ekf": {"accel_bias_random_walk": None}})
-    with pytest.raises(ConfigError, match=r"ekf: .*gyro_noise_density must be > 0 or null"):
+    with pytest.raises(ConfigError, match=r"ekf.gyro_noise_density: Input should be greater than 0 \(got 0.0\)"):
         load_config(overrides={"ekf": {"gyro_noise_density": 0.0}})
     noise = ImuNoise(1e-3, 1e-4, 1e-5, 1e-6)
     assert ekf_params(cfg, noise).imu_noise == noise  # null: the data's own densities
@@ -76,3 +77,64 @@ def test_a_partial_user_config_keeps_every_other_default(tmp_path):
     cfg = load_config(path)
     assert cfg.rgbd.vo.nfeatures == 500 and cfg.rgbd.vo.fast_threshold == VoParams().fast_threshold
     assert cfg.model_dump(exclude={"rgbd"}) == FlockmapConfig().model_dump(exclude={"rgbd"})
+
+
+@pytest.mark.parametrize("overrides, message", [
+    ({"dataset": {"default_rate_hz": 0}}, r"dataset.default_rate_hz: Input should be greater than 0 \(got 0\)"),
+    ({"map": {"voxel_size": 0}}, r"map.voxel_size: Input should be greater than 0 \(got 0\)"),
+    ({"map": {"voxel_size": -0.2}}, r"map.voxel_size: Input should be greater than 0 \(got -0.2\)"),
+    ({"ekf": {"q_scale": -5.0}}, r"ekf.q_scale: Input should be greater than 0 \(got -5.0\)"),
+    ({"odometry": {"normal_max_nn": 0}}, r"odometry.normal_max_nn: Input should be greater than or equal to 1 \(got 0\)"),
+    ({"dataset": {"imu_gap_factor": -1}}, r"dataset.imu_gap_factor: Input should be greater than 1 \(got -1\)"),
+    ({"evaluation": {"rpe_delta": 0}}, r"evaluation.rpe_delta: Input should be greater than or equal to 1 \(got 0\)"),
+    ({"evaluation": {"max_time_diff": -0.01}}, r"evaluation.max_time_diff: Input should be greater than or equal to 0"),
+    ({"backend": {"loop_sc_ratio": 1.5}}, r"backend.loop_sc_ratio: Input should be less than or equal to 1 \(got 1.5\)"),
+    ({"rgbd": {"vo": {"grid": [0, 2]}}}, r"rgbd.vo.grid.0: Input should be greater than or equal to 1 \(got 0\)"),
+    ({"rgbd": {"tsdf": {"jpeg_quality": 101}}}, r"rgbd.tsdf.jpeg_quality: Input should be less than or equal to 100"),
+])
+def test_every_numeric_setting_has_a_declared_range(overrides, message):
+    """Checked at load time: the error names the key, the value and the allowed range."""
+    with pytest.raises(ConfigError, match=message):
+        load_config(overrides=overrides)
+
+
+def _unbounded_numeric_fields(model, prefix=""):
+    import inspect
+    import typing
+
+    from pydantic import BaseModel
+
+    def parts(a):  # Optional / Union members, each without its Annotated wrapper, with its bounds
+        for x in typing.get_args(a) if typing.get_origin(a) in (typing.Union, types.UnionType) else (a,):
+            if typing.get_origin(x) is typing.Annotated:
+                yield typing.get_args(x)[0], True
+            else:
+                yield x, False
+
+    out = []
+    for name, f in model.model_fields.items():
+        a = f.annotation
+        if inspect.isclass(a) and issubclass(a, BaseModel):
+            out += _unbounded_numeric_fields(a, f"{prefix}{name}.")
+            continue
+        for base, bounded in parts(a):
+            if typing.get_origin(base) is tuple:  # every element bounded
+                bounded = all(typing.get_origin(e) is typing.Annotated for e in typing.get_args(base) if e is not Ellipsis)
+                base = int
+            if base in (int, float) and not (bounded or f.metadata):
+                out.append(prefix + name)
+    return out
+
+
+def test_every_numeric_field_declares_its_range():
+    """A new numeric setting without a range fails here (booleans, strings and Literals aside)."""
+    from pydantic import BaseModel
+
+    assert _unbounded_numeric_fields(FlockmapConfig) == []
+
+    class Careless(BaseModel):  # the check itself can fail
+        speed: float = 1.0
+        limit: float | None = None
+        grid: tuple[int, int] = (1, 1)
+
+    assert _unbounded_numeric_fields(Careless) == ["speed", "limit", "grid"]

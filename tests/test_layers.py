@@ -14,7 +14,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 #: bottom first; a package may import its own layer's members only when they are the same package
 LAYERS = [
-    {"errors"},
+    {"errors", "ranges"},
     {"geometry"},
     {"io"},
     {"registration", "fusion"},
