@@ -357,11 +357,18 @@ def test_unsorted_timestamps_built_in_code():
         evaluate(gt, est)
 
 
-def test_degenerate_alignment_on_a_straight_line():
+def test_degenerate_alignment_on_a_straight_line(tmp_path, capsys):
+    from flockmap import cli
+    from flockmap.io.trajectory import write_tum
+
     gt = _line(10)
-    with pytest.raises(EvaluationError, match="degenerate.*--align none"):
+    with pytest.raises(EvaluationError, match="degenerate"):
         evaluate(gt, gt, "se3")
     assert evaluate(gt, gt, "none").ate.rmse == 0.0
+    # the evaluate command, whose flag can fix it, says which one
+    write_tum(tmp_path / "line.txt", _line(10, stamps=True))
+    assert cli.main(["evaluate", str(tmp_path / "line.txt"), str(tmp_path / "line.txt")]) == 1
+    assert "degenerate (coincident or on one line); use --align none" in capsys.readouterr().err
 
 
 # ------------------------------------------------------------------------------------------

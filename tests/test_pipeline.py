@@ -179,3 +179,20 @@ def test_cli_compare_on_real_kitti(shared_data, tmp_path):
     assert f["frames"] == k["frames"] == 10
     # both measure ~11% less motion than KITTI's poses: compare side by side, not absolutely
     assert f["ate_rmse_m"] < 1.5 * k["ate_rmse_m"]
+
+
+def test_a_short_run_at_rest_finishes_and_says_why_there_is_no_ate(tmp_path, capsys):
+    """30 scans while the vehicle stands still: every output is written, and report.json says the
+    ATE could not be computed and why, instead of the run failing at its very end."""
+    data = tmp_path / "rest"
+    simulate(load_config().simulator, data, max_frames=30, progress=False)
+    out = tmp_path / "run"
+    assert main(["run", str(data), "--out", str(out), "--no-progress", "--no-snapshot"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert "ate" not in report and "degenerate" in report["ate_unavailable"] and report["frames"] == 30
+    assert "no ATE (cannot align" in capsys.readouterr().out
+    for name in ("trajectory_tum.txt", "trajectory_kitti.txt", "map.ply", "config.yaml"):
+        assert (out / name).is_file(), name
+    assert main(["compare", str(data), "--out", str(tmp_path / "cmp"), "--no-progress"]) == 0
+    systems = json.loads((tmp_path / "cmp" / "compare.json").read_text())["systems"]
+    assert systems["flockmap"]["ate_rmse_m"] is None and systems["kiss-icp"]["frames"] == 30

@@ -11,7 +11,7 @@ import argparse
 import json
 
 from flockmap.config import load_config
-from flockmap.evaluation.metrics import ALIGNMENTS, EvalResult, evaluate
+from flockmap.evaluation.metrics import ALIGNMENTS, DegenerateAlignmentError, EvalResult, evaluate
 from flockmap.io.trajectory import FORMATS, read_trajectory
 
 
@@ -58,6 +58,9 @@ def run(args: argparse.Namespace) -> int:
     max_time_diff = defaults.max_time_diff if args.max_time_diff is None else args.max_time_diff
     ref = read_trajectory(args.gt, args.format)
     est = read_trajectory(args.est, args.format)
-    result = evaluate(ref, est, align=args.align, delta=delta, max_time_diff=max_time_diff)
+    try:
+        result = evaluate(ref, est, align=args.align, delta=delta, max_time_diff=max_time_diff)
+    except DegenerateAlignmentError as exc:
+        raise DegenerateAlignmentError(f"{exc}; use --align none") from None
     print(json.dumps(result.to_json(), indent=2) if args.json else format_table(result))
     return 0

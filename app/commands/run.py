@@ -31,5 +31,7 @@ def run(args: argparse.Namespace) -> int:
         line += f", mesh {report['mesh']['triangles']} triangles"
     if "ate" in report:
         line += f", ATE {report['ate']['rmse']:.3f} m, RPE {report['rpe']['trans_rmse']:.4f} m"
+    elif "ate_unavailable" in report:
+        line += f", no ATE ({report['ate_unavailable']})"
     print(f"{line} -> {args.out}")
     return 0

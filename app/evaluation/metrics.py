@@ -35,6 +35,10 @@ ALIGNMENTS = ("se3", "sim3", "none")
 # building blocks
 
 
+class DegenerateAlignmentError(EvaluationError):
+    """The associated positions fix no rigid alignment (all in one spot or on one line)."""
+
+
 def umeyama_alignment(
     src_xyz: np.ndarray, dst_xyz: np.ndarray, with_scale: bool
 ) -> tuple[np.ndarray, np.ndarray, float]:
@@ -56,9 +60,8 @@ def umeyama_alignment(
     cov = dst_c.T @ src_c / n  # sum of outer(dst_i, src_i) / n
     u, d, vt = np.linalg.svd(cov)
     if np.count_nonzero(d > np.finfo(d.dtype).eps) < 2:
-        raise EvaluationError(
-            "cannot align the trajectories: the associated positions are degenerate "
-            "(coincident or on one line); use --align none"
+        raise DegenerateAlignmentError(
+            "cannot align the trajectories: the associated positions are degenerate (coincident or on one line)"
         )
     S = np.eye(3)
     if np.linalg.det(u) * np.linalg.det(vt) < 0.0:

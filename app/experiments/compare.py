@@ -151,7 +151,10 @@ def plot_trajectories(path: Path, estimates: dict[str, Trajectory], gt: Trajecto
     for (name, traj), color in zip(estimates.items(), ["tab:red", "tab:blue", "tab:green"]):
         T = np.eye(4)
         if traj is not ref:
-            T = evaluate(ref, traj, align="se3", max_time_diff=max_time_diff).T_ref_est
+            try:
+                T = evaluate(ref, traj, align="se3", max_time_diff=max_time_diff).T_ref_est
+            except EvaluationError:  # nothing to align (a sequence at rest): drawn as it is
+                pass
         xy = traj.positions @ T[:3, :3].T + T[:3, 3]
         ax.plot(xy[:, 0], xy[:, 1], "-", color=color, lw=1.2, label=name)
     ax.plot(*ref.positions[0, :2], "go", ms=8, label="start")

@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from flockmap.config import FlockmapConfig, dump_config
+from flockmap.errors import EvaluationError
 from flockmap.evaluation.loops import loop_audit
 from flockmap.evaluation.metrics import EvalResult, evaluate
 from flockmap.io.atomic import atomic_write_json, finite_or_none
@@ -23,10 +24,25 @@ if TYPE_CHECKING:  # the mappers call these writers; this module never imports t
 log = logging.getLogger(__name__)
 
 
+def evaluation_against_gt(gt: Trajectory | None, est: Trajectory, cfg: FlockmapConfig
+                          ) -> tuple[EvalResult | None, str | None]:
+    """ATE/RPE of ``est`` against ``gt`` (SE(3)-aligned), or None and why not: no ground truth,
+    too few poses, or trajectories that cannot be aligned (a sequence at rest: every position in
+    one spot). A run always finishes and says so; it never fails at the end for want of an ATE."""
+    if gt is None:
+        return None, "no ground truth"
+    if len(gt) < 3:
+        return None, f"{len(gt)} poses: ATE needs at least 3"
+    try:
+        return evaluate(gt, est, align="se3", delta=cfg.evaluation.rpe_delta,
+                        max_time_diff=cfg.evaluation.max_time_diff), None
+    except EvaluationError as exc:
+        log.info("no ATE/RPE: %s", exc)
+        return None, str(exc)
+
+
 def evaluate_against_gt(gt: Trajectory | None, est: Trajectory, cfg: FlockmapConfig) -> EvalResult | None:
-    if gt is None or len(gt) < 3:
-        return None
-    return evaluate(gt, est, align="se3", delta=cfg.evaluation.rpe_delta, max_time_diff=cfg.evaluation.max_time_diff)
+    return evaluation_against_gt(gt, est, cfg)[0]
 
 
 def _run_report(out_dir: Path, result, cfg: FlockmapConfig, dataset_name: str, map_voxel_m: float) -> dict:
@@ -38,10 +54,12 @@ def _run_report(out_dir: Path, result, cfg: FlockmapConfig, dataset_name: str, m
     write_kitti(out_dir / "trajectory_kitti.txt", result.trajectory)
     report: dict = {"dataset": dataset_name, "frames": result.frames, "runtime_s": result.runtime_s,
                     "fps": finite_or_none(result.fps)}
-    ev = evaluate_against_gt(result.gt, result.trajectory, cfg)
+    ev, why_not = evaluation_against_gt(result.gt, result.trajectory, cfg)
     if ev is not None:
         j = ev.to_json()
         report["ate"], report["rpe"], report["pairs"] = j["ate"], j["rpe"], j["pairs"]
+    elif result.gt is not None:
+        report["ate_unavailable"] = why_not
     if result.backend is not None:
         report["loops"] = loop_audit(result, map_voxel_m)
         ev_odom = evaluate_against_gt(result.gt, result.odometry, cfg)
