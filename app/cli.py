@@ -14,8 +14,10 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import signal
 import sys
 import traceback
+from contextlib import nullcontext
 
 from flockmap.errors import FlockmapError
 
@@ -43,8 +45,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     level = logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    previous_sigterm = signal.signal(signal.SIGTERM, _interrupt)  # SIGTERM cleans up as Ctrl-C does
     try:
-        return int(args.func(args) or 0)
+        with _results_folder_of(args):
+            return int(args.func(args) or 0)
     except FlockmapError as exc:
         if args.verbose:
             traceback.print_exc(file=sys.stderr)
@@ -61,6 +65,26 @@ def main(argv: list[str] | None = None) -> int:
             print(f"flockmap: internal error (a bug in flockmap): {type(exc).__name__}: {exc} "
                   "(run with -v for the traceback)", file=sys.stderr)
         return EXIT_INTERNAL
+    finally:
+        signal.signal(signal.SIGTERM, previous_sigterm)
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+#: argument names that hold a command's inputs (an --out inside one of them is refused)
+INPUTS = ("data", "source", "target", "reference")
+
+
+def _results_folder_of(args: argparse.Namespace):
+    """Commands that write a results folder declare it (``set_defaults(results_folder=True)``);
+    it is checked before any work and swapped in whole at the end (:mod:`flockmap.io.results_folder`)."""
+    if not getattr(args, "results_folder", False) or getattr(args, "out", None) is None:
+        return nullcontext()
+    from flockmap.io.results_folder import results_folder
+
+    return results_folder(args.out, [getattr(args, name, None) for name in INPUTS], what=f"flockmap {args.command}")
 
 
 if __name__ == "__main__":

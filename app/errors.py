@@ -32,5 +32,9 @@ class EvaluationError(FlockmapError):
     """Two trajectories cannot be compared (too few associated poses, bad delta, degenerate alignment)."""
 
 
+class OutputError(FlockmapError):
+    """An output folder cannot or must not be written (a file, unwritable, inside the input, foreign files)."""
+
+
 class RenderError(FlockmapError):
     """A snapshot could not be rendered (empty map, bad view, no off-screen backend)."""

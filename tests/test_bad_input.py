@@ -317,3 +317,51 @@ def test_a_bug_is_an_internal_error_not_bad_input(run_cli, tmp_path, capsys, mon
     assert run_cli(["-v", "inspect", str(tmp_path / "nowhere")]) == 1
     loud = capsys.readouterr().err.strip().splitlines()
     assert loud[-1] == quiet[0] and any(line.startswith("Traceback") for line in loud)
+
+
+def test_results_folder_is_checked_before_any_work(run_cli, tmp_path, capsys):
+    """A file, a path under a file, the input itself, a folder of someone else's files: one line,
+    exit 1, before the run starts, and nothing touched."""
+    data = make_sim(tmp_path / "sim")
+    a_file = tmp_path / "a_file"
+    a_file.write_text("keep me\n")
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine\n")
+    for out, needle in [(a_file, "exists and is not a folder"), (a_file / "x", "is a file, so nothing can be written"),
+                        (data, "lies inside the input"), (data / "results", "lies inside the input"),
+                        (foreign, "holds files flockmap did not write (notes.txt)")]:
+        rc = run_cli(["run", str(data), "--out", str(out), "--no-progress", "--no-snapshot"])
+        one_error_line(capsys, rc, str(out), needle)
+    assert a_file.read_text() == "keep me\n" and sorted(p.name for p in foreign.iterdir()) == ["notes.txt"]
+    assert not (data / "results").exists() and not (data / "map.ply").exists()
+
+
+def test_a_failed_run_keeps_the_previous_results_whole(run_cli, tmp_path, capsys, monkeypatch):
+    """A results folder is always one run's: a run that fails (or is interrupted) into the folder of
+    an earlier run leaves the earlier run as it was; a run that succeeds replaces it whole."""
+    import json
+
+    import flockmap.pipeline as pipeline
+
+    data = make_sim(tmp_path / "sim", n=6)
+    out = tmp_path / "out"
+    assert run_cli(["run", str(data), "--out", str(out), "--no-progress", "--no-snapshot"]) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert json.loads(before["report.json"])["frames"] == 6 and ".flockmap-results" in before
+
+    def interrupted(*args, **kwargs):
+        (out / "trajectory_tum.txt").write_text("half\n")  # what a run writes before it dies
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(pipeline, "run_dataset", interrupted)
+    assert run_cli(["run", str(data), "--out", str(out), "--no-progress", "--no-snapshot"]) == 130
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert not (tmp_path / ".out.previous").exists()
+    monkeypatch.undo()
+    shorter = make_sim(tmp_path / "sim3", n=3)
+    capsys.readouterr()
+    assert run_cli(["run", str(shorter), "--out", str(out), "--no-progress", "--no-snapshot"]) == 0
+    assert json.loads((out / "report.json").read_text())["frames"] == 3
+    assert len((out / "trajectory_tum.txt").read_text().splitlines()) == 1 + 3  # header + the new run's poses
+    assert not (tmp_path / ".out.previous").exists()

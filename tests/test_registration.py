@@ -259,7 +259,8 @@ def test_cli_register_end_to_end(tmp_path, capsys, tiny_pair, src_ext, tgt_ext):
     assert "pso-icp" in captured.out and "warning" not in captured.err
     for name in OUTPUT_FILES:
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
-    assert not [p.name for p in out.iterdir() if p.name.startswith(".")]  # no temp file left behind
+    # no temp file left behind, only the mark of a complete results folder
+    assert [p.name for p in out.iterdir() if p.name.startswith(".")] == [".flockmap-results"]
 
     T_est = np.loadtxt(out / "T_target_source.txt")
     assert T_est.shape == (4, 4) and se3.is_rigid(T_est)

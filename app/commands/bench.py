@@ -19,13 +19,13 @@ def add_parser(subparsers) -> None:
                    help="shared data root (default: $FLOCKMAP_DATA or ../shared/data)")
     r.add_argument("--out", type=Path, required=True, metavar="DIR")
     r.add_argument("--no-progress", action="store_true")
-    r.set_defaults(func=run_registration_bench)
+    r.set_defaults(func=run_registration_bench, results_folder=True)
     g = sub.add_parser("pose-graph", help="optimise a 2,000-keyframe, 100-loop gtsam graph (LM), median of 3")
     g.add_argument("--keyframes", type=int, default=2000)
     g.add_argument("--loops", type=int, default=100)
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--out", type=Path, default=None, metavar="DIR", help="also write pose_graph.json here")
-    g.set_defaults(func=run_pose_graph_bench)
+    g.set_defaults(func=run_pose_graph_bench, results_folder=True)
     d = sub.add_parser("rgbd", help="flockmap's ORB RGB-D odometry beside Open3D's on ICL-NUIM frames")
     d.add_argument("--data", type=Path, default=None, metavar="DIR",
                    help="the ICL-NUIM folder (default: <shared data>/icl_nuim_livingroom1_clean_micro)")
@@ -35,7 +35,7 @@ def add_parser(subparsers) -> None:
                    help="comma-separated flockmap refinements to run (joint, icp, pnp-lm, none, o3d-rgbd, o3d-icp); "
                         "the first is the one compared with Open3D")
     d.add_argument("--no-progress", action="store_true")
-    d.set_defaults(func=run_rgbd_bench)
+    d.set_defaults(func=run_rgbd_bench, results_folder=True)
 
 
 def run_pose_graph_bench(args: argparse.Namespace) -> int:

@@ -16,7 +16,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--reference", type=Path, default=None, metavar="FILE",
                    help="trajectory (TUM, KITTI or .log) to measure both systems against when the data has no ground truth")
     add_progress_arg(p)
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, results_folder=True)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -14,7 +14,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--config", type=Path, default=None, metavar="C.yaml", help="config file merged over the defaults")
     p.add_argument("--frames", type=int, default=None, help="simulate at most this many scans (quick look)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, results_folder=True)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -17,7 +17,7 @@ def add_parser(subparsers) -> None:
     f3.add_argument("--seed", type=int, default=0)
     f3.add_argument("--data", type=Path, default=None, metavar="DIR",
                     help="shared data root (default: $FLOCKMAP_DATA or ../shared/data); a generated shape without it")
-    f3.set_defaults(func=run_fig3_command)
+    f3.set_defaults(func=run_fig3_command, results_folder=True)
     for name, text in (("adaptive-noise", "the EKF's adaptive R off and on, on the same data in one run"),
                        ("imu-fusion", "the odometry alone and fused with the IMU, on the same data in one run")):
         ad = sub.add_parser(name, help=text)
@@ -26,7 +26,7 @@ def add_parser(subparsers) -> None:
         ad.add_argument("--config", type=Path, help="YAML merged over the defaults")
         ad.add_argument("--format", default=None, help="dataset format (default: config, auto)")
         ad.add_argument("--frames", type=int_at_least(1), default=None, help="stop after this many frames")
-        ad.set_defaults(func=run_ablation_command)
+        ad.set_defaults(func=run_ablation_command, results_folder=True)
 
 
 def run_fig3_command(args: argparse.Namespace) -> int:

@@ -50,7 +50,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--seed", type=int_at_least(0), default=0,
                    help="random seed (swarm, sampling, Open3D's RANSAC/FGR), >= 0 (default: 0)")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="results folder (created if needed)")
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, results_folder=True)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -15,7 +15,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="results folder")
     p.add_argument("--no-snapshot", action="store_true", help="skip rendering snapshot.png")
     add_progress_arg(p)
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, results_folder=True)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -22,7 +22,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, required=True, metavar="DIR")
     add_progress_arg(p)
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, results_folder=True)
 
 
 def run(args: argparse.Namespace) -> int:
