@@ -365,3 +365,28 @@ def test_a_failed_run_keeps_the_previous_results_whole(run_cli, tmp_path, capsys
     assert json.loads((out / "report.json").read_text())["frames"] == 3
     assert len((out / "trajectory_tum.txt").read_text().splitlines()) == 1 + 3  # header + the new run's poses
     assert not (tmp_path / ".out.previous").exists()
+
+
+def test_arguments_that_crashed_late_are_refused_at_the_door(run_cli, tmp_path, capsys):
+    """render into a folder, a config that is not UTF-8, seeds OpenCV/Open3D cannot take, a swarm
+    that would eat the memory: each is one line before any work (usage errors exit 2)."""
+    data = make_sim(tmp_path / "sim")
+    (tmp_path / "folder").mkdir()
+    map_ply = tmp_path / "m.ply"
+    from flockmap.io.clouds import write_points_ply
+
+    write_points_ply(map_ply, np.random.default_rng(0).uniform(-5, 5, (100, 3)))
+    one_error_line(capsys, run_cli(["render", str(map_ply), "--out", str(tmp_path / "folder")]), "is a folder")
+    bad = tmp_path / "latin1.yaml"
+    bad.write_bytes(b"odometry:\n  voxel_size: 1.0  # \xff\xfe\n")
+    one_error_line(capsys, run_cli(["run", str(data), "--config", str(bad), "--out", str(tmp_path / "r")]),
+                   str(bad), "not UTF-8")
+    for argv in (["tune", str(data), "--seed", "-1", "--out", str(tmp_path / "t")],
+                 ["register", str(map_ply), str(map_ply), "--method", "ransac", "--seed", str(2**40),
+                  "--out", str(tmp_path / "g")],
+                 ["tune", str(data), "--particles", "100000000", "--out", str(tmp_path / "t")]):
+        with pytest.raises(SystemExit) as exit_info:
+            run_cli(argv)
+        assert exit_info.value.code == 2
+        assert "must be within" in capsys.readouterr().err
+    assert not any((tmp_path / name).exists() for name in ("r", "t", "g"))

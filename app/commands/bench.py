@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from flockmap.commands.common import int_at_least
+from flockmap.commands.common import int_at_least, seed
 
 
 def add_parser(subparsers) -> None:
@@ -14,7 +14,7 @@ def add_parser(subparsers) -> None:
     sub = p.add_subparsers(dest="bench", required=True, metavar="NAME")
     r = sub.add_parser("registration", help="ICP, RANSAC, FGR and PSO->ICP on the bunny, Redwood and LiDAR pairs")
     r.add_argument("--trials", type=int, default=30, help="trials per dataset and rotation bin (default 30)")
-    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--seed", type=seed, default=0)
     r.add_argument("--data", type=Path, default=None, metavar="DIR",
                    help="shared data root (default: $FLOCKMAP_DATA or ../shared/data)")
     r.add_argument("--out", type=Path, required=True, metavar="DIR")
@@ -23,7 +23,7 @@ def add_parser(subparsers) -> None:
     g = sub.add_parser("pose-graph", help="optimise a 2,000-keyframe, 100-loop gtsam graph (LM), median of 3")
     g.add_argument("--keyframes", type=int, default=2000)
     g.add_argument("--loops", type=int, default=100)
-    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--seed", type=seed, default=0)
     g.add_argument("--out", type=Path, default=None, metavar="DIR", help="also write pose_graph.json here")
     g.set_defaults(func=run_pose_graph_bench, results_folder=True)
     d = sub.add_parser("rgbd", help="flockmap's ORB RGB-D odometry beside Open3D's on ICL-NUIM frames")

@@ -9,19 +9,24 @@ from flockmap.config import FlockmapConfig, load_config
 from flockmap.datasets.registry import FORMATS
 
 
-def int_at_least(minimum: int):
-    """An argparse ``type``: an integer >= ``minimum``, else a one-line usage error."""
+def int_at_least(minimum: int, maximum: int | None = None):
+    """An argparse ``type``: an integer >= ``minimum`` (and <= ``maximum``), else a one-line usage error."""
 
     def parse(text: str) -> int:
         try:
             value = int(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
+        if value < minimum or (maximum is not None and value > maximum):
+            bound = f"within [{minimum}, {maximum}]" if maximum is not None else f">= {minimum}"
+            raise argparse.ArgumentTypeError(f"must be {bound}, got {value}")
         return value
 
     return parse
+
+
+#: every random process is seeded from one int that OpenCV, Open3D and numpy all accept
+seed = int_at_least(0, 2**31 - 1)
 
 
 def positive_float(text: str) -> float:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from flockmap.commands.common import int_at_least
+from flockmap.commands.common import int_at_least, seed
 
 
 def add_parser(subparsers) -> None:
@@ -14,7 +14,7 @@ def add_parser(subparsers) -> None:
     sub = p.add_subparsers(dest="experiment", required=True, metavar="NAME")
     f3 = sub.add_parser("fig3", help="Fig. 3: PSO registration of a displaced cloud and its MSE curve")
     f3.add_argument("--out", type=Path, required=True, metavar="DIR")
-    f3.add_argument("--seed", type=int, default=0)
+    f3.add_argument("--seed", type=seed, default=0)
     f3.add_argument("--data", type=Path, default=None, metavar="DIR",
                     help="shared data root (default: $FLOCKMAP_DATA or ../shared/data); a generated shape without it")
     f3.set_defaults(func=run_fig3_command, results_folder=True)

@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from flockmap.commands.common import int_at_least
+from flockmap.commands.common import int_at_least, seed
 
 _METHODS = ["pso", "icp", "pso-icp", "ransac", "fgr"]
 
@@ -47,8 +47,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--method", choices=_METHODS, default="pso-icp", help="registration method (default: pso-icp)")
     p.add_argument("--init", type=Path, default=None, metavar="T.txt",
                    help="initial guess T_target_source, a 4x4 text matrix (default: identity)")
-    p.add_argument("--seed", type=int_at_least(0), default=0,
-                   help="random seed (swarm, sampling, Open3D's RANSAC/FGR), >= 0 (default: 0)")
+    p.add_argument("--seed", type=seed, default=0,
+                   help="random seed (swarm, sampling, Open3D's RANSAC/FGR), 0 to 2^31-1 (default: 0)")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="results folder (created if needed)")
     p.set_defaults(func=run, results_folder=True)
 

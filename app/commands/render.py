@@ -21,6 +21,10 @@ def run(args: argparse.Namespace) -> int:
     from flockmap.io.trajectory import read_trajectory
     from flockmap.io.clouds import read_points
 
+    from flockmap.errors import RenderError
+
+    if args.out.is_dir():
+        raise RenderError(f"{args.out}: is a folder; --out names the PNG file to write")
     points, _ = read_points(args.map)
     traj = read_trajectory(args.trajectory).positions if args.trajectory else None
     render_map(points, args.out, traj, view=args.view)

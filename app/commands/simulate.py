@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from flockmap.commands.common import int_at_least, positive_float
+from flockmap.commands.common import int_at_least, positive_float, seed
 from flockmap.config import load_config
 from flockmap.simulator.outdir import SimulationError
 
@@ -31,7 +31,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     )
     p.add_argument("--sensor", choices=["lidar", "rgbd"], default="lidar", help="what to simulate (default: lidar)")
     p.add_argument("--size", type=int, choices=[50, 100, 150], help="lidar: world side in metres (config: simulator.size)")
-    p.add_argument("--seed", type=int, help="random seed of world and noise (config: simulator.seed)")
+    p.add_argument("--seed", type=seed, help="random seed of world and noise (config: simulator.seed)")
     p.add_argument("--repetitive", action="store_true", default=None,
                    help="lidar: identical blocks and street furniture on a regular grid (config: simulator.repetitive)")
     p.add_argument("--config", type=Path, help="YAML merged over the defaults")

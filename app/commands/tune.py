@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from flockmap.commands.common import add_dataset_args, add_progress_arg, config_from_args
+from flockmap.commands.common import add_dataset_args, add_progress_arg, config_from_args, int_at_least, seed
 
 
 def add_parser(subparsers) -> None:
@@ -16,10 +16,10 @@ def add_parser(subparsers) -> None:
                    help="comma list from loop_threshold,loop_info_scale,robust_kernel,ekf_q_scale,ekf_r_scale,"
                         "keyframe_dist,orb_nfeatures,orb_fast_threshold (default: the first six for LiDAR data; "
                         "ekf_q_scale,ekf_r_scale,orb_nfeatures,orb_fast_threshold for RGB-D data)")
-    p.add_argument("--particles", type=int, default=8)
-    p.add_argument("--iterations", type=int, default=6)
-    p.add_argument("--workers", type=int, default=2, help="parallel pipeline runs (worker processes)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--particles", type=int_at_least(1, 1000), default=8, help="swarm size, 1-1000 (default 8)")
+    p.add_argument("--iterations", type=int_at_least(0, 1000), default=6, help="swarm iterations, 0-1000 (default 6)")
+    p.add_argument("--workers", type=int_at_least(1, 64), default=2, help="parallel pipeline runs (worker processes, 1-64)")
+    p.add_argument("--seed", type=seed, default=0)
     p.add_argument("--out", type=Path, required=True, metavar="DIR")
     add_progress_arg(p)
     p.set_defaults(func=run, results_folder=True)
