@@ -142,7 +142,7 @@ def test_read_pcd(tmp_path):
         ("a.bin", b"\0" * 20, "size 20 bytes is not a multiple of 16"),
         ("a.bin", b"", "empty"),
         ("a.txt", b"1 2 3", "unknown point-cloud extension"),
-        ("a.ply", b"not a ply", "Open3D read no points"),
+        ("a.ply", b"not a ply", "not a valid .ply header"),
         ("a.xyz", b"1 2\n3 4\n", "wrong shape"),
     ],
 )
@@ -439,3 +439,22 @@ def test_inspect_real_kitti(shared_data, run_cli, capsys):
     assert run_cli(["inspect", str(root), "--format", "kitti"]) == 0
     out = capsys.readouterr().out
     assert "frames        10" in out and "imu           none" in out and "ground truth  yes" in out
+
+
+@pytest.mark.parametrize("ascii_", [False, True])
+@pytest.mark.parametrize("ext", [".ply", ".pcd"])
+def test_a_truncated_cloud_is_refused_not_read_as_garbage(tmp_path, ext, ascii_):
+    """A header promising 1000 points over a payload holding far fewer: Open3D (RPly) would fill
+    the rest with uninitialised memory; the reader names the file and the shortfall."""
+    import open3d as o3d
+
+    pts = np.random.default_rng(3).uniform(-5, 5, (1000, 3))
+    full = tmp_path / f"full{ext}"
+    o3d.io.write_point_cloud(str(full), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)), write_ascii=ascii_)
+    got, _ = read_points(full)
+    np.testing.assert_allclose(got, pts, atol=1e-4)  # the whole file still reads
+    data = full.read_bytes()
+    cut = tmp_path / f"cut{ext}"
+    cut.write_bytes(data[: len(data) - (len(data) * 9) // 10 // 2])  # lose about 45% of the file
+    with pytest.raises(CloudFileError, match=rf"{cut}: truncated: the header promises 1000"):
+        read_points(cut)

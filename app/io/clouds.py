@@ -57,8 +57,88 @@ def _read_bin(path: Path) -> np.ndarray:
     return np.fromfile(path, dtype="<f4").reshape(-1, 4)
 
 
+_PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
+              "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
+_HEADER_MAX = 64 * 1024
+
+
+def _header(path: Path, end: bytes) -> tuple[list[str], int]:
+    """The header's lines and the payload's first byte, for formats whose header ends with ``end``."""
+    with open(path, "rb") as f:
+        head = f.read(_HEADER_MAX)
+    at = head.find(end)
+    if at < 0:
+        raise _fail(path, f"no '{end.decode().strip()}' line in its first {_HEADER_MAX // 1024} KiB: not a valid "
+                          f"{path.suffix.lower()} header")
+    stop = head.index(b"\n", at) + 1 if b"\n" in head[at:] else len(head)
+    return head[:stop].decode("ascii", "replace").splitlines(), stop
+
+
+def _check_ply_payload(path: Path) -> None:
+    """The data must hold what the header promises: RPly reads a short file as uninitialised points."""
+    lines, start = _header(path, b"end_header")
+    fmt, elements = None, []
+    for line in lines:
+        words = line.split()
+        if not words:
+            continue
+        if words[0] == "format" and len(words) > 1:
+            fmt = words[1]
+        elif words[0] == "element" and len(words) == 3 and words[2].isdigit():
+            elements.append([words[1], int(words[2]), 0, False])  # name, count, fixed row bytes, has lists
+        elif words[0] == "property" and elements:
+            if len(words) >= 5 and words[1] == "list":
+                elements[-1][2] += _PLY_SIZES.get(words[2], 1)  # the count; a list may be empty
+                elements[-1][3] = True
+            elif len(words) >= 3:
+                elements[-1][2] += _PLY_SIZES.get(words[1], 4)
+    vertices = next((e[1] for e in elements if e[0] == "vertex"), None)
+    if fmt is None or vertices is None:
+        return  # not a layout we can check; Open3D judges it
+    payload = path.stat().st_size - start
+    if fmt == "ascii":
+        with open(path, "rb") as f:
+            f.seek(start)
+            rows = sum(1 for row in f if row.strip())
+        need = sum(e[1] for e in elements)
+        if rows < need:
+            raise _fail(path, f"truncated: the header promises {need} data lines ({vertices} vertices), "
+                              f"the file holds {rows}")
+        return
+    need = sum(e[1] * e[2] for e in elements)  # at least this many bytes (lists counted empty)
+    if payload < need:
+        have = payload // max(elements[0][2], 1) if elements[0][0] == "vertex" else None
+        more = f" (room for {have} vertices)" if have is not None else ""
+        raise _fail(path, f"truncated: the header promises {vertices} vertices, {need} bytes of data at least, "
+                          f"the file holds {payload}{more}")
+
+
+def _check_pcd_payload(path: Path) -> None:
+    """The same for PCD ``DATA ascii`` and ``binary`` (compressed data carries its own sizes)."""
+    lines, start = _header(path, b"DATA ")
+    fields = {w[0].upper(): w[1:] for w in (line.split() for line in lines) if w}
+    try:
+        points = int(fields["POINTS"][0])
+        row = sum(int(s) * int(c) for s, c in zip(fields["SIZE"], fields.get("COUNT", ["1"] * len(fields["SIZE"]))))
+        data = fields["DATA"][0].lower()
+    except (KeyError, IndexError, ValueError):
+        return  # not a layout we can check; Open3D judges it
+    payload = path.stat().st_size - start
+    if data == "ascii":
+        with open(path, "rb") as f:
+            f.seek(start)
+            rows = sum(1 for line in f if line.strip())
+        if rows < points:
+            raise _fail(path, f"truncated: the header promises {points} points, the file holds {rows} lines")
+    elif data == "binary" and payload < points * row:
+        raise _fail(path, f"truncated: the header promises {points} points ({points * row} bytes), the file holds "
+                          f"{payload} bytes")
+
+
 def _read_open3d(path: Path) -> np.ndarray:
     import open3d as o3d
+
+    (_check_ply_payload if path.suffix.lower() == ".ply" else _check_pcd_payload)(path)
 
     # Open3D reports failures by printing a warning and returning an empty cloud: silence the
     # print (our own error says it in one line) and judge the result.
