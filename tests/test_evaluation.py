@@ -288,11 +288,30 @@ def test_association_direction_on_equal_lengths_matches_evo():
     np.testing.assert_array_equal(est_t[i_est], evo_est.timestamps)
 
 
-def test_index_association_over_common_prefix():
-    a = Trajectory(np.stack([np.eye(4)] * 7))
-    b = Trajectory(np.stack([np.eye(4)] * 4), np.arange(4.0))
-    i_a, i_b = associate(a, b)
-    assert list(i_a) == list(i_b) == [0, 1, 2, 3]
+def test_index_association_needs_equal_lengths(tmp_path, capsys):
+    """Untimed trajectories pair by index only when they are equally long: a KITTI estimate cut to
+    4 of 7 poses is refused, as ``evo_ape kitti`` refuses it ("data matrices must have the same shape")."""
+    from flockmap import cli
+    from flockmap.io.trajectory import write_kitti
+
+    a = Trajectory(np.stack([se3.make_T(t=[float(k), float(k * k), 0.0]) for k in range(7)]))
+    b = Trajectory(a.poses[:4], np.arange(4.0))
+    with pytest.raises(EvaluationError, match="the reference has 7 poses and the estimate 4, with no timestamps on one"):
+        associate(a, b)
+    i_a, i_b = associate(a, Trajectory(a.poses))
+    assert list(i_a) == list(i_b) == list(range(7))
+    write_kitti(tmp_path / "gt.txt", a)
+    write_kitti(tmp_path / "cut.txt", Trajectory(a.poses[:4]))
+    assert cli.main(["evaluate", str(tmp_path / "gt.txt"), str(tmp_path / "cut.txt")]) == 1
+    assert "7 poses and the estimate 4" in capsys.readouterr().err
+
+
+def test_a_thin_timestamp_association_is_warned_with_the_counts(caplog):
+    gt = Trajectory(np.stack([se3.make_T(t=[float(k), float(k % 3), 0.0]) for k in range(20)]), np.arange(20.0))
+    est = Trajectory(gt.poses[:10], np.arange(10.0) + 15.0)  # only 5 stamps overlap
+    with caplog.at_level("WARNING"):
+        assert evaluate(gt, est, align="none").pairs == 5
+    assert "associated only 5 of 10 possible poses" in caplog.text
 
 
 def test_perfect_estimate_has_zero_error_and_recovers_the_offset():
@@ -335,9 +354,9 @@ def test_bad_arguments(kwargs, problem):
 def test_too_few_pairs_and_too_large_delta():
     gt, est = kitti_pair(34, n=10)
     with pytest.raises(EvaluationError, match="only 2 associated pose.*se3 alignment needs at least 3"):
-        evaluate(gt, Trajectory(est.poses[:2]), "se3")
+        evaluate(Trajectory(gt.poses[:2]), Trajectory(est.poses[:2]), "se3")
     with pytest.raises(EvaluationError, match="only 1 associated pose.*needs at least 2"):
-        evaluate(gt, Trajectory(est.poses[:1]), "none")
+        evaluate(Trajectory(gt.poses[:1]), Trajectory(est.poses[:1]), "none")
     with pytest.raises(EvaluationError, match="RPE delta 10 needs at least 11 associated poses, got 10"):
         evaluate(gt, est, "se3", delta=10)
     assert evaluate(gt, est, "se3", delta=9).rpe_trans_errors.size == 1

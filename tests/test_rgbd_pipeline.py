@@ -190,8 +190,10 @@ def test_an_untimed_reference_is_paired_by_frame_index():
     ref = Trajectory(np.stack([se3.from_yaw(0.1 * k, [k, k * k / 10, 0.0]) for k in range(10)]))  # pose k = frame k
     ran = SimpleNamespace(frame_indexed=True, frame_indices=np.array([0, 1, 2, 5, 6]),  # frames 3, 4 skipped
                           trajectory=Trajectory(ref.poses[[0, 1, 2, 5, 6]], np.array([0.0, 1, 2, 5, 6]) / 30))
-    paired = _reference_for(ref, ran, "ref.log")
+    paired = _reference_for(ref, ran, "ref.log", frames=10)  # a 10-frame dataset
     np.testing.assert_array_equal(paired.poses[:, 0, 3], [0, 1, 2, 5, 6])
     assert evaluate(paired, ran.trajectory).ate.rmse < 1e-9
-    with pytest.raises(EvaluationError):
-        _reference_for(Trajectory(ref.poses[:4]), ran, "short.log")
+    with pytest.raises(EvaluationError, match="short.log: has 4 poses for a dataset of 10 frames"):
+        _reference_for(Trajectory(ref.poses[:4]), ran, "short.log", frames=10)
+    with pytest.raises(EvaluationError, match="long.log: has 10 poses for a dataset of 7 frames"):
+        _reference_for(ref, ran, "long.log", frames=7)  # another sequence's reference, longer than this one

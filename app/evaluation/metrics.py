@@ -19,6 +19,8 @@ The pipeline reproduces evo 1.38 step by step (``evo_ape``/``evo_rpe`` with ``-a
 
 from __future__ import annotations
 
+import logging
+
 import math
 from dataclasses import dataclass, field
 
@@ -33,6 +35,14 @@ ALIGNMENTS = ("se3", "sim3", "none")
 
 # --------------------------------------------------------------------------------------------
 # building blocks
+
+
+#: fewer associated poses than this fraction of the shorter trajectory's are warned about (evo prints
+#: "Found N of max. M possible matching timestamps" for the same reason)
+MIN_ASSOCIATED_FRACTION = 0.9
+
+
+log = logging.getLogger(__name__)
 
 
 class DegenerateAlignmentError(EvaluationError):
@@ -90,12 +100,16 @@ def associate(
 
     With timestamps on both: every pose of the trajectory with fewer poses (``est`` on a tie)
     is matched to the nearest stamp of the other within ``max_time_diff`` seconds (the later
-    neighbour wins only when strictly closer), or dropped. Otherwise by index over the first
-    ``min(len(ref), len(est))`` poses.
+    neighbour wins only when strictly closer), or dropped. Otherwise by index, which needs equal
+    lengths (as evo's KITTI mode does): a shorter estimate is another run, not a prefix.
     """
     if ref.timestamps is None or est.timestamps is None:
-        n = min(len(ref), len(est))
-        return np.arange(n), np.arange(n)
+        if len(ref) != len(est):
+            raise EvaluationError(
+                f"the reference has {len(ref)} poses and the estimate {len(est)}, with no timestamps on "
+                f"{'both' if ref.timestamps is None and est.timestamps is None else 'one'} to associate them: "
+                "pairing by index needs equal lengths")
+        return np.arange(len(ref)), np.arange(len(ref))
     for name, traj in (("reference", ref), ("estimate", est)):
         if np.any(np.diff(traj.timestamps) <= 0.0):
             raise EvaluationError(f"the {name} timestamps are not strictly increasing")
@@ -228,6 +242,10 @@ def evaluate(
     _check_arguments(align, delta, max_time_diff)
     i_ref, i_est = associate(ref, est, max_time_diff)
     _check_pairs(ref, est, len(i_ref), align, delta, max_time_diff)
+    possible = min(len(ref), len(est))
+    if len(i_ref) < MIN_ASSOCIATED_FRACTION * possible:
+        log.warning("associated only %d of %d possible poses (max_time_diff %g s): are these trajectories "
+                    "of the same run?", len(i_ref), possible, max_time_diff)
     Q, P = ref.poses[i_ref], est.poses[i_est]
     R, t, s = np.eye(3), np.zeros(3), 1.0
     if align != "none":

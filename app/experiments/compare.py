@@ -56,7 +56,7 @@ def compare(data: str | Path, cfg: FlockmapConfig, out_dir: str | Path, progress
     write_tum(out_dir / "kiss_icp_tum.txt", kiss_traj)
     gt = result.gt
     if gt is None and ref_traj is not None:
-        gt = _reference_for(ref_traj, result, reference)
+        gt = _reference_for(ref_traj, result, reference, len(dataset))
     systems = {
         "flockmap": _system_entry(result.trajectory, result.runtime_s, gt, cfg),
         "kiss-icp": _system_entry(kiss_traj, kiss_busy, gt, cfg),
@@ -88,15 +88,16 @@ def compare(data: str | Path, cfg: FlockmapConfig, out_dir: str | Path, progress
     return summary
 
 
-def _reference_for(ref: Trajectory, result, path) -> Trajectory:
-    """An untimed reference (a Redwood ``.log``: pose k is frame k) on a frame-indexed run: the
-    reference's poses of the frames that ran, at the run's timestamps, so skipped frames cannot
-    shift the pairing. Anything else is associated as it is."""
+def _reference_for(ref: Trajectory, result, path, frames: int) -> Trajectory:
+    """An untimed reference (a Redwood ``.log``: pose k is frame k) on a frame-indexed run of a
+    dataset of ``frames`` frames: the reference's poses of the frames that ran, at the run's
+    timestamps, so skipped frames cannot shift the pairing. It must hold one pose per frame of the
+    dataset (another length is another sequence). Anything else is associated as it is."""
     ids = getattr(result, "frame_indices", None)
     if ref.timestamps is not None or ids is None or not getattr(result, "frame_indexed", False):
         return ref
-    if len(ids) and (ids.min() < 0 or ids.max() >= len(ref)):
-        raise EvaluationError(f"{path}: has {len(ref)} poses, but the run reached frame {int(ids.max())}")
+    if len(ref) != frames:
+        raise EvaluationError(f"{path}: has {len(ref)} poses for a dataset of {frames} frames: not this sequence's")
     return Trajectory(ref.poses[ids], result.trajectory.timestamps)
 
 
