@@ -63,6 +63,14 @@ def test_unknown_tunable_is_a_clear_error(tmp_path, capsys):
     simulate(load_config().simulator, data, max_frames=5, progress=False)
     assert main(["tune", str(data), "--params", "warp_factor", "--out", str(tmp_path / "t")]) == 1
     assert "unknown tunable parameter(s) warp_factor" in capsys.readouterr().err
+    # parameters the LiDAR pipeline never reads are refused, not tuned to noise
+    assert main(["tune", str(data), "--params", "orb_nfeatures", "--out", str(tmp_path / "t")]) == 1
+    assert "orb_nfeatures tune the RGB-D visual odometry; this is LiDAR data" in capsys.readouterr().err
+    no_imu = tmp_path / "no_imu.yaml"
+    no_imu.write_text("ekf:\n  use_imu: false\n")
+    assert main(["tune", str(data), "--config", str(no_imu), "--params", "ekf_q_scale", "--out", str(tmp_path / "t")]) == 1
+    assert "ekf_q_scale scales the IMU's noise, and no IMU is fused here" in capsys.readouterr().err
+    assert not (tmp_path / "t").exists()
 
 
 def test_orb_thresholds_map_to_the_rgbd_config_and_round_trip():

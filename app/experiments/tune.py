@@ -125,6 +125,12 @@ def tune(data: str | Path, base: FlockmapConfig, names: tuple[str, ...] = DEFAUL
         if lidar_only:
             raise ConfigError(f"{', '.join(lidar_only)} is a LiDAR back-end parameter; the RGB-D odometry "
                               "chooses its own keyframes")
+    else:  # a parameter the LiDAR pipeline never reads would be "tuned" to noise
+        rgbd_only = [n for n in names if n.startswith("orb_")]
+        if rgbd_only:
+            raise ConfigError(f"{data}: {', '.join(rgbd_only)} tune the RGB-D visual odometry; this is LiDAR data")
+        if not (base.ekf.use_imu and info.has_imu) and "ekf_q_scale" in names:
+            raise ConfigError(f"{data}: ekf_q_scale scales the IMU's noise, and no IMU is fused here")
     no_ekf = rgbd and not (base.ekf.use_imu and info.has_imu)  # the RGB-D path runs the EKF only with an IMU
     if no_ekf:
         ekf_only = [n for n in names if n.startswith("ekf_")]
