@@ -15,6 +15,7 @@ import open3d as o3d
 
 from flockmap.geometry import se3
 from flockmap.registration.errors import RegistrationError
+from flockmap.registration.information import DEGENERATE_CONDITION, conditioning, point_information
 from flockmap.registration.result import RegistrationResult
 from flockmap.registration.rigid_objective import DistanceField, RigidObjective
 from flockmap.registration.swarm import SwarmParams, minimize
@@ -107,9 +108,14 @@ def _result(src: _Prepared, tgt: _Prepared, res, params: RegistrationParams, **e
     Ad = se3.adjoint(T)
     info = Ad.T @ info_left @ Ad
     ok = res.fitness >= params.min_fitness
+    reason = "" if ok else f"ICP fitness {res.fitness:.2f} below {params.min_fitness:.2f}"
+    src_points = np.asarray(src.cloud.points)
+    cond = conditioning(point_information(src_points), src_points)
+    if ok and cond < DEGENERATE_CONDITION:  # a perfect fit that pins nothing down is no registration
+        ok, reason = False, (f"degenerate: the source's points leave a motion unconstrained (information "
+                             f"conditioning {cond:.1e} < {DEGENERATE_CONDITION:g}: a line or a point)")
     return RegistrationResult(T, float(res.fitness), float(res.inlier_rmse), info, extra.pop("iterations", -1), ok,
-                              reason="" if ok else f"ICP fitness {res.fitness:.2f} below {params.min_fitness:.2f}",
-                              **extra)
+                              reason=reason, **extra)
 
 
 def pso_search(source: np.ndarray, target: np.ndarray, params: RegistrationParams, seed: int,

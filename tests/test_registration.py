@@ -386,3 +386,22 @@ def test_cli_help_documents_the_exit_status(capsys):
         main(["register", "--help"])
     text = capsys.readouterr().out
     assert "converged" in text and "exit status" in text and "T_target_source.txt" in text
+
+
+def test_a_degenerate_source_is_not_called_a_success(bunny_model):
+    """200 collinear points fit the bunny perfectly (fitness 1.0) at many poses: the registration
+    is rank-deficient (a turn about the line is free), so it must come back unconverged, saying so;
+    well-spread clouds stay far from the threshold."""
+    from flockmap.registration.information import DEGENERATE_CONDITION, conditioning, point_information
+
+    c, ext = bunny_model.mean(axis=0), float(np.ptp(bunny_model, axis=0).max())
+    line = c + np.outer(np.linspace(-0.3, 0.3, 200) * ext, [1.0, 0.3, 0.2])
+    res = register("pso-icp", line, bunny_model, RegistrationParams(), seed=0)
+    assert not res.converged and res.fitness > 0.9 and "degenerate" in res.reason, res  # measured fitness 1.0
+    assert not register("icp", line, bunny_model, RegistrationParams(), seed=0).converged  # (off the surface too)
+    assert conditioning(point_information(line), line) < 1e-12
+    assert conditioning(point_information(line[:1]), line[:1]) < 1e-12  # one point: every turn is free
+    # measured 0.44 on the bunny, 0.46 on a flat patch: 5 orders of magnitude above the threshold
+    for cloud in (bunny_model, c + np.c_[np.random.default_rng(0).uniform(-0.02, 0.02, (500, 2)), np.zeros(500)]):
+        assert conditioning(point_information(cloud), cloud) > 1e4 * DEGENERATE_CONDITION
+    assert register("icp", bunny_model[::2], bunny_model, RegistrationParams(), seed=0).converged
