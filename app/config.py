@@ -367,10 +367,12 @@ def build_config(overrides: dict[str, Any] | None = None, source: str = "<overri
         raise ConfigError(f"{source}: invalid config: " + "; ".join(problems)) from None
 
 
-def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> FlockmapConfig:
-    """The defaults, then the YAML file at ``path`` (if any), then ``overrides`` (from CLI flags)."""
+def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None,
+                overrides_source: str = "overrides") -> FlockmapConfig:
+    """The defaults, then the YAML file at ``path`` (if any), then ``overrides`` (from CLI flags,
+    named ``overrides_source`` in errors)."""
     user: dict[str, Any] = {}
-    source = "defaults"
+    source = overrides_source if overrides else "defaults"
     if path is not None:
         path = Path(path)
         source = str(path)
@@ -386,6 +388,7 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
             raise ConfigError(f"{path}: a config file must hold a mapping at the top level")
     if overrides:
         user = merge(user, overrides)
+        source = f"{path} with the {overrides_source}" if path is not None else source
     return build_config(user, source)
 
 

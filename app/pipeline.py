@@ -12,6 +12,7 @@ from tqdm import tqdm
 
 from flockmap.config import FlockmapConfig
 from flockmap.datasets.base import Dataset
+from flockmap.errors import DatasetError, FlockmapError
 from flockmap.export.results import write_lidar_run, write_rgbd_run
 from flockmap.io.trajectory import Trajectory
 from flockmap.mappers.common import ALIGNMENT_WINDOW_S, imu_rate_hz
@@ -56,12 +57,17 @@ def run_dataset(dataset: Dataset, cfg: FlockmapConfig, progress: bool = True, de
             imu = info.imu.between(frame.timestamp - ALIGNMENT_WINDOW_S, frame.timestamp + ALIGNMENT_WINDOW_S) \
                 if first else frame.imu
         first = False
-        if rgbd:
-            mapper.register_frame(frame.rgb, frame.depth, frame.timestamp, imu=imu, frame_index=frame.index)
-        else:
-            mapper.register_frame(frame.points, frame.timestamp, imu=imu)
+        try:
+            if rgbd:
+                mapper.register_frame(frame.rgb, frame.depth, frame.timestamp, imu=imu, frame_index=frame.index)
+            else:
+                mapper.register_frame(frame.points, frame.timestamp, imu=imu)
+        except FlockmapError as exc:  # name the frame's file: the mapper only knows arrays
+            raise type(exc)(f"{frame.source}: {exc}") from None
         if frame.T_world_sensor_gt is not None:
             gt.append(frame.T_world_sensor_gt)
+    if first:
+        raise DatasetError(f"{info.root}: no frame was usable (all {len(dataset)} were skipped as unreadable)")
     traj = mapper.finish()
     ground_truth = Trajectory(np.array(gt), traj.timestamps) if gt and len(gt) == len(traj) else None
     return mapper.result(ground_truth)

@@ -8,6 +8,14 @@ import numpy as np
 from flockmap.ranges import NonNegative
 
 GRAVITY_M_S2 = 9.80665
+#: beyond these no IMU measures (1000 g; 1000 rad/s is 57,000 deg/s): a corrupt sample, not motion
+MAX_ACCEL_M_S2 = 1.0e4
+MAX_GYRO_RAD_S = 1.0e3
+
+
+def implausible(gyro: np.ndarray, accel: np.ndarray) -> np.ndarray:
+    """Rows whose angular rate or specific force no IMU could measure."""
+    return (np.abs(gyro) > MAX_GYRO_RAD_S).any(axis=-1) | (np.abs(accel) > MAX_ACCEL_M_S2).any(axis=-1)
 
 
 @dataclass(frozen=True)

@@ -390,3 +390,28 @@ def test_arguments_that_crashed_late_are_refused_at_the_door(run_cli, tmp_path, 
         assert exit_info.value.code == 2
         assert "must be within" in capsys.readouterr().err
     assert not any((tmp_path / name).exists() for name in ("r", "t", "g"))
+
+
+def test_messages_say_what_went_wrong_and_where(run_cli, tmp_path, capsys):
+    """No usable frame, an absurd IMU sample, a bad simulator flag: one line that says so, not a
+    failure further down (an Open3D write, a voxel overflow, a 'defaults' config)."""
+    far = make_sim(tmp_path / "far")
+    for f in (far / "scans").glob("*.bin"):
+        a = np.fromfile(f, dtype="<f4").reshape(-1, 4)
+        a[:, :3] += 1e12
+        a.tofile(f)
+    one_error_line(capsys, run_cli(["run", str(far), "--out", str(tmp_path / "o1"), "--no-progress"]),
+                   "no frame was usable: the map is empty (4 of 4 scans held no point within 1-80 m")
+    broken = make_sim(tmp_path / "broken")
+    for f in (broken / "scans").glob("*.bin"):
+        f.write_bytes(f.read_bytes()[:8])
+    one_error_line(capsys, run_cli(["run", str(broken), "--skip-bad-frames", "--out", str(tmp_path / "o2"),
+                                    "--no-progress"]), str(broken), "no frame was usable (all 4 were skipped")
+    wild = make_sim(tmp_path / "wild")
+    lines = (wild / "imu.csv").read_text().splitlines()
+    lines[3] = ",".join(lines[3].split(",")[:4] + ["1e30", "0.0", "9.81"])
+    (wild / "imu.csv").write_text("\n".join(lines) + "\n")
+    one_error_line(capsys, run_cli(["inspect", str(wild)]), f"{wild / 'imu.csv'} line 4", "specific force beyond")
+    one_error_line(capsys, run_cli(["simulate", "--sensor", "rgbd", "--width", "7", "--out", str(tmp_path / "s")]),
+                   "command-line options: invalid config: simulator.rgbd", "width, height >= 8")
+    assert not any((tmp_path / n).exists() for n in ("o1", "o2", "s"))

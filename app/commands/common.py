@@ -69,4 +69,4 @@ def config_from_args(args: argparse.Namespace, extra: dict | None = None) -> Flo
     overrides = dataset_overrides(args)
     for key, value in (extra or {}).items():
         overrides.setdefault(key, {}).update(value)
-    return load_config(getattr(args, "config", None), overrides)
+    return load_config(getattr(args, "config", None), overrides, overrides_source="command-line options")

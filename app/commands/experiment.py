@@ -51,7 +51,7 @@ def run_ablation_command(args: argparse.Namespace) -> int:
     from flockmap.experiments.ablation import run_ablation
 
     overrides = {"dataset": {"format": args.format}} if args.format else None
-    cfg = load_config(args.config, overrides)
+    cfg = load_config(args.config, overrides, overrides_source="command-line options")
     s = run_ablation(args.experiment, args.data, cfg, args.out, max_frames=args.frames,
                      progress=not getattr(args, "quiet", False))
     key = s["switch"].split(".")[1]

@@ -62,7 +62,7 @@ class _DepthStats:
 
 
 def run(args: argparse.Namespace) -> int:
-    cfg = load_config(args.config, _overrides(args))
+    cfg = load_config(args.config, _overrides(args), overrides_source="command-line options")
     ds = open_dataset(args.data, cfg.dataset)
     info = ds.info
 

@@ -65,11 +65,12 @@ def run(args: argparse.Namespace) -> int:
         raise SimulationError(f"{' and '.join(wrong)} do{'es' if len(wrong) == 1 else ''} not apply to --sensor {args.sensor}")
     sim: dict = {k: v for k, v in (("size", args.size), ("seed", args.seed), ("repetitive", args.repetitive))
                  if v is not None}
-    cfg = load_config(args.config, overrides={"simulator": sim} if sim else None)
+    cfg = load_config(args.config, overrides={"simulator": sim} if sim else None, overrides_source="command-line options")
     if rgbd:
         extra = _rgbd_overrides(args, cfg)
         if extra:
-            cfg = load_config(args.config, overrides={"simulator": {**sim, "rgbd": extra}})
+            cfg = load_config(args.config, overrides={"simulator": {**sim, "rgbd": extra}},
+                              overrides_source="command-line options")
     progress = not (args.no_progress or getattr(args, "quiet", False))
     if rgbd:
         from flockmap.simulator.rgbd import simulate_rgbd  # Open3D loads only when the command runs

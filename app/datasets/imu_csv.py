@@ -20,7 +20,7 @@ import numpy as np
 
 from flockmap.datasets.textfile import read_text_file
 from flockmap.errors import DatasetError
-from flockmap.fusion.imu import ImuSamples
+from flockmap.fusion.imu import MAX_ACCEL_M_S2, MAX_GYRO_RAD_S, ImuSamples, implausible
 
 log = logging.getLogger(__name__)
 
@@ -76,6 +76,7 @@ def read_imu_csv(path: str | Path, gap_factor: float = 10.0) -> ImuCsv:
             raise DatasetError(f"{path} line {lineno}: non-numeric value '{bad}'") from None
         if not all(math.isfinite(v) for v in row):
             raise DatasetError(f"{path} line {lineno}: non-finite value (NaN or inf)")
+
         if stamps and ts <= stamps[-1]:
             what = "duplicate timestamp" if ts == stamps[-1] else "timestamp goes backwards"
             raise DatasetError(
@@ -92,6 +93,10 @@ def read_imu_csv(path: str | Path, gap_factor: float = 10.0) -> ImuCsv:
     t_ns = np.asarray(stamps, dtype=np.int64)
     t = t_ns / 1e9  # correctly rounded: 150000000 ns -> the same double as "0.15"
     v = np.asarray(values, dtype=np.float64)
+    bad = implausible(v[:, 0:3], v[:, 3:6])
+    if bad.any():
+        raise DatasetError(f"{path} line {lines[int(np.argmax(bad))]}: a rate beyond {MAX_GYRO_RAD_S:g} rad/s or a "
+                           f"specific force beyond {MAX_ACCEL_M_S2:g} m/s^2 (no IMU measures that: a corrupt sample)")
     samples = ImuSamples(t=t, gyro=v[:, 0:3].copy(), accel=v[:, 3:6].copy())
 
     if len(t_ns) < 2:

@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from flockmap.config import FlockmapConfig, dump_config
-from flockmap.errors import EvaluationError
+from flockmap.errors import DatasetError, EvaluationError
 from flockmap.evaluation.loops import loop_audit
 from flockmap.evaluation.metrics import EvalResult, evaluate
 from flockmap.io.atomic import atomic_write_json, finite_or_none
@@ -73,6 +73,10 @@ def write_lidar_run(out_dir: str | Path, result: RunResult, cfg: FlockmapConfig,
     """Write every file of a LiDAR ``flockmap run`` into ``out_dir`` and return the report dict:
     the trajectories, ``map.ply``, the snapshots (before and after loop closure) and the report."""
     out_dir = Path(out_dir)
+    if len(result.voxel_map) == 0:
+        p = cfg.preprocess
+        raise DatasetError(f"{dataset_name}: no frame was usable: the map is empty ({result.stats.empty_scans} of "
+                           f"{result.frames} scans held no point within {p.min_range:g}-{p.max_range:g} m of the sensor)")
     report = _run_report(out_dir, result, cfg, dataset_name, cfg.map.voxel_size)
     map_path = result.voxel_map.write_ply(out_dir / "map.ply")
     report["map"] = {"points": len(result.voxel_map), "path": str(map_path)}

@@ -16,7 +16,7 @@ from flockmap.config import FlockmapConfig
 from flockmap.errors import FlockmapError
 from flockmap.fusion.adaptive import WindowedNoiseAdapter
 from flockmap.fusion.ekf import EkfParams, PoseEkf, static_alignment
-from flockmap.fusion.imu import ImuNoise, ImuSamples
+from flockmap.fusion.imu import MAX_ACCEL_M_S2, MAX_GYRO_RAD_S, ImuNoise, ImuSamples, implausible
 from flockmap.geometry import se3
 from flockmap.io.trajectory import Trajectory
 
@@ -77,6 +77,10 @@ def imu_samples(imu) -> ImuSamples:
         raise MapperInputError("imu holds non-finite values")
     if len(a) > 1 and np.any(np.diff(a[:, 0]) <= 0):
         raise MapperInputError("imu sample times must be strictly increasing")
+    bad = implausible(a[:, 1:4], a[:, 4:7])
+    if bad.any():
+        raise MapperInputError(f"imu row {int(np.argmax(bad))}: a rate beyond {MAX_GYRO_RAD_S:g} rad/s or a specific "
+                               f"force beyond {MAX_ACCEL_M_S2:g} m/s^2 (a corrupt sample)")
     return ImuSamples(a[:, 0].copy(), a[:, 1:4].copy(), a[:, 4:7].copy())
 
 

@@ -60,6 +60,7 @@ class FrameStats:
     constant_velocity_predictions: int = 0
     map_rebuilds: int = 0  # voxel map rebuilt from the graph during the run (the final one not counted)
     deskewed: int = 0  # frames whose points were motion-compensated
+    empty_scans: int = 0  # frames with no point left after the range crop
     nis: list[float] = field(default_factory=list)
 
 
@@ -138,6 +139,7 @@ class LidarMapper(FrameLog):
         if point_times is not None:
             pts = self._deskew(pts, point_times, t)
         scan = self._odom.prepare(pts)
+        self.stats.empty_scans += int(scan.empty)
         if self._ekf is None:
             self._start(t, samples)
         else:
