@@ -389,3 +389,19 @@ def test_repetitive_world_has_identical_blocks_and_keeps_the_default_world():
     assert len(blocks) == (rep.layout.lines - 1) ** 2 and len(layouts) == 1  # every block alike
     plain = generate_world(50, 3)
     assert not np.allclose(np.diff(plain.grid_x), np.diff(plain.grid_x)[0])  # the default stays jittered
+
+
+def test_an_interrupted_simulation_is_refused_not_misread(tmp_path, capsys):
+    """meta.yaml is written last (and removed first on a re-run): a folder the simulator did not
+    finish is refused by name, not read as a one-scan generic dataset made of world.ply."""
+    from flockmap import cli
+    from flockmap.simulator import simulate as run_simulator
+
+    out = tmp_path / "sim"
+    run_simulator(load_config().simulator, out, max_frames=5, progress=False)
+    (out / "meta.yaml").unlink()  # as a kill before the last file leaves it
+    assert cli.main(["inspect", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "an incomplete flockmap simulation" in err and str(out) in err
+    run_simulator(load_config().simulator, out, max_frames=5, progress=False)  # simulating again mends it
+    assert cli.main(["inspect", str(out)]) == 0

@@ -40,6 +40,9 @@ def detect_format(path: str | Path) -> str:
         if fmt in FORMATS:
             return str(fmt)
         raise DatasetError(f"{meta}: unknown dataset format {fmt!r} (known: {', '.join(FORMATS)})")
+    if (path / "world.ply").is_file() and ((path / "scans").is_dir() or (path / "rgb").is_dir()):
+        raise DatasetError(f"{path}: an incomplete flockmap simulation: world.ply but no meta.yaml, which the "
+                           "simulator writes last (it was interrupted); simulate again (or pass --format)")
     if (path / "velodyne").is_dir() or (path / "sequences").is_dir():
         return "kitti"
     if is_tum(path):

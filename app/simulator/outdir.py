@@ -2,6 +2,8 @@
 
 A simulator writes into a new folder, an empty one, or one that holds only a previous output
 of the same simulator (re-running overwrites it, and frames beyond the new run's end are removed).
+``meta.yaml`` is written last and removed first, so a folder without it is an interrupted run
+(the dataset registry refuses it rather than reading its files as some other format).
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ def prepare_out_dir(out_dir: Path, ours: set[str]) -> None:
             f"{out_dir}: folder holds files that are not simulator output ({', '.join(sorted(foreign)[:3])}"
             f"{', ...' if len(foreign) > 3 else ''}); pick an empty or new folder"
         )
+    (out_dir / "meta.yaml").unlink(missing_ok=True)  # until the new run's is written, last
 
 
 def remove_stale_frames(folder: Path, frames: int, pattern: re.Pattern) -> None:
