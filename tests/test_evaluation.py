@@ -372,8 +372,33 @@ def test_no_matching_timestamps():
 def test_unsorted_timestamps_built_in_code():
     gt = _line(5, stamps=True)
     est = Trajectory(gt.poses, gt.timestamps[::-1].copy())
-    with pytest.raises(EvaluationError, match="estimate timestamps are not strictly increasing"):
+    with pytest.raises(EvaluationError, match="estimate timestamps are not in increasing order"):
         evaluate(gt, est)
+
+
+def test_a_repeated_ground_truth_stamp_matches_evo(tmp_path):
+    """Real TUM ground truth repeats a timestamp (fr2/desk); evo reads and associates it, and so
+    does flockmap, to the same numbers (1e-6)."""
+    from evo.core import sync
+    from evo.tools import file_interface
+
+    from flockmap.io.trajectory import read_tum, write_tum
+
+    rng = np.random.default_rng(11)
+    t = np.round(np.arange(60) * 0.1, 6)
+    t[30] = t[29]  # the repeat
+    gt = Trajectory(np.stack([se3.from_yaw(0.05 * k, [0.3 * k, np.sin(0.2 * k), 0.01 * k]) for k in range(60)]), t)
+    est_t = t[::2] + 0.003  # one estimate stamp falls on the repeated pair
+    est = Trajectory(np.stack([gt.poses[2 * i] @ se3.random_T(rng, 0.01, 0.02) for i in range(len(est_t))]), est_t)
+    write_tum(tmp_path / "gt.txt", gt)
+    write_tum(tmp_path / "est.txt", est)
+    ours = evaluate(read_tum(tmp_path / "gt.txt"), read_tum(tmp_path / "est.txt"), "se3")
+    ref, e = sync.associate_trajectories(file_interface.read_tum_trajectory_file(str(tmp_path / "gt.txt")),
+                                         file_interface.read_tum_trajectory_file(str(tmp_path / "est.txt")), max_diff=0.01)
+    e.align(ref, correct_scale=False)
+    evo_ate = float(np.sqrt(np.mean(np.sum((e.positions_xyz - ref.positions_xyz) ** 2, axis=1))))
+    assert ours.pairs == len(ref.timestamps) == 30 and np.count_nonzero(np.isclose(est_t, 2.903)) == 1
+    assert ours.ate.rmse == pytest.approx(evo_ate, abs=1e-6)
 
 
 def test_degenerate_alignment_on_a_straight_line(tmp_path, capsys):

@@ -146,8 +146,6 @@ MALFORMED = [
     ("tum nan", "t.txt", TUM_OK + "2.0 0 nan 0 0 0 0 1\n", "tum", "non-finite value 'nan'", 2),
     ("tum inf", "t.txt", "# c\n" + TUM_OK + "2.0 0 0 0 0 0 0 inf\n", "auto", "non-finite value 'inf'", 3),
     ("tum zero quaternion", "t.txt", TUM_OK + "2.0 0 0 0 0 0 0 0\n", "tum", "zero norm", 2),
-    ("tum duplicate stamp", "t.txt", TUM_OK + TUM_OK, "tum", "duplicate timestamp", 2),
-    ("tum unsorted", "t.txt", TUM_OK + "0.5 0 0 0 0 0 0 1\n", "tum", "decreasing timestamp", 2),
     ("kitti columns", "k.txt", KITTI_ROW + "1 0 0 0 0 1 0 0 0 0 1\n", "kitti", "expected 12 numbers", 2),
     ("kitti non-numeric", "k.txt", KITTI_ROW + KITTI_ROW.replace("1", "one", 1), "kitti", "not a number", 2),
     ("kitti nan", "k.txt", KITTI_ROW.replace("0", "nan", 1), "kitti", "non-finite", 1),
@@ -207,3 +205,21 @@ def test_explicit_format_overrides_extension(tmp_path):
     path.write_text(KITTI_ROW)
     assert len(read_trajectory(path, "kitti")) == 1
     assert Path(write_kitti(tmp_path / "x.log", read_trajectory(path, "kitti"))).exists()
+
+
+def test_what_evo_reads_is_read(tmp_path, caplog):
+    """A UTF-8 byte-order mark, lines out of order, a line repeated to the letter: read, sorted and
+    de-duplicated, with one warning each and the count; a stamp repeated with another pose (real
+    TUM fr2/desk ground truth has one) is kept, as evo keeps it."""
+    rows = [f"{t:.1f} {t} 0 0 0 0 0 1" for t in (0.0, 1.0, 2.0, 3.0)]
+    text = "\ufeff# t x y z qx qy qz qw\n" + "\n".join([rows[0], rows[2], rows[1], rows[3], rows[3]]) + "\n"
+    path = tmp_path / "est.txt"
+    path.write_text(text, encoding="utf-8")
+    with caplog.at_level("WARNING"):
+        traj = read_trajectory(path)
+    np.testing.assert_array_equal(traj.timestamps, [0.0, 1.0, 2.0, 3.0])
+    np.testing.assert_array_equal(traj.positions[:, 0], [0.0, 1.0, 2.0, 3.0])
+    assert "2 lines out of time order; sorted" in caplog.text and "1 repeated lines" in caplog.text
+    path.write_text(rows[0] + "\n" + rows[1] + "\n" + "1.0 5 0 0 0 0 0 1\n" + rows[2] + "\n")
+    twice = read_trajectory(path)
+    assert list(twice.timestamps) == [0.0, 1.0, 1.0, 2.0] and list(twice.positions[:, 0]) == [0.0, 1.0, 5.0, 2.0]

@@ -111,8 +111,8 @@ def associate(
                 "pairing by index needs equal lengths")
         return np.arange(len(ref)), np.arange(len(ref))
     for name, traj in (("reference", ref), ("estimate", est)):
-        if np.any(np.diff(traj.timestamps) <= 0.0):
-            raise EvaluationError(f"the {name} timestamps are not strictly increasing")
+        if np.any(np.diff(traj.timestamps) < 0.0):  # a repeated stamp is fine: evo matches it as this does
+            raise EvaluationError(f"the {name} timestamps are not in increasing order")
     est_is_longer = len(est) > len(ref)
     short, long_ = (ref, est) if est_is_longer else (est, ref)
     i_short, i_long = _match_nearest(short.timestamps, long_.timestamps, max_time_diff)

@@ -15,6 +15,8 @@ one line ``<file>:<line>: <problem>``. Writers are atomic and print every value 
 
 from __future__ import annotations
 
+import logging
+
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +27,8 @@ import numpy as np
 from flockmap.errors import TrajectoryFileError
 from flockmap.io.atomic import atomic_write_text
 from flockmap.geometry import se3
+
+log = logging.getLogger(__name__)
 
 FORMATS = ("tum", "kitti", "log")
 
@@ -81,7 +85,7 @@ def _data_lines(path: Path) -> list[_Line]:
     if not path.is_file():
         raise _error(path, "not a regular file")
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")  # a UTF-8 byte-order mark is no data
     except (OSError, UnicodeDecodeError) as exc:
         raise _error(path, f"cannot read trajectory file ({type(exc).__name__}: {exc})") from None
     lines = []
@@ -131,16 +135,24 @@ def _parse_tum(path: Path, lines: list[_Line]) -> Trajectory:
             raise _error(path, "quaternion (qx qy qz qw) has zero norm", lineno)
         poses[k] = se3.from_quat_translation(row[4:8], row[1:4])
     stamps = np.array([row[0] for row in rows])
-    bad = np.flatnonzero(np.diff(stamps) <= 0.0)
-    if bad.size:
-        k = int(bad[0]) + 1
-        kind = "duplicate" if stamps[k] == stamps[k - 1] else "decreasing"
-        raise _error(
-            path,
-            f"{kind} timestamp {float(stamps[k])!r} (previous pose, line {lines[k - 1][0]}, has "
-            f"{float(stamps[k - 1])!r}); TUM timestamps must be strictly increasing",
-            lines[k][0],
-        )
+    return _in_time_order(path, poses, stamps, rows)
+
+
+def _in_time_order(path: Path, poses: np.ndarray, stamps: np.ndarray, rows: list[np.ndarray]) -> Trajectory:
+    """What evo reads, and what a hand-edited file holds: lines out of order are sorted (stably),
+    lines repeated to the letter are dropped, each with one warning and its count; a timestamp
+    repeated with another pose is kept, as evo keeps it (real TUM ground truth has one)."""
+    table = np.asarray(rows, dtype=np.float64)
+    if np.any(np.diff(stamps) < 0.0):
+        order = np.argsort(stamps, kind="stable")
+        moved = int(np.count_nonzero(order != np.arange(len(order))))
+        log.warning("%s: %d lines out of time order; sorted by timestamp", path, moved)
+        poses, stamps, table = poses[order], stamps[order], table[order]
+    same = np.flatnonzero(np.all(table[1:] == table[:-1], axis=1)) + 1
+    if same.size:
+        log.warning("%s: %d repeated lines (same timestamp and pose) dropped", path, same.size)
+        keep = np.setdiff1d(np.arange(len(stamps)), same)
+        poses, stamps = poses[keep], stamps[keep]
     return Trajectory(poses, stamps)
 
 
