@@ -199,13 +199,16 @@ def test_times_txt_too_short(tmp_path, run_cli, capsys):
     one_error_line(capsys, run_cli(["inspect", str(root)]), str(root / "times.txt"), "2 timestamps", "000003.bin")
 
 
-def test_unsorted_groundtruth(tmp_path, run_cli, capsys):
+def test_unsorted_groundtruth_is_sorted_with_a_warning(tmp_path, run_cli, capsys, caplog):
+    """As evo reads it: two swapped lines are put back in time order, and the reader says so once."""
     root = tmp_path / "g"
     root.mkdir()
     for k in range(3):
         np.save(root / f"{k}.npy", np.ones((5, 3)))
     (root / "groundtruth.txt").write_text("# t x y z qx qy qz qw\n1 0 0 0 0 0 0 1\n0.5 0 0 0 0 0 0 1\n2 0 0 0 0 0 0 1\n")
-    one_error_line(capsys, run_cli(["inspect", str(root)]), str(root / "groundtruth.txt") + ":3:", "strictly increasing")
+    with caplog.at_level(logging.WARNING):
+        assert run_cli(["inspect", str(root)]) == 0
+    assert f"{root / 'groundtruth.txt'}: 2 lines out of time order; sorted by timestamp" in caplog.text
 
 
 def test_unsorted_imu_csv(tmp_path, run_cli, capsys):
