@@ -78,8 +78,9 @@ def test_write_trajectory_dispatches_and_rejects_unknown_format(tmp_path):
     for fmt, name in (("tum", "a.txt"), ("kitti", "b.txt"), ("log", "c.log")):
         back = read_trajectory(write_trajectory(tmp_path / name, traj, fmt), fmt)
         np.testing.assert_allclose(back.poses, traj.poses, atol=1e-12)
-    with pytest.raises(TrajectoryFileError, match="unknown trajectory format 'ply'"):
-        write_trajectory(tmp_path / "d.txt", traj, "ply")
+    for fmt in ("ply", "euroc"):  # euroc is read, never written
+        with pytest.raises(TrajectoryFileError, match=f"cannot write trajectory format '{fmt}'"):
+            write_trajectory(tmp_path / "d.txt", traj, fmt)
 
 
 def test_write_is_atomic_and_leaves_no_temporary(tmp_path):
@@ -223,3 +224,27 @@ def test_what_evo_reads_is_read(tmp_path, caplog):
     path.write_text(rows[0] + "\n" + rows[1] + "\n" + "1.0 5 0 0 0 0 0 1\n" + rows[2] + "\n")
     twice = read_trajectory(path)
     assert list(twice.timestamps) == [0.0, 1.0, 1.0, 2.0] and list(twice.positions[:, 0]) == [0.0, 1.0, 5.0, 2.0]
+
+
+def test_euroc_ground_truth_reads_as_evo_reads_it(tmp_path):
+    """The 17-column EuRoC CSV (ns, p, q in w x y z, v, biases), auto-detected and by name, gives
+    evo's own reading of the same file (its ``read_euroc_csv_trajectory``)."""
+    from evo.tools import file_interface
+
+    rng = np.random.default_rng(5)
+    T = [se3.random_T(rng, max_trans=3.0) for _ in range(20)]
+    t_ns = 1403715273262142976 + np.arange(20) * 5_000_000
+    rows = ["#timestamp, p_RS_R_x [m], p_RS_R_y [m], p_RS_R_z [m], q_RS_w [], q_RS_x [], q_RS_y [], q_RS_z [], "
+            "v_RS_R_x [m s^-1], v_RS_R_y [m s^-1], v_RS_R_z [m s^-1], b_w_RS_S_x [rad s^-1], b_w_RS_S_y [rad s^-1], "
+            "b_w_RS_S_z [rad s^-1], b_a_RS_S_x [m s^-2], b_a_RS_S_y [m s^-2], b_a_RS_S_z [m s^-2]"]
+    for t, M in zip(t_ns, T):
+        qx, qy, qz, qw = se3.to_quat_xyzw(M[:3, :3])
+        rows.append(",".join([str(t), *(f"{v:.9f}" for v in M[:3, 3]), *(f"{v:.9f}" for v in (qw, qx, qy, qz)),
+                              *["0.1"] * 9]))
+    path = tmp_path / "data.csv"
+    path.write_text("\n".join(rows) + "\n")
+    ours = read_trajectory(path)
+    assert read_trajectory(path, "euroc").poses.shape == (20, 4, 4)
+    evo = file_interface.read_euroc_csv_trajectory(str(path))
+    np.testing.assert_allclose(ours.timestamps, evo.timestamps, atol=1e-6)
+    np.testing.assert_allclose(ours.poses, np.array(evo.poses_se3), atol=1e-8)

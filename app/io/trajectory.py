@@ -30,7 +30,7 @@ from flockmap.geometry import se3
 
 log = logging.getLogger(__name__)
 
-FORMATS = ("tum", "kitti", "log")
+FORMATS = ("tum", "kitti", "log", "euroc")
 
 #: Largest deviation of a file's rotation block from SO(3) that is accepted (R^T R vs I).
 ROTATION_TOL = 1e-3
@@ -92,7 +92,7 @@ def _data_lines(path: Path) -> list[_Line]:
     for lineno, raw in enumerate(text.splitlines(), start=1):
         stripped = raw.strip()
         if stripped and not stripped.startswith("#"):
-            lines.append((lineno, stripped.split()))
+            lines.append((lineno, stripped.replace(",", " ").split()))  # EuRoC's CSV: commas
     if not lines:
         raise _error(path, "no poses (the file is empty or holds only comments)")
     return lines
@@ -156,6 +156,21 @@ def _in_time_order(path: Path, poses: np.ndarray, stamps: np.ndarray, rows: list
     return Trajectory(poses, stamps)
 
 
+def _parse_euroc(path: Path, lines: list[_Line]) -> Trajectory:
+    """EuRoC's ``state_groundtruth_estimate0/data.csv``: 17 comma-separated columns, time in ns,
+    ``p_RS_R`` (x, y, z), ``q_RS`` (w, x, y, z), then velocity and biases (ignored), as
+    ``evo_ape euroc`` reads it."""
+    rows = [_numbers(path, line, 17, "EuRoC: t[ns], p x y z, q w x y z, v x y z, bw x y z, ba x y z") for line in lines]
+    poses = np.empty((len(rows), 4, 4))
+    for k, (row, (lineno, _)) in enumerate(zip(rows, lines)):
+        if np.linalg.norm(row[4:8]) < _MIN_QUAT_NORM:
+            raise _error(path, "quaternion (qw qx qy qz) has zero norm", lineno)
+        poses[k] = se3.from_quat_translation(row[[5, 6, 7, 4]], row[1:4])
+    stamps = np.array([int(tokens[0]) if tokens[0].lstrip("-").isdigit() else float(tokens[0])
+                       for _, tokens in lines], dtype=np.float64) / 1e9
+    return _in_time_order(path, poses, stamps, [np.r_[stamps[k], r[1:8]] for k, r in enumerate(rows)])
+
+
 def _parse_kitti(path: Path, lines: list[_Line]) -> Trajectory:
     poses = np.empty((len(lines), 4, 4))
     for k, line in enumerate(lines):
@@ -188,6 +203,7 @@ _PARSERS: dict[str, Callable[[Path, list[_Line]], Trajectory]] = {
     "tum": _parse_tum,
     "kitti": _parse_kitti,
     "log": _parse_log,
+    "euroc": _parse_euroc,
 }
 
 
@@ -199,12 +215,12 @@ def _resolve_format(path: Path, lines: list[_Line], fmt: str) -> str:
     if path.suffix.lower() == ".log":
         return "log"
     lineno, tokens = lines[0]
-    by_columns = {8: "tum", 12: "kitti"}
+    by_columns = {8: "tum", 12: "kitti", 17: "euroc"}
     if len(tokens) not in by_columns:
         raise _error(
             path,
-            f"cannot tell the format from {len(tokens)} columns (TUM has 8, KITTI 12, a .log file "
-            f"needs the .log extension); name the format explicitly",
+            f"cannot tell the format from {len(tokens)} columns (TUM has 8, KITTI 12, EuRoC's ground truth 17, "
+            f"a .log file needs the .log extension); name the format explicitly",
             lineno,
         )
     return by_columns[len(tokens)]
@@ -279,7 +295,7 @@ _WRITERS: dict[str, Callable[[str | Path, Trajectory], Path]] = {
 
 
 def write_trajectory(path: str | Path, traj: Trajectory, fmt: str) -> Path:
-    """Write ``traj`` in one of :data:`FORMATS`."""
+    """Write ``traj`` as TUM, KITTI or ``.log`` (EuRoC's CSV is read, never written)."""
     if fmt not in _WRITERS:
-        raise TrajectoryFileError(f"{path}: unknown trajectory format {fmt!r} (choose {', '.join(FORMATS)})")
+        raise TrajectoryFileError(f"{path}: cannot write trajectory format {fmt!r} (choose {', '.join(_WRITERS)})")
     return _WRITERS[fmt](path, traj)
