@@ -155,7 +155,8 @@ def tune(data: str | Path, base: FlockmapConfig, names: tuple[str, ...] = DEFAUL
     data = str(data)
     bar = tqdm(total=particles * (iterations + 1) + 1, desc="tune", unit="run", disable=not progress)
 
-    with ProcessPoolExecutor(max_workers=max(1, workers), initializer=_quiet_worker) as pool:
+    pool = ProcessPoolExecutor(max_workers=max(1, workers), initializer=_quiet_worker)
+    try:
         def objective(x: np.ndarray) -> np.ndarray:
             configs = [merge(base_dict, overrides_for(names, xi, base)) for xi in x]
             costs = []
@@ -168,6 +169,10 @@ def tune(data: str | Path, base: FlockmapConfig, names: tuple[str, ...] = DEFAUL
         swarm = SwarmParams(particles=particles, iterations=iterations, v_max=tuple(0.2 * (upper - lower)),
                             tol=1e-3, patience=3)
         result = minimize(objective, lower, upper, swarm, seed=seed, init=np.array([_default_vector(names, base)]))
+    except BaseException:  # Ctrl-C, SIGTERM, an error: no waiting for the queued runs
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown()
     bar.close()
     best_over = overrides_for(names, result.x, base)
     return {
@@ -184,10 +189,13 @@ def tune(data: str | Path, base: FlockmapConfig, names: tuple[str, ...] = DEFAUL
 
 
 def _quiet_worker() -> None:
-    """Workers log warnings only: a run's loop-by-loop info would drown the progress bar."""
+    """Workers log warnings only (a run's loop-by-loop info would drown the progress bar) and leave
+    Ctrl-C to the parent, which stops the sweep with one line instead of a traceback per worker."""
     import logging
+    import signal
 
     logging.getLogger().setLevel(logging.WARNING)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _base_values(base: FlockmapConfig) -> dict:
