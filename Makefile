@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed-stamp
 # libegl1 and Mesa's DRI drivers. No code path uses Open3D's OffscreenRenderer, so no Vulkan.
 SYSLIBS := libusb-1.0-0 libgomp1 libgl1 libegl1 libgl1-mesa-dri
 
-.PHONY: all demo test bench install syslibs clean defaults
+.PHONY: all demo test bench install syslibs clean defaults fuzz
 
 all: test
 
@@ -46,6 +46,10 @@ demo: install
 
 test: install
 	$(PY) -m pytest -q
+
+# Every reader against 13,500 generated inputs (make test runs a 270-input slice of the same).
+fuzz: install
+	FLOCKMAP_FUZZ_PROFILE=fuzz $(PY) -m pytest -q tests/test_fuzz.py
 
 # assets/default.yaml is generated from the config's declarations (tests/test_config.py checks it).
 defaults: install

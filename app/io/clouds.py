@@ -114,25 +114,43 @@ def _check_ply_payload(path: Path) -> None:
 
 
 def _check_pcd_payload(path: Path) -> None:
-    """The same for PCD ``DATA ascii`` and ``binary`` (compressed data carries its own sizes)."""
+    """The same for PCD: a header Open3D can size its buffers from, and a payload that holds what
+    it promises (``DATA ascii``: lines; ``binary``: bytes; compressed data carries its own sizes).
+    Open3D allocates ``WIDTH x HEIGHT`` points up front, so an absurd header is refused here."""
     lines, start = _header(path, b"DATA ")
     fields = {w[0].upper(): w[1:] for w in (line.split() for line in lines) if w}
     try:
         points = int(fields["POINTS"][0])
-        row = sum(int(s) * int(c) for s, c in zip(fields["SIZE"], fields.get("COUNT", ["1"] * len(fields["SIZE"]))))
+        width, height = int(fields["WIDTH"][0]), int(fields["HEIGHT"][0])
+        sizes = [int(x) for x in fields["SIZE"]]
+        counts = [int(x) for x in fields.get("COUNT", ["1"] * len(sizes))]
         data = fields["DATA"][0].lower()
     except (KeyError, IndexError, ValueError):
-        return  # not a layout we can check; Open3D judges it
+        raise _fail(path, "not a valid .pcd header (POINTS, WIDTH, HEIGHT, SIZE and DATA must be whole numbers "
+                          "and a data kind)") from None
+    if points < 0 or width < 0 or height < 0 or width * height != points or len(counts) != len(sizes) \
+            or not all(s in (1, 2, 4, 8) for s in sizes) or not all(0 < c < 1024 for c in counts):
+        raise _fail(path, f"inconsistent .pcd header (POINTS {points}, WIDTH {width} x HEIGHT {height}, "
+                          f"SIZE {sizes}, COUNT {counts})")
+    row = sum(s * c for s, c in zip(sizes, counts))
     payload = path.stat().st_size - start
     if data == "ascii":
+        if points > payload:  # each point needs a byte at least: refuse before counting lines
+            raise _fail(path, f"truncated: the header promises {points} points, the file holds {payload} bytes of data")
         with open(path, "rb") as f:
             f.seek(start)
             rows = sum(1 for line in f if line.strip())
         if rows < points:
             raise _fail(path, f"truncated: the header promises {points} points, the file holds {rows} lines")
-    elif data == "binary" and payload < points * row:
-        raise _fail(path, f"truncated: the header promises {points} points ({points * row} bytes), the file holds "
-                          f"{payload} bytes")
+    elif data == "binary":
+        if payload < points * row:
+            raise _fail(path, f"truncated: the header promises {points} points ({points * row} bytes), the file "
+                              f"holds {payload} bytes")
+    elif data == "binary_compressed":
+        if points * row > 64 * max(payload, 1):  # LZF expands a few times at most
+            raise _fail(path, f"the header promises {points} points from {payload} compressed bytes")
+    else:
+        raise _fail(path, f"unknown .pcd DATA kind {data!r} (ascii, binary or binary_compressed)")
 
 
 def _read_open3d(path: Path) -> np.ndarray:
@@ -203,7 +221,8 @@ def read_points(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
 
     if arr.shape[0] == 0:
         raise _fail(path, "empty point cloud (0 points)")
-    points = np.ascontiguousarray(arr[:, :3], dtype=np.float64)
+    with np.errstate(invalid="ignore", over="ignore"):  # junk values are judged just below
+        points = np.ascontiguousarray(arr[:, :3], dtype=np.float64)
     intensity = np.ascontiguousarray(arr[:, 3], dtype=np.float32) if arr.shape[1] == 4 else None
 
     bad = ~np.isfinite(points).all(axis=1)
