@@ -128,3 +128,29 @@ def test_imu_fusion_experiment_reports_both_runs(tmp_path, capsys):
     assert (off["use_imu"], on["use_imu"]) == (False, True)
     assert on["rpe_trans_m"] < off["rpe_trans_m"]  # the IMU smooths the frame-to-frame jitter
     assert "RPE on / off" in capsys.readouterr().out
+
+
+def test_faults_experiment_runs_every_fault_to_the_end(tmp_path, capsys):
+    """Each fault is injected into the same frames and every run finishes; the report holds the
+    clean ATE and each fault's growth over it (the full 50 m figures are in the README)."""
+    from flockmap.config import load_config
+    from flockmap.experiments.faults import FAULTS, inject
+    from flockmap.datasets.registry import open_dataset
+    from flockmap.simulator import simulate
+
+    data = tmp_path / "sim"
+    simulate(load_config().simulator, data, max_frames=60, progress=False)
+    assert main(["experiment", "faults", str(data), "--out", str(tmp_path / "out")]) == 0
+    summary = json.loads((tmp_path / "out" / "faults.json").read_text())
+    assert [r["name"] for r in summary["faults"]] == list(FAULTS)
+    clean = summary["clean"]["ate_rmse_m"]
+    assert 0 < clean < 0.05
+    for r in summary["faults"]:
+        assert r["growth"] == pytest.approx(r["ate_rmse_m"] / clean) and r["growth"] < 5, r
+    assert (tmp_path / "out" / "faults.png").is_file() and "frozen-frame" in capsys.readouterr().out
+    # the faults are what they say: 10% of the frames gone, the IMU's samples thinned by bursts
+    ds = open_dataset(data, load_config().dataset)
+    dropped = inject(ds, "frames-dropped-10pct", np.random.default_rng(0))
+    assert len(dropped) == 54 and len(list(dropped)) == 54
+    bursts = inject(open_dataset(data, load_config().dataset), "imu-bursts-30pct", np.random.default_rng(0))
+    assert 0.5 < len(bursts.info.imu) / len(ds.info.imu) < 0.85

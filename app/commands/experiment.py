@@ -9,7 +9,7 @@ from flockmap.commands.common import int_at_least, seed
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("experiment", help="reproduce the paper's experiments (fig3, adaptive-noise, imu-fusion)",
+    p = subparsers.add_parser("experiment", help="reproduce the paper's experiments (fig3, adaptive-noise, imu-fusion) and fault experiments (faults)",
                               description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="experiment", required=True, metavar="NAME")
     f3 = sub.add_parser("fig3", help="Fig. 3: PSO registration of a displaced cloud and its MSE curve")
@@ -27,6 +27,15 @@ def add_parser(subparsers) -> None:
         ad.add_argument("--format", default=None, help="dataset format (default: config, auto)")
         ad.add_argument("--frames", type=int_at_least(1), default=None, help="stop after this many frames")
         ad.set_defaults(func=run_ablation_command, results_folder=True)
+    fa = sub.add_parser("faults", help="sensor faults (IMU bursts, gyro bias step, lost frames, jitter, a frozen "
+                                       "frame): each one's ATE against the clean run's")
+    fa.add_argument("data", type=Path, metavar="DATA", help="dataset folder with ground truth (and an IMU)")
+    fa.add_argument("--out", type=Path, required=True, metavar="DIR")
+    fa.add_argument("--config", type=Path, help="YAML merged over the defaults")
+    fa.add_argument("--format", default=None, help="dataset format (default: config, auto)")
+    fa.add_argument("--frames", type=int_at_least(2), default=None, help="stop after this many frames")
+    fa.add_argument("--seed", type=seed, default=0)
+    fa.set_defaults(func=run_faults_command, results_folder=True)
 
 
 def run_fig3_command(args: argparse.Namespace) -> int:
@@ -62,4 +71,22 @@ def run_ablation_command(args: argparse.Namespace) -> int:
         print(f"{s['label']} {'on ' if r[key] else 'off'}: ATE {ate}, RPE {rpe}, NIS median {nis}, {r['fps']:.1f} fps")
     if "rpe_ratio_on_off" in s:
         print(f"RPE on / off: {s['rpe_ratio_on_off']:.3f} -> {args.out}")
+    return 0
+
+
+def run_faults_command(args: argparse.Namespace) -> int:
+    from flockmap.config import load_config
+    from flockmap.experiments.faults import run_faults
+
+    overrides = {"dataset": {"format": args.format}} if args.format else None
+    cfg = load_config(args.config, overrides, overrides_source="command-line options")
+    s = run_faults(args.data, cfg, args.out, seed=args.seed, max_frames=args.frames,
+                   progress=not getattr(args, "quiet", False))
+    clean = s["clean"]["ate_rmse_m"]
+    print(f"clean run: ATE {'n/a' if clean is None else f'{clean:.4f} m'}")
+    for r in s["faults"]:
+        ate = "n/a" if r["ate_rmse_m"] is None else f"{r['ate_rmse_m']:.4f} m"
+        growth = "n/a" if r["growth"] is None else f"{r['growth']:.2f}x"
+        print(f"{r['name']:<22} ATE {ate}  growth {growth}")
+    print(f"-> {args.out}")
     return 0
