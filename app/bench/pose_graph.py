@@ -17,6 +17,7 @@ import time
 
 import numpy as np
 
+from flockmap.errors import ConfigError
 from flockmap.mapping.pose_graph import PoseGraph, PoseGraphParams
 from flockmap.geometry import se3
 
@@ -75,7 +76,7 @@ def build_graph(n_keyframes: int, n_loops: int, seed: int, params: PoseGraphPara
     rng = np.random.default_rng(seed)
     truth, per_lap = lap_trajectory(n_keyframes)
     if n_loops and n_keyframes <= per_lap:
-        raise ValueError(f"loops need more than one lap ({per_lap} keyframes)")
+        raise ConfigError(f"--loops needs --keyframes beyond one lap ({per_lap}): loops join a lap to the next")
     graph = PoseGraph(params)
     odom_info = information(ODOM_SIGMA_ROT, ODOM_SIGMA_TRANS)
     T = truth[0].copy()
