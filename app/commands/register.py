@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from flockmap.commands.common import int_at_least, seed
+from flockmap.commands.common import seed
 
 _METHODS = ["pso", "icp", "pso-icp", "ransac", "fgr"]
 

@@ -15,7 +15,7 @@ from typing import Callable, Iterator
 import numpy as np
 
 from flockmap.config import FlockmapConfig, dump_config
-from flockmap.datasets.base import Dataset, DatasetInfo, Frame  # noqa: F401 (Dataset: the protocol _Faulty meets)
+from flockmap.datasets.base import Dataset, DatasetInfo, Frame
 from flockmap.datasets.registry import open_dataset
 from flockmap.errors import ConfigError
 from flockmap.export.results import evaluate_against_gt
