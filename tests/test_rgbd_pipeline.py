@@ -197,3 +197,14 @@ def test_an_untimed_reference_is_paired_by_frame_index():
         _reference_for(Trajectory(ref.poses[:4]), ran, "short.log", frames=10)
     with pytest.raises(EvaluationError, match="long.log: has 10 poses for a dataset of 7 frames"):
         _reference_for(ref, ran, "long.log", frames=7)  # another sequence's reference, longer than this one
+
+
+def test_kiss_icp_on_depth_clouds_is_scaled_to_the_room():
+    """A fair baseline: every length of kiss-icp's 100 m config scaled to the camera's 4 m."""
+    from flockmap.baselines.kiss import kiss_config
+
+    default, room = kiss_config(), kiss_config(4.0)
+    assert default.data.max_range == 100.0 and default.adaptive_threshold.initial_threshold == 2.0
+    assert room.data.max_range == 4.0 and room.mapping.voxel_size == pytest.approx(0.04)
+    assert room.adaptive_threshold.initial_threshold == pytest.approx(0.08)
+    assert room.adaptive_threshold.min_motion_th == pytest.approx(0.004)

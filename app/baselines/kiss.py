@@ -1,6 +1,5 @@
 """kiss-icp, the comparison baseline, through its Python API: its default config on LiDAR scans; on
-RGB-D depth clouds the ranges and the voxel are scaled to the room (see ``kiss_config``), the rest
-(``initial_threshold`` 2 m, ``min_motion_th`` 0.1 m) stays at kiss-icp's defaults."""
+RGB-D depth clouds every length of it is scaled to the room (see ``kiss_config``)."""
 
 from __future__ import annotations
 
@@ -16,15 +15,20 @@ from flockmap.io.trajectory import Trajectory
 
 def kiss_config(max_range: float | None = None):
     """kiss-icp's own default config (``load_config(None)``: a ``KISSConfig()`` built directly leaves
-    the voxel size unset), with ``max_range`` (and the voxel size kiss-icp derives from it,
-    ``max_range / 100``) changed when given: 4 m depth clouds need 4 cm voxels, not 1 m."""
+    the voxel size unset). With ``max_range`` (a depth camera's, 4 m) every length of it is scaled
+    by ``max_range / 100`` from its 100 m defaults, as its voxel size (``max_range / 100``) already
+    is: the first correspondence gate (``initial_threshold``, 2 m) and the motion below which the
+    threshold does not adapt (``min_motion_th``, 0.1 m) would otherwise span a room."""
     from kiss_icp.config import load_config
 
     cfg = load_config(None)
     if max_range is not None:
+        scale = float(max_range) / cfg.data.max_range
         cfg.data.max_range = float(max_range)
         cfg.data.min_range = 0.0
         cfg.mapping.voxel_size = float(max_range) / 100.0
+        cfg.adaptive_threshold.initial_threshold *= scale
+        cfg.adaptive_threshold.min_motion_th *= scale
     return cfg
 
 

@@ -127,7 +127,8 @@ def compare_markdown(summary: dict) -> str:
         rows += ["", f"Accuracy is against the reference trajectory `{summary['reference']}` (not ground truth)."]
     if summary.get("kiss_icp_max_range_m"):
         rows += ["", f"kiss-icp ran on the depth clouds (as its TUM loader does) with max_range "
-                     f"{summary['kiss_icp_max_range_m']:g} m and its derived voxel size (max_range / 100)."]
+                     f"{summary['kiss_icp_max_range_m']:g} m, and every other length of its config scaled from its 100 m "
+                     "defaults alike (voxel, initial threshold, minimum motion)."]
     ratio = summary.get("fps_ratio_flockmap_over_kiss")
     rows += ["", f"Throughput ratio flockmap / kiss-icp: {_fmt(ratio, '.2f')} (same process, loading excluded)."]
     if not summary["has_ground_truth"]:
