@@ -6,6 +6,7 @@ caller's own loop, against simulator ground truth, the batch pipeline and bad in
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -109,3 +110,13 @@ def test_finish_closes_the_mapper():
     assert len(mapper.finish()) == 1
     with pytest.raises(FlockmapError, match="after finish"):
         mapper.register_frame(np.ones((10, 3)), 1.0)
+
+
+def test_imu_after_an_imu_less_start_is_refused_and_changes_nothing():
+    mapper = flockmap.LidarMapper()
+    scan = np.random.default_rng(0).uniform(-20, 20, (3000, 3))
+    mapper.register_frame(scan, 0.0)  # no IMU: the mapper runs LiDAR-only
+    stats = dataclasses.asdict(mapper.stats)
+    with pytest.raises(FlockmapError, match="the first frame came without it"):
+        mapper.register_frame(scan, 0.1, imu=np.c_[[0.03, 0.06, 0.09], np.zeros((3, 5)), np.full(3, 9.81)])
+    assert len(mapper.trajectory) == 1 and dataclasses.asdict(mapper.stats) == stats

@@ -84,6 +84,12 @@ def imu_samples(imu) -> ImuSamples:
     return ImuSamples(a[:, 0].copy(), a[:, 1:4].copy(), a[:, 4:7].copy())
 
 
+def params_from(cls, *sections):
+    """The library dataclass ``cls`` built from its fields in the config ``sections`` (the first
+    that has a field wins): the config's sections are generated from these dataclasses."""
+    return cls(**{k: getattr(next(s for s in sections if hasattr(s, k)), k) for k in cls.__dataclass_fields__})
+
+
 def ekf_params(cfg: FlockmapConfig, noise_from_data: ImuNoise | None = None) -> EkfParams:
     e = cfg.ekf
     return EkfParams(imu_noise(cfg, noise_from_data), e.q_scale, e.cv_accel_sigma, e.cv_gyro_sigma,

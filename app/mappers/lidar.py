@@ -38,7 +38,7 @@ from flockmap.export.results import write_lidar_run
 from flockmap.io.trajectory import Trajectory
 from flockmap.mappers.common import (
     ALIGNMENT_WINDOW_S, FrameLog, ImuClock, MapperInputError, Throughput, check_points, imu_samples,
-    make_filter, start_filter,
+    make_filter, params_from, start_filter,
 )
 from flockmap.mapping.backend import BackendParams, LoopClosingBackend
 from flockmap.mapping.keyframes import KeyframeSelector
@@ -76,16 +76,11 @@ class RunResult(Throughput):
 
 
 def backend_params(cfg: FlockmapConfig) -> BackendParams:
-    b = cfg.backend
-    return BackendParams(**{k: getattr(b, k) for k in BackendParams.__dataclass_fields__})
+    return params_from(BackendParams, cfg.backend)
 
 
 def odometry_params(cfg: FlockmapConfig) -> OdometryParams:
-    o = cfg.odometry
-    return OdometryParams(
-        min_range=cfg.preprocess.min_range, max_range=cfg.preprocess.max_range,
-        **{k: getattr(o, k) for k in OdometryParams.__dataclass_fields__ if hasattr(o, k)},
-    )
+    return params_from(OdometryParams, cfg.odometry, cfg.preprocess)
 
 
 class LidarMapper(FrameLog):
@@ -135,6 +130,9 @@ class LidarMapper(FrameLog):
         t = self._next_timestamp(timestamp)
         pts = check_points(points)
         samples = None if imu is None else imu_samples(imu)
+        if samples is not None and self._ekf is not None and not self.use_imu and self.config.ekf.use_imu:
+            raise MapperInputError("imu given, but the first frame came without it: the mapper runs LiDAR-only "
+                                   "(pass imu=... from the first frame on)")
         t_start = time.perf_counter()
         if point_times is not None:
             pts = self._deskew(pts, point_times, t)
@@ -162,9 +160,6 @@ class LidarMapper(FrameLog):
 
     def _predict_and_update(self, scan, t: float, samples) -> None:
         cfg, ekf, st = self.config, self._ekf, self.stats
-        if samples is not None and not self.use_imu and self.config.ekf.use_imu:
-            raise MapperInputError("imu given, but the first frame came without it: the mapper runs LiDAR-only "
-                                   "(pass imu=... from the first frame on)")
         if self.use_imu and samples is not None:
             self._clock.observe(samples)
         pred = ekf.predict(samples if self.use_imu and samples is not None else _NO_IMU, t,

@@ -42,7 +42,8 @@ from flockmap.geometry.camera import CameraIntrinsics
 from flockmap.export.results import write_rgbd_run
 from flockmap.io.trajectory import Trajectory
 from flockmap.mappers.common import (
-    ALIGNMENT_WINDOW_S, FrameLog, ImuClock, MapperInputError, Throughput, imu_samples, make_filter, start_filter,
+    ALIGNMENT_WINDOW_S, FrameLog, ImuClock, MapperInputError, Throughput, imu_samples, make_filter, params_from,
+    start_filter,
 )
 from flockmap.mapping.rgbd_backend import RgbdBackendParams, RgbdLoopBackend
 from flockmap.mapping.tsdf import TsdfMap, TsdfParams
@@ -82,20 +83,16 @@ class RgbdRunResult(Throughput):
     backend: RgbdLoopBackend | None = None
 
 
-def _dataclass_from(cls, section):
-    return cls(**{k: getattr(section, k) for k in cls.__dataclass_fields__})
-
-
 def vo_params(cfg: FlockmapConfig) -> VoParams:
-    return _dataclass_from(VoParams, cfg.rgbd.vo)
+    return params_from(VoParams, cfg.rgbd.vo)
 
 
 def tsdf_params(cfg: FlockmapConfig) -> TsdfParams:
-    return _dataclass_from(TsdfParams, cfg.rgbd.tsdf)
+    return params_from(TsdfParams, cfg.rgbd.tsdf)
 
 
 def rgbd_backend_params(cfg: FlockmapConfig) -> RgbdBackendParams:
-    return _dataclass_from(RgbdBackendParams, cfg.rgbd.backend)
+    return params_from(RgbdBackendParams, cfg.rgbd.backend)
 
 
 class RgbdMapper(FrameLog):
