@@ -61,7 +61,7 @@ def run_dataset(dataset: Dataset, cfg: FlockmapConfig, progress: bool = True, de
             if rgbd:
                 mapper.register_frame(frame.rgb, frame.depth, frame.timestamp, imu=imu, frame_index=frame.index)
             else:
-                mapper.register_frame(frame.points, frame.timestamp, imu=imu)
+                mapper.register_frame(frame.points, frame.timestamp, imu=imu, point_times=frame.point_times)
         except FlockmapError as exc:  # name the frame's file: the mapper only knows arrays
             raise type(exc)(f"{frame.source}: {exc}") from None
         if frame.T_world_sensor_gt is not None:

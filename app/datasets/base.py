@@ -23,6 +23,9 @@ class Frame:
     ``points`` is Nx3 float64 in the sensor frame (metres); ``intensity`` is N float32 or None.
     ``imu`` holds the IMU samples with ``prev_timestamp < t <= timestamp`` (empty without an IMU).
     ``T_world_sensor_gt`` is the ground-truth pose when the dataset has one, else None.
+    ``point_times`` is N float64 seconds of each point from ``timestamp`` (negative: before it) when
+    the data records when each return was measured (a rolling sweep), else None; the LiDAR mapper
+    deskews with them.
 
     RGB-D frames (formats ``icl``, ``tum``, ``flockmap-sim-rgbd``) also carry ``rgb`` (HxWx3 uint8,
     RGB order), ``depth`` (HxW float32 metres, 0 = invalid) and ``intrinsics``; the sensor is the
@@ -40,6 +43,7 @@ class Frame:
     rgb: np.ndarray | None = None
     depth: np.ndarray | None = None
     intrinsics: CameraIntrinsics | None = None
+    point_times: np.ndarray | None = None
 
 
 @dataclass
