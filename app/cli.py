@@ -23,7 +23,8 @@ from flockmap.errors import FlockmapError
 
 EXIT_INTERNAL = 70  # sysexits' EX_SOFTWARE
 
-COMMANDS = ["simulate", "inspect", "run", "compare", "evaluate", "render", "register", "demo", "experiment", "bench", "tune"]
+COMMANDS = ["simulate", "inspect", "run", "compare", "evaluate", "render", "register", "demo", "experiment", "bench", "tune",
+            "export-bag"]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -36,7 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMANDS:
-        importlib.import_module(f"flockmap.commands.{name}").add_parser(sub)
+        importlib.import_module(f"flockmap.commands.{name.replace('-', '_')}").add_parser(sub)
     return parser
 
 

@@ -87,7 +87,7 @@ def _fields_of(dataclass_type, exclude: tuple[str, ...] = (), only: tuple[str, .
 class DatasetConfig(_Strict):
     """Reading datasets (formats, tolerance of bad frames and IMU gaps, RGB-D depth)."""
 
-    format: Literal["auto", "flockmap-sim", "flockmap-sim-rgbd", "kitti", "generic", "icl", "tum"] = "auto"  # auto | flockmap-sim | flockmap-sim-rgbd | kitti | generic | icl | tum
+    format: Literal["auto", "flockmap-sim", "flockmap-sim-rgbd", "kitti", "generic", "icl", "tum", "rosbag"] = "auto"  # auto | flockmap-sim | flockmap-sim-rgbd | kitti | generic | icl | tum | rosbag
     skip_bad_frames: bool = False  # true: skip unreadable/empty/non-finite scans with a warning each
     allow_imu_gaps: bool = False  # true: run through IMU gaps, predicting with constant velocity
     imu_gap_factor: AboveOne = 10.0  # a gap is an IMU interval longer than this many nominal periods
@@ -97,6 +97,10 @@ class DatasetConfig(_Strict):
     depth_max: Positive = 4.0  # m, RGB-D depth beyond this is invalid (0 in Frame.depth, not in Frame.points)
     rgbd_rate_hz: Positive = 30.0  # icl: frame k at t = k / rgbd_rate_hz (the layout has no timestamps)
     rgbd_cloud_stride: Count = 4  # RGB-D Frame.points: every stride-th depth pixel in both directions, back-projected
+    lidar_topic: str | None = None  # rosbag: the sensor_msgs/PointCloud2 topic; null: the bag's only one
+    imu_topic: str | None = None  # rosbag: the sensor_msgs/Imu topic; null: the bag's only one (or no IMU)
+    extrinsics: str | None = None  # a 4x4 T_imu_sensor text file that overrides the dataset's own (every format)
+    start_frame: NonNegativeInt = 0  # skip this many frames at the start of the sequence (they are never read)
 
     @model_validator(mode="after")
     def _rgbd(self):

@@ -42,12 +42,20 @@ def positive_float(text: str) -> float:
 
 def add_dataset_args(p: argparse.ArgumentParser, data: bool = True) -> None:
     if data:
-        p.add_argument("data", metavar="DATA", type=Path, help="dataset folder")
+        p.add_argument("data", metavar="DATA", type=Path, help="dataset folder (or ROS bag)")
     p.add_argument("--format", choices=["auto", *FORMATS], default=None, help="dataset format (default: auto)")
     p.add_argument("--config", type=Path, default=None, metavar="C.yaml", help="config file merged over the defaults")
     p.add_argument("--skip-bad-frames", action="store_true", help="skip unreadable scans with a warning each")
     p.add_argument("--allow-imu-gaps", action="store_true",
                    help="accept IMU gaps (predicted through with constant velocity)")
+    p.add_argument("--lidar-topic", default=None, metavar="TOPIC",
+                   help="ROS bags: the sensor_msgs/PointCloud2 topic (default: the only one)")
+    p.add_argument("--imu-topic", default=None, metavar="TOPIC",
+                   help="ROS bags: the sensor_msgs/Imu topic (default: the only one, if any)")
+    p.add_argument("--extrinsics", type=Path, default=None, metavar="T_imu_sensor.txt",
+                   help="4x4 LiDAR/camera-to-IMU transform, overriding the dataset's own (any format)")
+    p.add_argument("--start-frame", type=int_at_least(0), default=None, metavar="N",
+                   help="skip the first N frames of the sequence")
 
 
 def add_progress_arg(p: argparse.ArgumentParser) -> None:
@@ -62,6 +70,11 @@ def dataset_overrides(args: argparse.Namespace) -> dict:
         ds["skip_bad_frames"] = True
     if getattr(args, "allow_imu_gaps", False):
         ds["allow_imu_gaps"] = True
+    for key in ("lidar_topic", "imu_topic", "start_frame"):
+        if getattr(args, key, None) is not None:
+            ds[key] = getattr(args, key)
+    if getattr(args, "extrinsics", None) is not None:
+        ds["extrinsics"] = str(args.extrinsics)
     return {"dataset": ds} if ds else {}
 
 

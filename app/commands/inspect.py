@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from flockmap.config import load_config
-from flockmap.datasets.registry import FORMATS, open_dataset
+from flockmap.commands.common import add_dataset_args, config_from_args
+from flockmap.datasets.registry import open_dataset
 from flockmap.geometry import se3
 
 _MAX_GAPS_SHOWN = 10
@@ -21,23 +21,8 @@ def add_parser(subparsers) -> None:
         description="Read every frame of DATA (validating it) and print format, frame count, time span, "
         "points per scan, camera and depth range (RGB-D), IMU rate and gaps, and whether ground truth exists.",
     )
-    p.add_argument("data", metavar="DATA", type=Path, help="dataset folder")
-    p.add_argument("--format", choices=["auto", *FORMATS], default=None, help="dataset format (default: auto)")
-    p.add_argument("--config", type=Path, default=None, metavar="C.yaml", help="config file merged over the defaults")
-    p.add_argument("--skip-bad-frames", action="store_true", help="skip unreadable scans with a warning each")
-    p.add_argument("--allow-imu-gaps", action="store_true", help="accept IMU gaps (predicted through with constant velocity)")
+    add_dataset_args(p)
     p.set_defaults(func=run)
-
-
-def _overrides(args: argparse.Namespace) -> dict:
-    ds: dict = {}
-    if args.format is not None:
-        ds["format"] = args.format
-    if args.skip_bad_frames:
-        ds["skip_bad_frames"] = True
-    if args.allow_imu_gaps:
-        ds["allow_imu_gaps"] = True
-    return {"dataset": ds} if ds else {}
 
 
 class _DepthStats:
@@ -62,18 +47,22 @@ class _DepthStats:
 
 
 def run(args: argparse.Namespace) -> int:
-    cfg = load_config(args.config, _overrides(args), overrides_source="command-line options")
+    cfg = config_from_args(args)
     ds = open_dataset(args.data, cfg.dataset)
     info = ds.info
 
     n_points: list[int] = []
     times: list[float] = []
-    with_intensity = 0
+    with_intensity = with_times = 0
+    sweep: list[float] = []
     depth = _DepthStats()
     for frame in ds:
         n_points.append(len(frame.points))
         times.append(frame.timestamp)
         with_intensity += frame.intensity is not None
+        if frame.point_times is not None and len(frame.point_times):
+            with_times += 1
+            sweep.append(float(frame.point_times.max() - frame.point_times.min()))
         depth.add(frame.depth)
     skipped = len(ds) - len(n_points)
 
@@ -89,6 +78,8 @@ def run(args: argparse.Namespace) -> int:
         pts = np.asarray(n_points)
         lines.append(("points/scan", f"min {pts.min()}, median {int(np.median(pts))}, max {pts.max()}"))
         lines.append(("intensity", "yes" if with_intensity == len(n_points) else "no" if not with_intensity else "some scans"))
+        if with_times:
+            lines.append(("point times", f"{with_times} of {len(n_points)} scans, sweep median {np.median(sweep) * 1e3:.1f} ms"))
     if info.intrinsics is not None:
         c = info.intrinsics
         lines.append(("camera", f"{c.width}x{c.height}, fx {c.fx:g}, fy {c.fy:g}, cx {c.cx:g}, cy {c.cy:g}"))
@@ -120,4 +111,20 @@ def run(args: argparse.Namespace) -> int:
     width = max(len(k) for k, _ in lines)
     for key, value in lines:
         print(f"{key:<{width}}  {value}")
+    if info.format == "rosbag":
+        _print_topics(ds)
     return 0
+
+
+def _print_topics(ds) -> None:
+    """The bag's topics: name, type, count, rate, and which ones the dataset reads."""
+    from flockmap.datasets.rosbag import bag_topics
+
+    used = {ds.lidar_topic: "lidar", ds.imu_topic: "imu"}
+    rows = [(t.name, t.msgtype.replace("/msg/", "/"), str(t.count), "-" if t.rate_hz != t.rate_hz else f"{t.rate_hz:.1f} Hz",
+             used.get(t.name, "")) for t in bag_topics(ds.path)]
+    header = ("topic", "type", "messages", "rate", "used as")
+    widths = [max(len(r[i]) for r in [header, *rows]) for i in range(5)]
+    print()
+    for r in [header, *rows]:
+        print("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip())

@@ -192,8 +192,18 @@ class ScanSequence:
         self.indices = list(indices)
         self.skip_bad_frames = skip_bad_frames
         self.skipped: list[tuple[Path, str]] = []
+        self.first = 0  # frames dropped by start_at: frame k of the lists is info.timestamps[k - first]
         if not skip_bad_frames:
             self.check_files()
+
+    def start_at(self, first: int) -> None:
+        """Drop the first ``first`` frames (``dataset.start_frame``): they are never read."""
+        if first >= len(self):
+            raise DatasetError(f"{self.info.root}: start frame {first}, but the sequence has only {len(self)} frames")
+        self.first += first
+        self.info.timestamps = self.info.timestamps[first:]
+        if self.info.gt_poses is not None:
+            self.info.gt_poses = self.info.gt_poses[first:]
 
     def check_files(self) -> None:
         """Cheap checks (stat only) of every frame's files: fail before the first frame, not at frame 4000."""
@@ -206,7 +216,7 @@ class ScanSequence:
         return {"points": points, "intensity": intensity}
 
     def __len__(self) -> int:
-        return len(self.scans)
+        return len(self.scans) - self.first
 
     def __iter__(self) -> Iterator[Frame]:
         info = self.info
@@ -214,7 +224,9 @@ class ScanSequence:
         prev_t = -math.inf
         self.skipped = []
         for k, (path, index) in enumerate(zip(self.scans, self.indices)):
-            t = float(info.timestamps[k])
+            if k < self.first:
+                continue
+            t = float(info.timestamps[k - self.first])
             try:
                 sensor = self.read_sensor(k)
             except (CloudFileError, DatasetError) as exc:
@@ -225,7 +237,7 @@ class ScanSequence:
                 continue
             frame_imu = imu.between(prev_t, t) if imu is not None else ImuSamples.empty()
             prev_t = t
-            gt = info.gt_poses[k].copy() if info.gt_poses is not None else None
+            gt = info.gt_poses[k - self.first].copy() if info.gt_poses is not None else None
             yield Frame(index=index, timestamp=t, imu=frame_imu, T_world_sensor_gt=gt, source=path, **sensor)
 
 

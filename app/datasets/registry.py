@@ -13,11 +13,13 @@ from flockmap.datasets.base import Dataset
 from flockmap.datasets.generic import GenericDataset, require_folder, scan_folder
 from flockmap.datasets.icl import IclDataset, is_icl
 from flockmap.datasets.kitti import KittiDataset
+from flockmap.datasets.rosbag import RosbagDataset, is_rosbag
 from flockmap.datasets.sim import SimDataset, read_meta
 from flockmap.datasets.sim_rgbd import SimRgbdDataset
 from flockmap.datasets.tum import TumDataset, is_tum
 from flockmap.errors import DatasetError
 from flockmap.io.clouds import CLOUD_EXTENSIONS
+from flockmap.io.extrinsics import read_extrinsics
 
 FORMATS: dict[str, type] = {
     "flockmap-sim": SimDataset,
@@ -26,11 +28,14 @@ FORMATS: dict[str, type] = {
     "generic": GenericDataset,
     "icl": IclDataset,
     "tum": TumDataset,
+    "rosbag": RosbagDataset,
 }
 
 
 def detect_format(path: str | Path) -> str:
-    """The format of the dataset folder at ``path`` (for ``--format auto``)."""
+    """The format of the dataset folder (or bag file) at ``path`` (for ``--format auto``)."""
+    if is_rosbag(path):
+        return "rosbag"
     path = require_folder(path)
     meta = path / "meta.yaml"
     if meta.is_file():
@@ -59,12 +64,23 @@ def detect_format(path: str | Path) -> str:
 
 
 def open_dataset(path: str | Path, cfg: DatasetConfig | None = None) -> Dataset:
-    """Open the dataset at ``path`` with ``cfg`` (defaults when None); ``cfg.format`` may be ``auto``."""
+    """Open the dataset at ``path`` with ``cfg`` (defaults when None); ``cfg.format`` may be ``auto``.
+
+    Every format honours ``cfg.extrinsics`` (a 4x4 ``T_imu_sensor`` file replacing the dataset's
+    own) and ``cfg.start_frame`` (the first frames dropped before any is read).
+    """
     cfg = cfg if cfg is not None else build_config().dataset
-    path = require_folder(path)
+    path = Path(path)
+    if cfg.format != "rosbag" and not (cfg.format == "auto" and is_rosbag(path)):
+        path = require_folder(path)
     fmt = detect_format(path) if cfg.format == "auto" else cfg.format
     try:
         loader = FORMATS[fmt]
     except KeyError:
         raise DatasetError(f"unknown dataset format {fmt!r} (known: auto, {', '.join(FORMATS)})") from None
-    return loader(path, cfg)
+    dataset = loader(path, cfg)
+    if cfg.extrinsics is not None:
+        dataset.info.T_imu_sensor = read_extrinsics(cfg.extrinsics)
+    if cfg.start_frame:
+        dataset.start_at(cfg.start_frame)
+    return dataset
