@@ -2,7 +2,7 @@
 # edit the declarations, not this file. A user config holds only what it changes; it is merged
 # over these key by key and validated (unknown keys, NaN and broken rules are errors).
 dataset:  # Reading datasets (formats, tolerance of bad frames and IMU gaps, RGB-D depth).
-  format: auto  # auto | flockmap-sim | flockmap-sim-rgbd | kitti | generic | icl | tum
+  format: auto  # auto | flockmap-sim | flockmap-sim-rgbd | kitti | generic | icl | tum | rosbag
   skip_bad_frames: false  # true: skip unreadable/empty/non-finite scans with a warning each
   allow_imu_gaps: false  # true: run through IMU gaps, predicting with constant velocity
   imu_gap_factor: 10.0  # (> 1) a gap is an IMU interval longer than this many nominal periods
@@ -12,6 +12,10 @@ dataset:  # Reading datasets (formats, tolerance of bad frames and IMU gaps, RGB
   depth_max: 4.0  # (> 0) m, RGB-D depth beyond this is invalid (0 in Frame.depth, not in Frame.points)
   rgbd_rate_hz: 30.0  # (> 0) icl: frame k at t = k / rgbd_rate_hz (the layout has no timestamps)
   rgbd_cloud_stride: 4  # (>= 1) RGB-D Frame.points: every stride-th depth pixel in both directions, back-projected
+  lidar_topic: null  # rosbag: the sensor_msgs/PointCloud2 topic; null: the bag's only one
+  imu_topic: null  # rosbag: the sensor_msgs/Imu topic; null: the bag's only one (or no IMU)
+  extrinsics: null  # a 4x4 T_imu_sensor text file that overrides the dataset's own (every format)
+  start_frame: 0  # (>= 0) skip this many frames at the start of the sequence (they are never read)
 preprocess:  # The range crop of every LiDAR scan (``OdometryParams.min_range``/``max_range``).
   min_range: 1.0  # (>= 0) m, drop returns closer than this (the vehicle itself)
   max_range: 80.0  # (> 0) m

@@ -6,6 +6,7 @@ Layout (only the scans are required)::
       *.ply | *.pcd | *.bin | *.npy | *.xyz   one extension per folder, sorted by name
       times.txt                 one timestamp (s) a line, one per scan
       groundtruth.txt           TUM "t tx ty tz qx qy qz qw" of T_world_sensor, '#' comments
+      poses.txt                 or KITTI format: one 3x4 row-major T_world_sensor a line, one per scan
       imu.csv                   EuRoC layout (see flockmap.datasets.imu_csv)
       T_imu_sensor.txt          4x4 extrinsic, identity when absent
 
@@ -113,6 +114,15 @@ def read_matrix4(path: str | Path) -> np.ndarray:
     for r, (n, line) in enumerate(rows):
         T[r] = _floats(path, n, line, 4, "a row of a 4x4 transform")
     return check_rigid(T, path)
+
+
+def read_kitti_poses(path: Path, n_scans: int, folder: Path) -> np.ndarray:
+    """KITTI-format ground truth: one 3x4 row-major ``T_world_sensor`` a line, line k for scan k."""
+    poses = trajectory_io.read_kitti(path).poses
+    if len(poses) != n_scans:
+        raise DatasetError(f"{path}: {len(poses)} poses for {n_scans} scans in {folder} "
+                           "(KITTI-format poses pair with the scans by line: one 3x4 row per scan)")
+    return poses
 
 
 def check_rigid(T, where: str | Path, atol: float = 1e-4) -> np.ndarray:
@@ -336,6 +346,12 @@ class GenericDataset(ScanSequence):
                 gt_poses = gt_for_scans(t, gt[0], gt[1], gt_path)
             else:
                 log.warning("%s: ignoring it: %d poses for %d scans and the scans have no timestamps", gt_path, len(gt[0]), n)
+        kitti_path = root / "poses.txt"
+        if kitti_path.exists():
+            if gt is not None:
+                log.warning("%s: ignoring it: %s is the ground truth", kitti_path, gt_path.name)
+            else:
+                gt_poses = read_kitti_poses(kitti_path, n, folder)
 
         imu, gaps = None, []
         imu_path = root / "imu.csv"
