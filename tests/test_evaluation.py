@@ -97,8 +97,8 @@ def kitti_pair(seed: int, n: int = 400, scale: float = 1.0):
 # evo as the oracle
 
 
-def evo_result(fmt: str, gt_path: Path, est_path: Path, align: str, delta: int, max_diff: float = 0.01):
-    """The numbers of ``evo_ape``/``evo_rpe <fmt> gt est [-a|-as] --delta d --delta_unit f``."""
+def evo_result(fmt: str, gt_path: Path, est_path: Path, align: str, delta, max_diff: float = 0.01, unit: str = "f"):
+    """The numbers of ``evo_ape``/``evo_rpe <fmt> gt est [-a|-as] --delta d --delta_unit f|m``."""
     read = evo_files.read_tum_trajectory_file if fmt == "tum" else evo_files.read_kitti_poses_file
     ref, est = read(str(gt_path)), read(str(est_path))
     if fmt == "tum":
@@ -110,7 +110,7 @@ def evo_result(fmt: str, gt_path: Path, est_path: Path, align: str, delta: int, 
         return fn(copy.deepcopy(ref), copy.deepcopy(est), relation, **kw, **extra).stats
 
     ape = run(evo_ape, rel.translation_part)
-    rpe_kw = dict(delta=delta, delta_unit=evo_metrics.Unit.frames)
+    rpe_kw = dict(delta=delta, delta_unit=evo_metrics.Unit.frames if unit == "f" else evo_metrics.Unit.meters)
     rpe_t = run(evo_rpe, rel.translation_part, **rpe_kw)
     rpe_r = run(evo_rpe, rel.rotation_angle_deg, **rpe_kw)
     summary = {
@@ -122,9 +122,10 @@ def evo_result(fmt: str, gt_path: Path, est_path: Path, align: str, delta: int, 
 
 
 def assert_same(ours: dict, theirs: dict) -> None:
-    assert ours.keys() == theirs.keys() and ours["pairs"] == theirs["pairs"]
+    """Every number evo gives is ours (ours also hold the delta unit, the RPE pair count, the KITTI drift)."""
+    assert ours["pairs"] == theirs["pairs"]
     for group in ("ate", "rpe"):
-        assert ours[group].keys() == theirs[group].keys()
+        assert set(theirs[group]) <= set(ours[group])
         for key, value in theirs[group].items():
             assert ours[group][key] == pytest.approx(value, rel=REL, abs=0), f"{group}.{key}"
 
@@ -432,9 +433,10 @@ def test_cli_json(pair_files, capsys):
     captured = capsys.readouterr()
     assert rc == 0
     data = json.loads(captured.out)
-    assert set(data) == {"ate", "rpe", "pairs"}
+    assert set(data) == {"ate", "rpe", "pairs", "kitti_drift"}
     assert set(data["ate"]) == {"rmse", "mean", "median", "max"}
-    assert set(data["rpe"]) == {"trans_rmse", "rot_rmse_deg", "delta"}
+    assert set(data["rpe"]) == {"trans_rmse", "rot_rmse_deg", "delta", "delta_unit", "pairs"}
+    assert data["kitti_drift"] is None  # a 30 s trajectory of a few metres
     expected = evaluate(read_trajectory(gt), read_trajectory(est), "sim3", delta=2).to_json()
     assert data == expected and data["rpe"]["delta"] == 2
     theirs, _ = evo_result("tum", gt, est, "sim3", 2)
@@ -465,3 +467,111 @@ def test_cli_evaluation_error_is_one_line(pair_files, capsys):
     assert cli.main(["evaluate", str(gt), str(est), "--delta", "100000"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("flockmap: error: RPE delta 100000")
+
+
+# ------------------------------------------------------------------------------------------
+# RPE with the delta in metres (evo's --delta_unit m)
+
+
+def metric_tum_pair(seed: int, scale: float = 1.0):
+    """GT at 20 Hz over 30 s and a jittered 30 Hz estimate, the motion a function of time since the start."""
+    rng = np.random.default_rng(seed)
+    motion = smooth_motion(rng)
+    t0 = 1.6e9 + rng.uniform(0, 1000)
+    t_gt = np.arange(0.0, 30.0, 1 / 20)
+    t_est = np.sort(np.arange(1.0, 29.0, 1 / 30) + rng.uniform(-0.004, 0.004, size=840))
+    return (Trajectory(motion(t_gt), t0 + t_gt),
+            Trajectory(perturbed(rng, motion(t_est), t_est, scale=scale), t0 + t_est))
+
+
+@pytest.mark.parametrize("fmt,seed,align,delta", [("tum", 31, "se3", 0.5), ("tum", 32, "sim3", 2.0),
+                                                  ("kitti", 33, "none", 1.0), ("kitti", 34, "sim3", 3.5)])
+def test_rpe_delta_in_metres_parity_with_evo(tmp_path, fmt, seed, align, delta):
+    gt, est = metric_tum_pair(seed, scale=1.2 if align == "sim3" else 1.0) if fmt == "tum" \
+        else kitti_pair(seed, scale=0.8 if align == "sim3" else 1.0)
+    write = write_tum if fmt == "tum" else write_kitti
+    gt_path, est_path = write(tmp_path / "gt.txt", gt), write(tmp_path / "est.txt", est)
+    ours = evaluate(read_trajectory(gt_path), read_trajectory(est_path), align, delta, delta_unit="m")
+    theirs, _ = evo_result(fmt, gt_path, est_path, align, delta, unit="m")
+    assert_same(ours.to_json(), theirs)
+    assert ours.delta_unit == "m" and ours.delta == delta and 3 < ours.rpe_trans_errors.size < ours.pairs / 2
+
+
+def test_cli_delta_in_metres(tmp_path, capsys):
+    g, e = metric_tum_pair(35)
+    gt, est = write_tum(tmp_path / "gt.txt", g), write_tum(tmp_path / "est.txt", e)
+    assert cli.main(["evaluate", str(gt), str(est), "--json", "--delta", "1.5", "--delta-unit", "m"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["rpe"]["delta"] == 1.5 and data["rpe"]["delta_unit"] == "m"
+    theirs, _ = evo_result("tum", gt, est, "se3", 1.5, unit="m")
+    assert_same(data, theirs)
+    assert cli.main(["evaluate", str(gt), str(est), "--delta", "1.5"]) == 1
+    assert "whole number" in capsys.readouterr().err
+    assert cli.main(["evaluate", str(gt), str(est), "--delta", "1e6", "--delta-unit", "m"]) == 1
+    assert "gives no pair" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------------------
+# KITTI drift (the odometry devkit's translation % and deg/100 m over 100-800 m segments)
+
+
+def straight_line(n: int, step_m: float) -> np.ndarray:
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    poses[:, 0, 3] = np.arange(n) * step_m
+    return poses
+
+
+def test_a_one_percent_scale_error_is_one_percent_drift():
+    Q = straight_line(9001, 0.1)  # 900 m at 10 cm a frame
+    P = Q.copy()
+    P[:, :3, 3] *= 1.01
+    d = evaluate(Trajectory(Q), Trajectory(P), align="none").drift
+    # each segment ends at the first frame past its length: at most 10 cm more than 100..800 m
+    assert d.trans_pct == pytest.approx(1.00, abs=0.001) and d.rot_deg_per_100m == pytest.approx(0.0, abs=1e-9)
+    assert d.lengths_m == (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
+    # the devkit's segment count: first frames every 10th, 8 lengths, only where the path is long enough
+    assert d.segments == sum(len(range(0, 9001 - round(L / 0.1) - 1, 10)) for L in d.lengths_m)
+
+
+def test_a_steady_heading_drift_is_its_rate_per_100m():
+    Q = straight_line(3001, 0.1)  # 300 m: only the 100 and 200 m segments
+    P = Q.copy()
+    yaw = np.radians(1.0) * np.arange(3001) * 0.1 / 100.0  # 1 deg per 100 m travelled
+    P[:, :3, :3] = np.stack([se3.so3_exp([0.0, 0.0, a]) for a in yaw])
+    d = evaluate(Trajectory(Q), Trajectory(P), align="none").drift
+    assert d.rot_deg_per_100m == pytest.approx(1.0, abs=0.002) and d.lengths_m == (100.0, 200.0)
+
+
+def devkit_errors(Q: np.ndarray, P: np.ndarray) -> tuple[float, float]:
+    """evaluate_odometry.cpp's calcSequenceErrors, line by line, averaged (t %, r deg/100 m)."""
+    dist = [0.0]
+    for i in range(1, len(Q)):
+        dist.append(dist[-1] + float(np.linalg.norm(Q[i - 1][:3, 3] - Q[i][:3, 3])))
+    t_errs, r_errs = [], []
+    for first in range(0, len(Q), 10):
+        for length in (100, 200, 300, 400, 500, 600, 700, 800):
+            last = next((i for i in range(first, len(dist)) if dist[i] > dist[first] + length), -1)
+            if last == -1:
+                continue
+            delta_gt = np.linalg.inv(Q[first]) @ Q[last]
+            delta_res = np.linalg.inv(P[first]) @ P[last]
+            err = np.linalg.inv(delta_res) @ delta_gt
+            d = 0.5 * (err[0, 0] + err[1, 1] + err[2, 2] - 1.0)
+            r_errs.append(np.arccos(max(min(d, 1.0), -1.0)) / length)
+            t_errs.append(np.linalg.norm(err[:3, 3]) / length)
+    return 100.0 * float(np.mean(t_errs)), float(np.degrees(np.mean(r_errs))) * 100.0
+
+
+def test_drift_matches_the_devkit_on_kitti_00(shared_data):
+    gt = read_trajectory(require(shared_data / "kitti_odometry_00_scans_1-10" / "poses" / "00.txt"))
+    rng = np.random.default_rng(5)
+    est = Trajectory(perturbed(rng, gt.poses, np.arange(len(gt)) * 0.1, noise_t=0.05, drift=0.02))
+    d = evaluate(gt, est, align="se3").drift
+    t_pct, r_deg = devkit_errors(gt.poses, est.poses)
+    assert d.trans_pct == pytest.approx(t_pct, rel=1e-6) and d.rot_deg_per_100m == pytest.approx(r_deg, rel=1e-5)
+    assert d.segments > 3000 and 0.1 < d.trans_pct < 50
+
+
+def test_no_drift_on_a_short_trajectory():
+    Q = straight_line(500, 0.1)  # 50 m
+    assert evaluate(Trajectory(Q), Trajectory(Q.copy()), align="none").drift is None

@@ -132,20 +132,95 @@ def _match_nearest(stamps_1: np.ndarray, stamps_2: np.ndarray, max_diff: float) 
     return np.flatnonzero(keep), best[keep]
 
 
-def relative_pose_errors(Q: np.ndarray, P: np.ndarray, delta: int) -> tuple[np.ndarray, np.ndarray]:
+def pair_ids_by_path(P: np.ndarray, delta_m: float) -> np.ndarray:
+    """evo's ``filter_pairs_by_path`` (consecutive pairs): the indices where the path travelled
+    since the previous kept index first reaches ``delta_m`` metres, starting at 0.
+
+    evo measures the path on the (aligned) *estimate* unless ``--pairs_from_reference``; so does this.
+    """
+    steps = np.linalg.norm(np.diff(P[:, :3, 3], axis=0), axis=1)
+    ids = [0]
+    travelled = 0.0
+    for i, step in enumerate(steps, start=1):  # sequential: the sum restarts at each kept index
+        travelled += float(step)
+        if travelled >= delta_m:
+            ids.append(i)
+            travelled = 0.0
+    return np.asarray(ids)
+
+
+def relative_pose_errors(Q: np.ndarray, P: np.ndarray, delta: int, ids: np.ndarray | None = None
+                         ) -> tuple[np.ndarray, np.ndarray]:
     """Per-pair RPE (translation in m, rotation in deg) over index pairs ``(0,d), (d,2d), ...``.
 
     ``Q`` are reference and ``P`` estimated poses (N,4,4), already associated and aligned.
     ``E = relative(relative(Q_i, Q_j), relative(P_i, P_j))``: the estimated motion between
-    ``i`` and ``j`` expressed in the reference motion's end frame.
+    ``i`` and ``j`` expressed in the reference motion's end frame. ``ids`` replaces the
+    every-``delta`` indices (pairs by path length, :func:`pair_ids_by_path`).
     """
-    ids = np.arange(0, len(Q), delta)
+    ids = np.arange(0, len(Q), delta) if ids is None else ids
     trans, rot = [], []
     for i, j in zip(ids[:-1], ids[1:]):
         E = se3.relative(se3.relative(Q[i], Q[j]), se3.relative(P[i], P[j]))
         trans.append(np.linalg.norm(E[:3, 3]))
         rot.append(np.degrees(se3.rotation_angle(E[:3, :3])))
     return np.array(trans), np.array(rot)
+
+
+#: the KITTI odometry devkit's segment lengths (m) and its step between first frames
+KITTI_LENGTHS_M = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
+KITTI_STEP_FRAMES = 10
+
+
+@dataclass(frozen=True)
+class KittiDrift:
+    """KITTI-style drift: translation error in % of the distance travelled and rotation error in
+    degrees per 100 m, averaged over every segment of 100, 200, ... 800 m (the devkit's numbers)."""
+
+    trans_pct: float
+    rot_deg_per_100m: float
+    segments: int
+    lengths_m: tuple[float, ...]  # the segment lengths the trajectory was long enough for
+
+    def to_json(self) -> dict:
+        return {"trans_pct": self.trans_pct, "rot_deg_per_100m": self.rot_deg_per_100m, "segments": self.segments,
+                "lengths_m": list(self.lengths_m)}
+
+
+def kitti_drift(Q: np.ndarray, P: np.ndarray, lengths=KITTI_LENGTHS_M, step: int = KITTI_STEP_FRAMES
+                ) -> KittiDrift | None:
+    """The KITTI devkit's ``calcSequenceErrors`` averaged, or None when the reference path is shorter
+    than the shortest segment.
+
+    As the devkit does: path distances are accumulated on the reference ``Q``; from every
+    ``step``-th first frame, each segment ends at the first frame whose distance exceeds the first
+    one's by more than the length; the error pose ``inv(inv(P_f) P_l) (inv(Q_f) Q_l)`` gives
+    ``|t| / length`` and ``angle(R) / length``; every segment weighs the same. Relative poses make
+    it blind to the world frames, so ``P`` needs no alignment.
+    """
+    dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(Q[:, :3, 3], axis=0), axis=1))])
+    first = np.arange(0, len(Q), step)
+    t_err, r_err, used = [], [], []
+    for length in lengths:
+        last = np.searchsorted(dist, dist[first] + length, side="right")  # first i with dist[i] > dist[f] + len
+        ok = last < len(Q)
+        if not ok.any():
+            continue
+        f, l = first[ok], last[ok]
+        E = relative_batch_error(Q[f], Q[l], P[f], P[l])
+        t_err.append(np.linalg.norm(E[:, :3, 3], axis=1) / length)
+        r_err.append(se3.rotation_angle_batch(E[:, :3, :3]) / length)
+        used.append(float(length))
+    if not used:
+        return None
+    t_all, r_all = np.concatenate(t_err), np.concatenate(r_err)
+    return KittiDrift(trans_pct=100.0 * float(t_all.mean()), rot_deg_per_100m=float(np.degrees(r_all.mean())) * 100.0,
+                      segments=int(t_all.size), lengths_m=tuple(used))
+
+
+def relative_batch_error(Q_f: np.ndarray, Q_l: np.ndarray, P_f: np.ndarray, P_l: np.ndarray) -> np.ndarray:
+    """``inv(P_f^-1 P_l) (Q_f^-1 Q_l)`` per row: the devkit's pose error of each segment."""
+    return se3.relative_batch(se3.relative_batch(P_f, P_l), se3.relative_batch(Q_f, Q_l))
 
 
 # --------------------------------------------------------------------------------------------
@@ -182,7 +257,7 @@ class EvalResult:
     ate: ErrorStats
     rpe_trans_rmse: float
     rpe_rot_rmse_deg: float
-    delta: int
+    delta: int | float
     pairs: int
     align: str
     scale: float
@@ -190,23 +265,37 @@ class EvalResult:
     ate_errors: np.ndarray = field(repr=False)
     rpe_trans_errors: np.ndarray = field(repr=False)
     rpe_rot_errors_deg: np.ndarray = field(repr=False)
+    delta_unit: str = "f"  # "f": delta in frames; "m": in metres of path (evo's --delta_unit)
+    drift: KittiDrift | None = None  # None: the reference is shorter than 100 m
 
     def to_json(self) -> dict:
-        return {
+        out = {
             "ate": {"rmse": self.ate.rmse, "mean": self.ate.mean, "median": self.ate.median, "max": self.ate.max},
-            "rpe": {"trans_rmse": self.rpe_trans_rmse, "rot_rmse_deg": self.rpe_rot_rmse_deg, "delta": self.delta},
+            "rpe": {"trans_rmse": self.rpe_trans_rmse, "rot_rmse_deg": self.rpe_rot_rmse_deg, "delta": self.delta,
+                    "delta_unit": self.delta_unit, "pairs": int(self.rpe_trans_errors.size)},
             "pairs": self.pairs,
         }
+        out["kitti_drift"] = self.drift.to_json() if self.drift is not None else None
+        return out
 
 
 # --------------------------------------------------------------------------------------------
 # the evaluation
 
 
-def _check_arguments(align: str, delta: int, max_time_diff: float) -> None:
+DELTA_UNITS = ("f", "m")
+
+
+def _check_arguments(align: str, delta, max_time_diff: float, delta_unit: str = "f") -> None:
     if align not in ALIGNMENTS:
         raise EvaluationError(f"unknown alignment {align!r} (choose {', '.join(ALIGNMENTS)})")
-    if isinstance(delta, bool) or not isinstance(delta, (int, np.integer)) or delta < 1:
+    if delta_unit not in DELTA_UNITS:
+        raise EvaluationError(f"unknown RPE delta unit {delta_unit!r} (choose f: frames, m: metres)")
+    if delta_unit == "m":
+        if isinstance(delta, bool) or not isinstance(delta, (int, float, np.integer, np.floating)) \
+                or not (math.isfinite(delta) and delta > 0):
+            raise EvaluationError(f"the RPE delta in metres must be a finite number > 0, got {delta!r}")
+    elif isinstance(delta, bool) or not isinstance(delta, (int, np.integer)) or delta < 1:
         raise EvaluationError(f"the RPE delta must be a whole number of frames >= 1, got {delta!r}")
     if not (math.isfinite(max_time_diff) and max_time_diff >= 0.0):
         raise EvaluationError(f"max_time_diff must be a finite number of seconds >= 0, got {max_time_diff!r}")
@@ -223,7 +312,7 @@ def _check_pairs(ref: Trajectory, est: Trajectory, pairs: int, align: str, delta
     if pairs < needed:
         why = f"a {align} alignment" if align != "none" else "a relative pose error"
         raise EvaluationError(f"only {pairs} associated pose(s); {why} needs at least {needed}")
-    if delta >= pairs:
+    if isinstance(delta, (int, np.integer)) and delta >= pairs:
         raise EvaluationError(f"RPE delta {delta} needs at least {delta + 1} associated poses, got {pairs}")
 
 
@@ -231,17 +320,20 @@ def evaluate(
     ref: Trajectory,
     est: Trajectory,
     align: str = "se3",
-    delta: int = 1,
+    delta: int | float = 1,
     max_time_diff: float = 0.01,
+    delta_unit: str = "f",
 ) -> EvalResult:
-    """ATE and RPE of ``est`` against ``ref`` after aligning ``est`` onto ``ref``.
+    """ATE, RPE and KITTI drift of ``est`` against ``ref`` after aligning ``est`` onto ``ref``.
 
     ``align``: ``"se3"`` (evo ``-a``), ``"sim3"`` (evo ``-as``) or ``"none"``. ``delta`` is the RPE
-    step in associated frames; ``max_time_diff`` the association window in seconds.
+    step in associated frames (``delta_unit="f"``) or in metres of the aligned estimate's path
+    (``"m"``, as ``evo_rpe --delta_unit m``); ``max_time_diff`` the association window in seconds.
+    The KITTI drift (:func:`kitti_drift`) is computed when the reference path reaches 100 m.
     """
-    _check_arguments(align, delta, max_time_diff)
+    _check_arguments(align, delta, max_time_diff, delta_unit)
     i_ref, i_est = associate(ref, est, max_time_diff)
-    _check_pairs(ref, est, len(i_ref), align, delta, max_time_diff)
+    _check_pairs(ref, est, len(i_ref), align, delta if delta_unit == "f" else 1, max_time_diff)
     possible = min(len(ref), len(est))
     if len(i_ref) < MIN_ASSOCIATED_FRACTION * possible:
         log.warning("associated only %d of %d possible poses (max_time_diff %g s): are these trajectories "
@@ -252,13 +344,19 @@ def evaluate(
         R, t, s = umeyama_alignment(P[:, :3, 3], Q[:, :3, 3], with_scale=align == "sim3")
         P = apply_alignment(P, R, t, s)
     ate_errors = np.linalg.norm(P[:, :3, 3] - Q[:, :3, 3], axis=1)
-    rpe_trans, rpe_rot = relative_pose_errors(Q, P, delta)
+    ids = None
+    if delta_unit == "m":
+        ids = pair_ids_by_path(P, float(delta))
+        if len(ids) < 2:
+            path = float(np.linalg.norm(np.diff(P[:, :3, 3], axis=0), axis=1).sum())
+            raise EvaluationError(f"RPE delta {delta:g} m gives no pair: the estimate's path is only {path:.3f} m long")
+    rpe_trans, rpe_rot = relative_pose_errors(Q, P, int(delta) if delta_unit == "f" else 1, ids)
     T_ref_est = se3.make_T(s * R, t)
     return EvalResult(
         ate=ErrorStats.of(ate_errors),
         rpe_trans_rmse=_rmse(rpe_trans),
         rpe_rot_rmse_deg=_rmse(rpe_rot),
-        delta=int(delta),
+        delta=int(delta) if delta_unit == "f" else float(delta),
         pairs=len(i_ref),
         align=align,
         scale=s,
@@ -266,4 +364,6 @@ def evaluate(
         ate_errors=ate_errors,
         rpe_trans_errors=rpe_trans,
         rpe_rot_errors_deg=rpe_rot,
+        delta_unit=delta_unit,
+        drift=kitti_drift(Q, P),
     )

@@ -58,6 +58,8 @@ def _run_report(out_dir: Path, result, cfg: FlockmapConfig, dataset_name: str, m
     if ev is not None:
         j = ev.to_json()
         report["ate"], report["rpe"], report["pairs"] = j["ate"], j["rpe"], j["pairs"]
+        if j["kitti_drift"] is not None:
+            report["kitti_drift"] = j["kitti_drift"]
     elif result.gt is not None:
         report["ate_unavailable"] = why_not
     if result.backend is not None:

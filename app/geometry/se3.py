@@ -111,6 +111,30 @@ def relative(T_w_a: np.ndarray, T_w_b: np.ndarray) -> np.ndarray:
     return inv(T_w_a) @ T_w_b
 
 
+def inv_batch(T: np.ndarray) -> np.ndarray:
+    """:func:`inv` of a stack of rigid transforms (N, 4, 4)."""
+    T = np.asarray(T, dtype=np.float64)
+    Rt = np.swapaxes(T[:, :3, :3], 1, 2)
+    out = np.zeros_like(T)
+    out[:, :3, :3] = Rt
+    out[:, :3, 3] = -np.einsum("nij,nj->ni", Rt, T[:, :3, 3])
+    out[:, 3, 3] = 1.0
+    return out
+
+
+def relative_batch(T_w_a: np.ndarray, T_w_b: np.ndarray) -> np.ndarray:
+    """:func:`relative` of two stacks of poses (N, 4, 4): ``T_a_b`` per row."""
+    return inv_batch(T_w_a) @ np.asarray(T_w_b, dtype=np.float64)
+
+
+def rotation_angle_batch(R: np.ndarray) -> np.ndarray:
+    """:func:`rotation_angle` of a stack of rotation matrices (N, 3, 3): radians in [0, pi]."""
+    R = np.asarray(R, dtype=np.float64)
+    if len(R) == 0:
+        return np.zeros(0)
+    return Rotation.from_matrix(R).magnitude()
+
+
 def adjoint(T: np.ndarray) -> np.ndarray:
     """6x6 adjoint in [rotation, translation] order: ``T @ exp(xi) == exp(adjoint(T) @ xi) @ T``."""
     R, t = T[:3, :3], T[:3, 3]
