@@ -48,6 +48,11 @@ def add_dataset_args(p: argparse.ArgumentParser, data: bool = True) -> None:
     p.add_argument("--skip-bad-frames", action="store_true", help="skip unreadable scans with a warning each")
     p.add_argument("--allow-imu-gaps", action="store_true",
                    help="accept IMU gaps (predicted through with constant velocity)")
+    add_dataset_source_args(p)
+
+
+def add_dataset_source_args(p: argparse.ArgumentParser) -> None:
+    """Which part of the data to read: bag topics, the extrinsics, the first frame (every dataset command)."""
     p.add_argument("--lidar-topic", default=None, metavar="TOPIC",
                    help="ROS bags: the sensor_msgs/PointCloud2 topic (default: the only one)")
     p.add_argument("--imu-topic", default=None, metavar="TOPIC",

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from flockmap.commands.common import int_at_least, seed
+from flockmap.commands.common import add_dataset_source_args, dataset_overrides, int_at_least, seed
 
 
 def add_parser(subparsers) -> None:
@@ -26,6 +26,7 @@ def add_parser(subparsers) -> None:
         ad.add_argument("--config", type=Path, help="YAML merged over the defaults")
         ad.add_argument("--format", default=None, help="dataset format (default: config, auto)")
         ad.add_argument("--frames", type=int_at_least(1), default=None, help="stop after this many frames")
+        add_dataset_source_args(ad)
         ad.set_defaults(func=run_ablation_command, results_folder=True)
     fa = sub.add_parser("faults", help="sensor faults (IMU bursts, gyro bias step, lost frames, jitter, a frozen "
                                        "frame): each one's ATE against the clean run's")
@@ -35,6 +36,7 @@ def add_parser(subparsers) -> None:
     fa.add_argument("--format", default=None, help="dataset format (default: config, auto)")
     fa.add_argument("--frames", type=int_at_least(2), default=None, help="stop after this many frames")
     fa.add_argument("--seed", type=seed, default=0)
+    add_dataset_source_args(fa)
     fa.set_defaults(func=run_faults_command, results_folder=True)
 
 
@@ -59,7 +61,7 @@ def run_ablation_command(args: argparse.Namespace) -> int:
     from flockmap.config import load_config
     from flockmap.experiments.ablation import run_ablation
 
-    overrides = {"dataset": {"format": args.format}} if args.format else None
+    overrides = dataset_overrides(args) or None
     cfg = load_config(args.config, overrides, overrides_source="command-line options")
     s = run_ablation(args.experiment, args.data, cfg, args.out, max_frames=args.frames,
                      progress=not getattr(args, "quiet", False))
@@ -78,7 +80,7 @@ def run_faults_command(args: argparse.Namespace) -> int:
     from flockmap.config import load_config
     from flockmap.experiments.faults import run_faults
 
-    overrides = {"dataset": {"format": args.format}} if args.format else None
+    overrides = dataset_overrides(args) or None
     cfg = load_config(args.config, overrides, overrides_source="command-line options")
     s = run_faults(args.data, cfg, args.out, seed=args.seed, max_frames=args.frames,
                    progress=not getattr(args, "quiet", False))
