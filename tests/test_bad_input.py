@@ -160,8 +160,8 @@ def test_undetectable_format(tmp_path, run_cli, capsys):
 
 def test_unknown_meta_format(tmp_path, run_cli, capsys):
     root = make_sim(tmp_path / "sim")
-    (root / "meta.yaml").write_text("format: rosbag\n")
-    one_error_line(capsys, run_cli(["inspect", str(root)]), "meta.yaml", "unknown dataset format 'rosbag'")
+    (root / "meta.yaml").write_text("format: pcap\n")
+    one_error_line(capsys, run_cli(["inspect", str(root)]), "meta.yaml", "unknown dataset format 'pcap'")
 
 
 def test_meta_missing_key(tmp_path, run_cli, capsys):

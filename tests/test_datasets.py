@@ -409,7 +409,7 @@ def test_kitti_real(shared_data):
 
 
 def test_registry_and_detection(tmp_path):
-    assert set(FORMATS) == {"flockmap-sim", "flockmap-sim-rgbd", "kitti", "generic", "icl", "tum"}
+    assert set(FORMATS) == {"flockmap-sim", "flockmap-sim-rgbd", "kitti", "generic", "icl", "tum", "rosbag"}
     sim = make_sim(tmp_path / "sim", n=2)
     assert detect_format(sim) == "flockmap-sim"
     # the same folder opened as generic picks up scans/, times.txt, groundtruth.txt, imu.csv
