@@ -25,7 +25,8 @@ from flockmap.io.trajectory import read_tum
 from flockmap.simulator import simulate
 
 FRAMES = 12
-BAGS = {"ros1": "sim.bag", "sqlite3": "sim_sqlite3", "mcap": "sim_mcap"}
+BAGS = {"ros1": "sim.bag", "sqlite3": "sim_sqlite3", "mcap": "sim_mcap", "ros1-lz4": "sim_lz4.bag",
+        "mcap-zstd": "sim_zstd_mcap"}
 
 
 @pytest.fixture(scope="module")
@@ -41,8 +42,8 @@ def bags(sim, tmp_path_factory) -> dict[str, Path]:
     ds = open_dataset(sim)
     out = {}
     for kind, name in BAGS.items():
-        out[kind] = export_bag(open_dataset(sim), root / name, storage="mcap" if kind == "mcap" else "sqlite3",
-                               progress=False)
+        out[kind] = export_bag(open_dataset(sim), root / name, storage="mcap" if "mcap" in kind else "sqlite3",
+                               progress=False, compress="-" in kind)
     assert ds.info.has_imu
     return out
 
@@ -221,7 +222,7 @@ def test_topics_ambiguous_explicit_and_wrong(tmp_path):
     assert [len(f.points) for f in rear] == [60, 60, 60]
     with pytest.raises(DatasetError, match=r"no topic '/top' \(--lidar-topic\); sensor_msgs/PointCloud2 topics: /front, /rear"):
         open_dataset(bag, cfg_with(lidar_topic="/top"))
-    with pytest.raises(DatasetError, match=r"'/note' \(--imu-topic\) is a std_msgs/msg/String, not a sensor_msgs/Imu"):
+    with pytest.raises(DatasetError, match=r"'/note' \(--imu-topic\) is a std_msgs/String, not a sensor_msgs/Imu"):
         open_dataset(bag, cfg_with(lidar_topic="/front", imu_topic="/note"))
 
 

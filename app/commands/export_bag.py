@@ -24,6 +24,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--storage", choices=("sqlite3", "mcap"), default="sqlite3", help="ROS2 storage (default: sqlite3)")
     p.add_argument("--time-field", choices=[*TIME_FIELDS, "none"], default="time",
                    help="per-point time convention, when the frames have per-point times (default: time, Velodyne's)")
+    p.add_argument("--compress", action="store_true", help="lz4 chunks (ROS1) or zstd messages (ROS2)")
     add_progress_arg(p)
     p.set_defaults(func=run)
 
@@ -37,7 +38,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     dataset = open_dataset(args.data, cfg.dataset)
     time_field = None if args.time_field == "none" else args.time_field
-    out = export_bag(dataset, args.bag, storage=args.storage, time_field=time_field, progress=not args.no_progress)
+    out = export_bag(dataset, args.bag, storage=args.storage, time_field=time_field, progress=not args.no_progress,
+                     compress=args.compress)
     line = f"{len(dataset)} scans{' + IMU' if dataset.info.has_imu else ''} -> {out}"
     T = dataset.info.T_imu_sensor
     if not np.allclose(T, np.eye(4)):  # a bag has no place for it that flockmap reads: a file for --extrinsics

@@ -6,6 +6,7 @@ class taking ``(path, DatasetConfig)`` whose instances satisfy :class:`flockmap.
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 from flockmap.config import DatasetConfig, build_config
@@ -20,6 +21,8 @@ from flockmap.datasets.tum import TumDataset, is_tum
 from flockmap.errors import DatasetError
 from flockmap.io.clouds import CLOUD_EXTENSIONS
 from flockmap.io.extrinsics import read_extrinsics
+
+log = logging.getLogger(__name__)
 
 FORMATS: dict[str, type] = {
     "flockmap-sim": SimDataset,
@@ -78,6 +81,9 @@ def open_dataset(path: str | Path, cfg: DatasetConfig | None = None) -> Dataset:
         loader = FORMATS[fmt]
     except KeyError:
         raise DatasetError(f"unknown dataset format {fmt!r} (known: auto, {', '.join(FORMATS)})") from None
+    if fmt != "rosbag" and (cfg.lidar_topic is not None or cfg.imu_topic is not None):
+        log.warning("%s: a %s dataset, not a ROS bag: ignoring dataset.lidar_topic/imu_topic (--lidar-topic/--imu-topic)",
+                    path, fmt)
     dataset = loader(path, cfg)
     if cfg.extrinsics is not None:
         dataset.info.T_imu_sensor = read_extrinsics(cfg.extrinsics)

@@ -142,7 +142,7 @@ def choose_topic(path: Path, topics: dict[str, str], msgtype: str, wanted: str |
         if wanted not in topics:
             raise DatasetError(f"{path}: no topic {wanted!r} ({flag}); {short} topics: {listed}")
         if topics[wanted] != msgtype:
-            raise DatasetError(f"{path}: topic {wanted!r} ({flag}) is a {topics[wanted]}, not a {short}; "
+            raise DatasetError(f"{path}: topic {wanted!r} ({flag}) is a {topics[wanted].replace('/msg/', '/')}, not a {short}; "
                                f"{short} topics: {listed}")
         return wanted
     if len(candidates) == 1:

@@ -38,7 +38,7 @@ def _ns(t: float) -> int:
 class _BagSink:
     """One rosbags writer (ROS1 or ROS2) and the message types of its typestore."""
 
-    def __init__(self, path: Path, ros1: bool, storage: str):
+    def __init__(self, path: Path, ros1: bool, storage: str, compress: bool = False):
         from rosbags.typesys import Stores, get_typestore
 
         self.ros1 = ros1
@@ -47,11 +47,15 @@ class _BagSink:
             from rosbags.rosbag1 import Writer
 
             self.writer = Writer(path)
+            if compress:
+                self.writer.set_compression(Writer.CompressionFormat.LZ4)
         else:
-            from rosbags.rosbag2 import StoragePlugin, Writer
+            from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 
             plugin = {"sqlite3": StoragePlugin.SQLITE3, "mcap": StoragePlugin.MCAP}[storage]
             self.writer = Writer(path, version=9, storage_plugin=plugin)
+            if compress:
+                self.writer.set_compression(CompressionMode.MESSAGE, CompressionFormat.ZSTD)
         self.writer.open()
         self.cloud = self.writer.add_connection(LIDAR_TOPIC, _CLOUD, typestore=self.ts)
         self.imu = self.writer.add_connection(IMU_TOPIC, _IMU, typestore=self.ts)
@@ -117,16 +121,17 @@ def check_bag_target(out: str | Path, storage: str = "sqlite3") -> Path:
 
 
 def write_bag(frames: Iterable[Frame], imu: ImuSamples | None, out: str | Path, storage: str = "sqlite3",
-              time_field: str | None = "time") -> Path:
+              time_field: str | None = "time", compress: bool = False) -> Path:
     """Write ``frames`` (LiDAR) and the IMU stream ``imu`` into the bag ``out``; returns ``out``.
 
     IMU samples are interleaved in time order: every sample up to a frame's stamp is written
     before its cloud, the rest after the last one. ``time_field`` names the per-point time
-    convention used when a frame has ``point_times`` (None: never write them).
+    convention used when a frame has ``point_times`` (None: never write them). ``compress``: lz4
+    chunks (ROS1, as ``rosbag record --lz4``) or zstd messages (ROS2).
     """
     out = check_bag_target(out, storage)
     tmp = out.with_name(f".{out.name}.partial-{os.getpid()}")
-    sink = _BagSink(tmp, out.suffix.lower() == ".bag", storage)
+    sink = _BagSink(tmp, out.suffix.lower() == ".bag", storage, compress)
     try:
         done = 0
         for frame in frames:
@@ -152,9 +157,9 @@ def write_bag(frames: Iterable[Frame], imu: ImuSamples | None, out: str | Path, 
 
 
 def export_bag(dataset: Dataset, out: str | Path, storage: str = "sqlite3", time_field: str | None = "time",
-               progress: bool = True) -> Path:
+               progress: bool = True, compress: bool = False) -> Path:
     """``flockmap export-bag``: every frame of a LiDAR dataset, and its IMU stream, as a ROS bag."""
     if dataset.info.intrinsics is not None:
         raise OutputError(f"{dataset.info.root}: an RGB-D dataset; export-bag writes LiDAR clouds (PointCloud2) only")
     frames = tqdm(dataset, total=len(dataset), desc="export-bag", unit="scan", disable=not progress, leave=False)
-    return write_bag(frames, dataset.info.imu if dataset.info.has_imu else None, out, storage, time_field)
+    return write_bag(frames, dataset.info.imu if dataset.info.has_imu else None, out, storage, time_field, compress)
