@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed-stamp
 # libegl1 and Mesa's DRI drivers. No code path uses Open3D's OffscreenRenderer, so no Vulkan.
 SYSLIBS := libusb-1.0-0 libgomp1 libgl1 libegl1 libgl1-mesa-dri
 
-.PHONY: all demo test bench install syslibs clean defaults fuzz
+.PHONY: all demo test bench bench-bag install syslibs clean defaults fuzz
 
 all: test
 
@@ -77,6 +77,20 @@ bench: install
 	  $(VENV)/bin/flockmap compare $(ICL) --reference $(ICL)/estimated_open3d/test_scene/trajectory.log --out results/bench/icl; \
 	  $(VENV)/bin/flockmap bench rgbd --data $(ICL) --out results/bench/rgbd_odometry; \
 	else echo "skipping ICL-NUIM: $(ICL) not found"; fi
+	$(MAKE) bench-bag
+
+# Issue 11's ROS bag target: the 50 m world read as a folder and as ROS1 / ROS2 mcap bags, mapped,
+# and each ATE against the simulator's ground truth (target: a bag within 1.5x the folder's).
+B := results/bench/bag
+bench-bag: install
+	rm -rf $(B) && mkdir -p $(B)
+	$(VENV)/bin/flockmap simulate --size 50 --seed 0 --out $(B)/sim50 --no-progress
+	$(VENV)/bin/flockmap export-bag $(B)/sim50 $(B)/sim50.bag --no-progress
+	$(VENV)/bin/flockmap export-bag $(B)/sim50 $(B)/sim50_mcap --storage mcap --no-progress
+	$(VENV)/bin/flockmap run $(B)/sim50 --out $(B)/run_folder --no-progress --no-snapshot
+	$(VENV)/bin/flockmap run $(B)/sim50.bag --extrinsics $(B)/sim50.bag.T_imu_sensor.txt --out $(B)/run_ros1 --no-progress --no-snapshot
+	$(VENV)/bin/flockmap run $(B)/sim50_mcap --extrinsics $(B)/sim50_mcap.T_imu_sensor.txt --out $(B)/run_mcap --no-progress --no-snapshot
+	@for r in folder ros1 mcap; do printf "%-7s" $$r; $(VENV)/bin/flockmap -q evaluate $(B)/sim50/groundtruth.txt $(B)/run_$$r/trajectory_tum.txt | grep "ATE rmse"; done
 
 clean:
 	rm -rf $(VENV) results build *.egg-info
