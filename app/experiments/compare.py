@@ -56,7 +56,7 @@ def compare(data: str | Path, cfg: FlockmapConfig, out_dir: str | Path, progress
     write_tum(out_dir / "kiss_icp_tum.txt", kiss_traj)
     gt = result.gt
     if gt is None and ref_traj is not None:
-        gt = _reference_for(ref_traj, result, reference, len(dataset))
+        gt = _reference_for(ref_traj, result, reference, len(dataset) + cfg.dataset.start_frame)
     systems = {
         "flockmap": _system_entry(result.trajectory, result.runtime_s, gt, cfg),
         "kiss-icp": _system_entry(kiss_traj, kiss_busy, gt, cfg),
