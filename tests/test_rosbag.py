@@ -290,3 +290,37 @@ def test_run_bag_matches_the_folder_run(sim, bags, tmp_path, capsys):
     assert len(a) == len(b) == FRAMES - 2
     np.testing.assert_allclose(b.timestamps, a.timestamps, atol=1e-9)
     np.testing.assert_allclose(b.poses, a.poses, atol=1e-6)
+
+
+def test_mangled_pointcloud2_headers_decode_or_fail_in_one_line():
+    """Seeded mutations of a valid cloud's layout: every outcome is finite points or a DatasetError."""
+    rng = np.random.default_rng(11)
+    base = np.zeros(30, np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"), ("t", "<u4")]))
+    for c in "xyz":
+        base[c] = rng.uniform(-3, 3, 30)
+    outcomes = {"ok": 0, "error": 0}
+    for _ in range(400):
+        msg = _message(base.copy(), 5, 6, row_step=6 * 20, bigendian=False)
+        what = rng.integers(6)
+        if what == 0:
+            msg.point_step = int(rng.integers(-4, 40))
+        elif what == 1:
+            msg.fields[int(rng.integers(5))].offset = int(rng.integers(-8, 40))
+        elif what == 2:
+            msg.fields[int(rng.integers(5))].datatype = int(rng.integers(0, 12))
+        elif what == 3:
+            msg.data = msg.data[: int(rng.integers(0, msg.data.size + 1))]
+        elif what == 4:
+            msg.height, msg.width = int(rng.integers(0, 9)), int(rng.integers(0, 9))
+        else:
+            msg.fields[int(rng.integers(5))].count = int(rng.integers(0, 4))
+        try:
+            cloud = decode(msg, "fuzz.bag: /points message 0")
+        except DatasetError as exc:
+            assert str(exc).startswith("fuzz.bag") and "\n" not in str(exc)
+            outcomes["error"] += 1
+            continue
+        assert cloud.points.ndim == 2 and cloud.points.shape[1] == 3 and np.isfinite(cloud.points).all()
+        assert cloud.point_times is None or len(cloud.point_times) == len(cloud.points)
+        outcomes["ok"] += 1
+    assert outcomes["ok"] > 50 and outcomes["error"] > 50, outcomes

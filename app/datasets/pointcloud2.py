@@ -108,6 +108,9 @@ def decode(msg, where: str) -> DecodedCloud:
     missing = [c for c in "xyz" if c not in names]
     if missing:
         raise DatasetError(f"{where}: PointCloud2 has no {'/'.join(missing)} field (fields: {', '.join(names)})")
+    multi = [c for c in "xyz" if arr[c].ndim != 1]
+    if multi:
+        raise DatasetError(f"{where}: PointCloud2 field {multi[0]!r} has count {arr[multi[0]].shape[1]}, expected 1")
     xyz = np.stack([arr[c].astype(np.float64) for c in "xyz"], axis=1)
     ok = np.isfinite(xyz).all(axis=1)
     if not ok.all():
