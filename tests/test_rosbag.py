@@ -107,7 +107,7 @@ def synthetic_frames(n=3, points=500, stamp0=1.7e9, nan_rows=(3, 17), seed=0):
 
 
 @pytest.mark.parametrize("field,atol", [("t", 1e-9), ("time", 1e-8), ("timestamp", 5e-7), ("offset_time", 1e-9)])
-def test_each_point_time_convention_decodes_to_seconds_from_the_stamp(tmp_path, field, atol):
+def test_each_point_time_convention_decodes_to_seconds_from_the_stamp(tmp_path, capsys, field, atol):
     frames = synthetic_frames()
     bag = write_bag(frames, None, tmp_path / "conv.bag", time_field=field)
     ds = open_dataset(bag)
@@ -118,6 +118,10 @@ def test_each_point_time_convention_decodes_to_seconds_from_the_stamp(tmp_path, 
         np.testing.assert_array_equal(got.points, src.points[ok].astype(np.float32).astype(np.float64))
         assert got.timestamp == pytest.approx(src.timestamp, abs=1e-9)
         np.testing.assert_allclose(got.point_times, src.point_times[ok], rtol=0, atol=atol)
+    if field == "t":
+        assert cli.main(["inspect", str(bag)]) == 0
+        out = capsys.readouterr().out
+        assert "point times   3 of 3 scans, sweep median" in out and "imu           none" in out
 
 
 def test_unsigned_conventions_refuse_times_before_the_stamp(tmp_path):
