@@ -437,7 +437,9 @@ def test_cli_json(pair_files, capsys):
     assert set(data["ate"]) == {"rmse", "mean", "median", "max"}
     assert set(data["rpe"]) == {"trans_rmse", "rot_rmse_deg", "delta", "delta_unit", "pairs"}
     assert data["kitti_drift"] is None  # a 30 s trajectory of a few metres
-    expected = evaluate(read_trajectory(gt), read_trajectory(est), "sim3", delta=2).to_json()
+    ev = evaluate(read_trajectory(gt), read_trajectory(est), "sim3", delta=2)
+    expected = ev.to_json()
+    expected["rpe"].update(delta_unit="f", pairs=int(ev.rpe_trans_errors.size))
     assert data == expected and data["rpe"]["delta"] == 2
     theirs, _ = evo_result("tum", gt, est, "sim3", 2)
     assert_same(data, theirs)

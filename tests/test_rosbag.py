@@ -264,9 +264,29 @@ def test_truncated_and_corrupt_bags_are_one_line_errors(bags, tmp_path, capsys):
         assert err.startswith(f"flockmap: error: {bad}") and "\n" not in err, err
 
 
-def test_export_refuses_an_existing_bag(sim, bags):
+def test_export_refuses_an_existing_bag(sim, bags, tmp_path, capsys):
     with pytest.raises(OutputError, match="exists already"):
         export_bag(open_dataset(sim), bags["ros1"], progress=False)
+    assert cli.main(["inspect", str(tmp_path / "missing.bag")]) == 1
+    assert "missing.bag: no such file (a ROS bag)" in capsys.readouterr().err
+
+
+def test_export_bag_cli_converts_a_bag_from_a_start_frame(bags, tmp_path, capsys):
+    """ROS2 mcap -> ROS1, from frame 5, with the extrinsics given: the sidecar carries them."""
+    ext = tmp_path / "T.txt"
+    T = np.eye(4)
+    T[:3, 3] = [0.2, 0.0, 0.3]
+    np.savetxt(ext, T)
+    out = tmp_path / "from5.bag"
+    assert cli.main(["export-bag", str(bags["mcap"]), str(out), "--start-frame", "5", "--extrinsics", str(ext),
+                     "--no-progress"]) == 0
+    assert f"T_imu_sensor -> {out}.T_imu_sensor.txt" in capsys.readouterr().out
+    ds = open_dataset(out, cfg_with(extrinsics=f"{out}.T_imu_sensor.txt"))
+    np.testing.assert_array_equal(ds.info.T_imu_sensor, T)
+    src = list(open_dataset(bags["mcap"], cfg_with(start_frame=5)))
+    got = list(ds)
+    assert len(got) == FRAMES - 5 and [f.timestamp for f in got] == [f.timestamp for f in src]
+    np.testing.assert_array_equal(got[-1].points, src[-1].points)
 
 
 # ------------------------------------------------------------------------------------------

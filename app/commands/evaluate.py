@@ -79,5 +79,10 @@ def run(args: argparse.Namespace) -> int:
         result = evaluate(ref, est, align=args.align, delta=delta, max_time_diff=max_time_diff, delta_unit=args.delta_unit)
     except DegenerateAlignmentError as exc:
         raise DegenerateAlignmentError(f"{exc}; use --align none") from None
-    print(json.dumps(result.to_json(), indent=2) if args.json else format_table(result))
+    if args.json:
+        out = result.to_json()
+        out["rpe"].update(delta_unit=result.delta_unit, pairs=int(result.rpe_trans_errors.size))
+        print(json.dumps(out, indent=2))
+    else:
+        print(format_table(result))
     return 0

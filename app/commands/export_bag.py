@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flockmap.commands.common import add_progress_arg, config_from_args
+from flockmap.commands.common import add_dataset_source_args, add_progress_arg, config_from_args
 from flockmap.datasets.registry import FORMATS
 
 
@@ -17,13 +17,14 @@ def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
         "export-bag", help="write a LiDAR dataset as a ROS1 .bag or a ROS2 bag (PointCloud2 on /points, Imu on /imu)",
         description=__doc__.splitlines()[0] + " A BAG ending in .bag is ROS1; any other name a ROS2 bag folder.")
-    p.add_argument("data", metavar="DATA", type=Path, help="dataset folder")
+    p.add_argument("data", metavar="DATA", type=Path, help="dataset folder (or another bag: ROS1 <-> ROS2)")
     p.add_argument("bag", metavar="BAG", type=Path, help="the bag to write: NAME.bag (ROS1) or a new folder (ROS2)")
     p.add_argument("--format", choices=["auto", *FORMATS], default=None, help="dataset format (default: auto)")
     p.add_argument("--config", type=Path, default=None, metavar="C.yaml", help="config file merged over the defaults")
     p.add_argument("--storage", choices=("sqlite3", "mcap"), default="sqlite3", help="ROS2 storage (default: sqlite3)")
     p.add_argument("--time-field", choices=[*TIME_FIELDS, "none"], default="time",
                    help="per-point time convention, when the frames have per-point times (default: time, Velodyne's)")
+    add_dataset_source_args(p)
     p.add_argument("--compress", action="store_true", help="lz4 chunks (ROS1) or zstd messages (ROS2)")
     add_progress_arg(p)
     p.set_defaults(func=run)

@@ -14,7 +14,7 @@ from flockmap.datasets.base import Dataset
 from flockmap.datasets.generic import GenericDataset, require_folder, scan_folder
 from flockmap.datasets.icl import IclDataset, is_icl
 from flockmap.datasets.kitti import KittiDataset
-from flockmap.datasets.rosbag import RosbagDataset, is_rosbag
+from flockmap.datasets.rosbag import BAG_FILE_SUFFIXES, RosbagDataset, is_rosbag
 from flockmap.datasets.sim import SimDataset, read_meta
 from flockmap.datasets.sim_rgbd import SimRgbdDataset
 from flockmap.datasets.tum import TumDataset, is_tum
@@ -74,6 +74,8 @@ def open_dataset(path: str | Path, cfg: DatasetConfig | None = None) -> Dataset:
     """
     cfg = cfg if cfg is not None else build_config().dataset
     path = Path(path)
+    if not path.exists() and path.suffix.lower() in BAG_FILE_SUFFIXES:
+        raise DatasetError(f"{path}: no such file (a ROS bag)")
     if cfg.format != "rosbag" and not (cfg.format == "auto" and is_rosbag(path)):
         path = require_folder(path)
     fmt = detect_format(path) if cfg.format == "auto" else cfg.format

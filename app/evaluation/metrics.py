@@ -271,8 +271,7 @@ class EvalResult:
     def to_json(self) -> dict:
         out = {
             "ate": {"rmse": self.ate.rmse, "mean": self.ate.mean, "median": self.ate.median, "max": self.ate.max},
-            "rpe": {"trans_rmse": self.rpe_trans_rmse, "rot_rmse_deg": self.rpe_rot_rmse_deg, "delta": self.delta,
-                    "delta_unit": self.delta_unit, "pairs": int(self.rpe_trans_errors.size)},
+            "rpe": {"trans_rmse": self.rpe_trans_rmse, "rot_rmse_deg": self.rpe_rot_rmse_deg, "delta": self.delta},
             "pairs": self.pairs,
         }
         out["kitti_drift"] = self.drift.to_json() if self.drift is not None else None
