@@ -348,3 +348,23 @@ def test_mangled_pointcloud2_headers_decode_or_fail_in_one_line():
         assert cloud.point_times is None or len(cloud.point_times) == len(cloud.points)
         outcomes["ok"] += 1
     assert outcomes["ok"] > 50 and outcomes["error"] > 50, outcomes
+
+
+def test_per_point_times_from_a_bag_reach_the_mapper(sim, tmp_path):
+    """A rolling-sweep bag (Ouster t) maps through the deskew; with every return at the stamp the
+    deskew is the identity, so the trajectory is the folder's."""
+    from flockmap.pipeline import run_dataset
+
+    cfg = load_config()
+    folder = open_dataset(sim)
+    frames = []
+    for f in folder:
+        f.point_times = np.zeros(len(f.points))
+        frames.append(f)
+    bag = write_bag(frames, folder.info.imu, tmp_path / "swept.bag", time_field="t")
+    np.savetxt(tmp_path / "T.txt", folder.info.T_imu_sensor)
+    ds = open_dataset(bag, cfg_with(extrinsics=str(tmp_path / "T.txt")))
+    assert all(f.point_times is not None and not f.point_times.any() for f in ds)
+    a = run_dataset(open_dataset(sim), cfg, progress=False).trajectory
+    b = run_dataset(ds, cfg, progress=False).trajectory
+    np.testing.assert_allclose(b.poses, a.poses, atol=1e-6)
