@@ -101,6 +101,7 @@ class DatasetConfig(_Strict):
     imu_topic: str | None = None  # rosbag: the sensor_msgs/Imu topic; null: the bag's only one (or no IMU)
     extrinsics: str | None = None  # a 4x4 T_imu_sensor text file that overrides the dataset's own (every format)
     start_frame: NonNegativeInt = 0  # skip this many frames at the start of the sequence (they are never read)
+    imu_accel_scale: Positive = 1.0  # rosbag: multiplies the Imu accelerations (9.80665 for IMUs that report g, e.g. Livox)
 
     @model_validator(mode="after")
     def _rgbd(self):

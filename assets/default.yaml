@@ -16,6 +16,7 @@ dataset:  # Reading datasets (formats, tolerance of bad frames and IMU gaps, RGB
   imu_topic: null  # rosbag: the sensor_msgs/Imu topic; null: the bag's only one (or no IMU)
   extrinsics: null  # a 4x4 T_imu_sensor text file that overrides the dataset's own (every format)
   start_frame: 0  # (>= 0) skip this many frames at the start of the sequence (they are never read)
+  imu_accel_scale: 1.0  # (> 0) rosbag: multiplies the Imu accelerations (9.80665 for IMUs that report g, e.g. Livox)
 preprocess:  # The range crop of every LiDAR scan (``OdometryParams.min_range``/``max_range``).
   min_range: 1.0  # (>= 0) m, drop returns closer than this (the vehicle itself)
   max_range: 80.0  # (> 0) m

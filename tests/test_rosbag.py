@@ -5,6 +5,7 @@ damaged bags refused in one line; ``flockmap inspect BAG``; ``flockmap run BAG``
 
 from __future__ import annotations
 
+import logging
 import shutil
 from pathlib import Path
 from types import SimpleNamespace
@@ -228,6 +229,20 @@ def test_topics_ambiguous_explicit_and_wrong(tmp_path):
         open_dataset(bag, cfg_with(lidar_topic="/top"))
     with pytest.raises(DatasetError, match=r"'/note' \(--imu-topic\) is a std_msgs/String, not a sensor_msgs/Imu"):
         open_dataset(bag, cfg_with(lidar_topic="/front", imu_topic="/note"))
+
+
+def test_an_imu_in_g_is_warned_about_and_scaled(tmp_path, caplog):
+    frames = synthetic_frames(n=3, stamp0=10.0)
+    t = np.arange(9.9, 10.3, 0.005)
+    imu = ImuSamples(t, np.zeros((len(t), 3)), np.tile([0.0, 0.0, 1.0], (len(t), 1)))  # at rest, in g
+    bag = write_bag(frames, imu, tmp_path / "g.bag")
+    with caplog.at_level(logging.WARNING):
+        assert open_dataset(bag).info.imu.accel[0, 2] == 1.0
+    assert "median specific force is 1.00: in g" in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        scaled = open_dataset(bag, cfg_with(imu_accel_scale=9.80665)).info.imu
+    assert scaled.accel[0, 2] == pytest.approx(9.80665) and "in g" not in caplog.text
 
 
 def test_start_frame_skips_messages_unread(bags):

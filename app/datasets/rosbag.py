@@ -9,7 +9,8 @@ types when it embeds none).
   decoded by :mod:`flockmap.datasets.pointcloud2` (NaN points dropped, per-point times from the
   Ouster/Velodyne/Hesai/Livox fields into ``Frame.point_times``).
 - **IMU:** one ``sensor_msgs/Imu`` topic, optional; its ``header.stamp``, ``angular_velocity`` and
-  ``linear_acceleration`` become the IMU stream, gaps judged as for ``imu.csv``.
+  ``linear_acceleration`` (times ``dataset.imu_accel_scale``: 9.80665 for IMUs that report g, as
+  Livox's do; a median near 1 is warned about) become the IMU stream, gaps judged as for ``imu.csv``.
 - **Topics** are found by type when each type has one topic; ``dataset.lidar_topic`` /
   ``dataset.imu_topic`` (``--lidar-topic``/``--imu-topic``) choose otherwise.
 - ``T_imu_sensor`` is the identity unless ``--extrinsics`` gives it (the bag's ``/tf_static`` is
@@ -178,6 +179,11 @@ def _imu_samples(path: Path, topic: str, stamps_ns: list[int], rows: list[list[f
         raise DatasetError(f"{path}: {topic} message {i}: IMU stamp {t_ns[i] * 1e-9:.9f} s is not after the "
                            f"previous {t_ns[i - 1] * 1e-9:.9f} s; IMU stamps must be strictly increasing")
     v = np.asarray(rows, dtype=np.float64).reshape(-1, 6)
+    v[:, 3:] *= cfg.imu_accel_scale
+    g = float(np.median(np.linalg.norm(v[:, 3:], axis=1))) if len(v) else math.nan
+    if 0.5 < g < 2.0:
+        log.warning("%s: %s: the median specific force is %.2f: in g, not m/s^2 (Livox IMUs report g)? "
+                    "Set dataset.imu_accel_scale: 9.80665", path, topic, g)
     if not np.isfinite(v).all():
         i = int(np.flatnonzero(~np.isfinite(v).all(axis=1))[0])
         raise DatasetError(f"{path}: {topic} message {i}: non-finite angular velocity or acceleration")
