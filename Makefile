@@ -88,8 +88,8 @@ bench-bag: install
 	$(VENV)/bin/flockmap export-bag $(B)/sim50 $(B)/sim50.bag --no-progress
 	$(VENV)/bin/flockmap export-bag $(B)/sim50 $(B)/sim50_mcap --storage mcap --no-progress
 	$(VENV)/bin/flockmap run $(B)/sim50 --out $(B)/run_folder --no-progress --no-snapshot
-	$(VENV)/bin/flockmap run $(B)/sim50.bag --extrinsics $(B)/sim50.bag.T_imu_sensor.txt --out $(B)/run_ros1 --no-progress --no-snapshot
-	$(VENV)/bin/flockmap run $(B)/sim50_mcap --extrinsics $(B)/sim50_mcap.T_imu_sensor.txt --out $(B)/run_mcap --no-progress --no-snapshot
+	$(VENV)/bin/flockmap run $(B)/sim50.bag --out $(B)/run_ros1 --no-progress --no-snapshot
+	$(VENV)/bin/flockmap run $(B)/sim50_mcap --out $(B)/run_mcap --no-progress --no-snapshot
 	@for r in folder ros1 mcap; do printf "%-7s" $$r; $(VENV)/bin/flockmap -q evaluate $(B)/sim50/groundtruth.txt $(B)/run_$$r/trajectory_tum.txt | grep "ATE rmse"; done
 
 clean:

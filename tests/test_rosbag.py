@@ -18,7 +18,8 @@ from flockmap.config import build_config, load_config
 from flockmap.datasets.base import Frame
 from flockmap.datasets.pointcloud2 import TIME_FIELDS, decode, encode_fields
 from flockmap.datasets.registry import detect_format, open_dataset
-from flockmap.datasets.rosbag import header_stamp_ns
+from flockmap.datasets.rosbag import header_stamp_ns, transform_between
+from flockmap.geometry import se3
 from flockmap.errors import DatasetError, OutputError
 from flockmap.export.bag import export_bag, write_bag
 from flockmap.fusion.imu import ImuSamples
@@ -287,17 +288,17 @@ def test_export_refuses_an_existing_bag(sim, bags, tmp_path, capsys):
 
 
 def test_export_bag_cli_converts_a_bag_from_a_start_frame(bags, tmp_path, capsys):
-    """ROS2 mcap -> ROS1, from frame 5, with the extrinsics given: the sidecar carries them."""
+    """ROS2 mcap -> ROS1, from frame 5, with other extrinsics given: the new bag's /tf_static holds them."""
     ext = tmp_path / "T.txt"
-    T = np.eye(4)
-    T[:3, 3] = [0.2, 0.0, 0.3]
+    T = se3.make_T(se3.so3_exp([0.0, 0.1, 0.2]), [0.1, -0.05, 0.4])
     np.savetxt(ext, T)
     out = tmp_path / "from5.bag"
     assert cli.main(["export-bag", str(bags["mcap"]), str(out), "--start-frame", "5", "--extrinsics", str(ext),
                      "--no-progress"]) == 0
-    assert f"T_imu_sensor -> {out}.T_imu_sensor.txt" in capsys.readouterr().out
-    ds = open_dataset(out, cfg_with(extrinsics=f"{out}.T_imu_sensor.txt"))
-    np.testing.assert_array_equal(ds.info.T_imu_sensor, T)
+    assert "T_imu_sensor on /tf_static" in capsys.readouterr().out
+    ds = open_dataset(out)
+    np.testing.assert_allclose(ds.info.T_imu_sensor, T, atol=1e-12)
+    assert ds.extrinsics_topic == "/tf_static"
     src = list(open_dataset(bags["mcap"], cfg_with(start_frame=5)))
     got = list(ds)
     assert len(got) == FRAMES - 5 and [f.timestamp for f in got] == [f.timestamp for f in src]
@@ -315,15 +316,16 @@ def test_inspect_lists_topics_counts_and_rates(bags, capsys):
     lines = {ln.split()[0]: ln.split() for ln in out.splitlines() if ln.startswith("/")}
     assert lines["/points"][1:5] == ["sensor_msgs/PointCloud2", str(FRAMES), "10.0", "Hz"] and lines["/points"][-1] == "lidar"
     assert lines["/imu"][1] == "sensor_msgs/Imu" and lines["/imu"][3:5] == ["200.0", "Hz"] and lines["/imu"][-1] == "imu"
+    assert lines["/tf_static"][1:4] == ["tf2_msgs/TFMessage", "1", "-"] and lines["/tf_static"][-1] == "T_imu_sensor"
+    assert "T_imu_sensor  t = (0.200, 0.000, 0.300) m" in out
 
 
 def test_run_bag_matches_the_folder_run(sim, bags, tmp_path, capsys):
-    """The same data as a bag (with the folder's extrinsics passed by --extrinsics) maps exactly as the folder."""
-    ext = tmp_path / "T_imu_lidar.txt"
-    np.savetxt(ext, open_dataset(sim).info.T_imu_sensor)
+    """The same data as a bag (the extrinsics on its /tf_static) maps exactly as the folder."""
+    assert np.array_equal(open_dataset(bags["sqlite3"]).info.T_imu_sensor, open_dataset(sim).info.T_imu_sensor)
     args = ["--no-progress", "--no-snapshot", "--start-frame", "2"]
     assert cli.main(["run", str(sim), "--out", str(tmp_path / "folder"), *args]) == 0
-    assert cli.main(["run", str(bags["sqlite3"]), "--out", str(tmp_path / "bag"), "--extrinsics", str(ext), *args]) == 0
+    assert cli.main(["run", str(bags["sqlite3"]), "--out", str(tmp_path / "bag"), *args]) == 0
     capsys.readouterr()
     a, b = read_tum(tmp_path / "folder" / "trajectory_tum.txt"), read_tum(tmp_path / "bag" / "trajectory_tum.txt")
     assert len(a) == len(b) == FRAMES - 2
@@ -383,3 +385,24 @@ def test_per_point_times_from_a_bag_reach_the_mapper(sim, tmp_path):
     a = run_dataset(open_dataset(sim), cfg, progress=False).trajectory
     b = run_dataset(ds, cfg, progress=False).trajectory
     np.testing.assert_allclose(b.poses, a.poses, atol=1e-6)
+
+
+def test_static_tf_chains_compose_in_either_direction():
+    rng = np.random.default_rng(4)
+    T_base_imu, T_base_mount, T_mount_lidar = (se3.random_T(rng, max_trans=1.0) for _ in range(3))
+    tf = {("base_link", "imu"): T_base_imu, ("base_link", "mount"): T_base_mount, ("mount", "lidar"): T_mount_lidar}
+    expected = se3.inv(T_base_imu) @ T_base_mount @ T_mount_lidar
+    np.testing.assert_allclose(transform_between(tf, "imu", "lidar"), expected, atol=1e-12)
+    np.testing.assert_allclose(transform_between(tf, "lidar", "imu"), se3.inv(expected), atol=1e-12)
+    assert transform_between(tf, "imu", "camera") is None
+
+
+def test_a_bag_without_tf_static_warns_and_uses_the_identity(tmp_path, caplog):
+    frames = synthetic_frames(n=3, stamp0=10.0)
+    t = np.arange(9.9, 10.3, 0.005)
+    imu = ImuSamples(t, np.zeros((len(t), 3)), np.tile([0.0, 0.0, 9.81], (len(t), 1)))
+    bag = write_bag(frames, imu, tmp_path / "notf.bag")
+    with caplog.at_level(logging.WARNING):
+        ds = open_dataset(bag)
+    assert np.array_equal(ds.info.T_imu_sensor, np.eye(4)) and ds.extrinsics_topic is None
+    assert "no /tf_static in the bag: taking the LiDAR to sit at the IMU" in caplog.text

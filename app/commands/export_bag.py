@@ -5,8 +5,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import numpy as np
-
 from flockmap.commands.common import add_dataset_source_args, add_progress_arg, config_from_args
 from flockmap.datasets.registry import FORMATS
 
@@ -33,7 +31,6 @@ def add_parser(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     from flockmap.datasets.registry import open_dataset
     from flockmap.export.bag import check_bag_target, export_bag
-    from flockmap.io.atomic import atomic_write_text
 
     check_bag_target(args.bag, args.storage)
     cfg = config_from_args(args)
@@ -41,11 +38,6 @@ def run(args: argparse.Namespace) -> int:
     time_field = None if args.time_field == "none" else args.time_field
     out = export_bag(dataset, args.bag, storage=args.storage, time_field=time_field, progress=not args.no_progress,
                      compress=args.compress)
-    line = f"{len(dataset)} scans{' + IMU' if dataset.info.has_imu else ''} -> {out}"
-    T = dataset.info.T_imu_sensor
-    if not np.allclose(T, np.eye(4)):  # a bag has no place for it that flockmap reads: a file for --extrinsics
-        ext = atomic_write_text(out.with_name(out.name + ".T_imu_sensor.txt"),
-                                "\n".join(" ".join(repr(float(v)) for v in row) for row in T) + "\n")
-        line += f"; T_imu_sensor -> {ext} (map the bag with --extrinsics {ext})"
+    line = f"{len(dataset)} scans{' + IMU (and T_imu_sensor on /tf_static)' if dataset.info.has_imu else ''} -> {out}"
     print(line)
     return 0

@@ -120,7 +120,7 @@ def _print_topics(ds) -> None:
     """The bag's topics: name, type, count, rate, and which ones the dataset reads."""
     from flockmap.datasets.rosbag import bag_topics
 
-    used = {ds.lidar_topic: "lidar", ds.imu_topic: "imu"}
+    used = {ds.lidar_topic: "lidar", ds.imu_topic: "imu", ds.extrinsics_topic: "T_imu_sensor"}
     rows = [(t.name, t.msgtype.replace("/msg/", "/"), str(t.count), "-" if t.rate_hz != t.rate_hz else f"{t.rate_hz:.1f} Hz",
              used.get(t.name, "")) for t in bag_topics(ds.path)]
     header = ("topic", "type", "messages", "rate", "used as")

@@ -13,9 +13,10 @@ types when it embeds none).
   Livox's do; a median near 1 is warned about) become the IMU stream, gaps judged as for ``imu.csv``.
 - **Topics** are found by type when each type has one topic; ``dataset.lidar_topic`` /
   ``dataset.imu_topic`` (``--lidar-topic``/``--imu-topic``) choose otherwise.
-- ``T_imu_sensor`` is the identity unless ``--extrinsics`` gives it (the bag's ``/tf_static`` is
-  not read); there is no ground truth in a bag (evaluate the run's trajectory with
-  ``flockmap evaluate``).
+- ``T_imu_sensor`` (``T_imu_lidar``): ``--extrinsics`` when given; else composed through the
+  bag's ``/tf_static`` tree from the Imu messages' ``header.frame_id`` to the clouds'; else the
+  identity, with a warning. There is no ground truth in a bag (evaluate the run's trajectory
+  with ``flockmap evaluate``).
 
 The clouds are streamed: opening the bag makes one pass that reads only each cloud's header stamp
 from its first 12 bytes (and deserialises the small IMU messages); each cloud is deserialised when
@@ -40,12 +41,15 @@ from flockmap.datasets.base import DatasetInfo, Frame
 from flockmap.datasets.pointcloud2 import decode
 from flockmap.errors import DatasetError
 from flockmap.fusion.imu import MAX_ACCEL_M_S2, MAX_GYRO_RAD_S, ImuSamples, implausible
+from flockmap.geometry import se3
 
 log = logging.getLogger(__name__)
 
 FORMAT = "rosbag"
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 IMU = "sensor_msgs/msg/Imu"
+TF_MESSAGE = "tf2_msgs/msg/TFMessage"
+TF_STATIC_TOPIC = "/tf_static"
 BAG_FILE_SUFFIXES = (".bag", ".db3", ".mcap")
 _MAX_GAP_WARNINGS = 10
 
@@ -209,6 +213,42 @@ def _imu_samples(path: Path, topic: str, stamps_ns: list[int], rows: list[list[f
     return samples, gaps
 
 
+def _frame_name(frame_id: str) -> str:
+    return str(frame_id).strip().lstrip("/")
+
+
+def static_transforms(messages) -> dict[tuple[str, str], np.ndarray]:
+    """``{(parent, child): T_parent_child}`` of deserialised ``tf2_msgs/TFMessage`` messages."""
+    out: dict[tuple[str, str], np.ndarray] = {}
+    for msg in messages:
+        for tf in msg.transforms:
+            r, t = tf.transform.rotation, tf.transform.translation
+            q = np.array([r.x, r.y, r.z, r.w], dtype=np.float64)
+            if not (np.isfinite(q).all() and np.linalg.norm(q) > 1e-9 and np.isfinite([t.x, t.y, t.z]).all()):
+                continue
+            out[(_frame_name(tf.header.frame_id), _frame_name(tf.child_frame_id))] = \
+                se3.from_quat_translation(q / np.linalg.norm(q), [t.x, t.y, t.z])
+    return out
+
+
+def transform_between(transforms: dict[tuple[str, str], np.ndarray], target: str, source: str) -> np.ndarray | None:
+    """``T_target_source`` composed through the static tf tree (either direction per edge), or None."""
+    edges: dict[str, list[tuple[str, np.ndarray]]] = {}
+    for (parent, child), T in transforms.items():
+        edges.setdefault(parent, []).append((child, T))  # T_parent_child: child -> parent
+        edges.setdefault(child, []).append((parent, se3.inv(T)))
+    seen, frontier = {target}, [(target, np.eye(4))]  # (frame f, T_target_f)
+    while frontier:
+        frame, T_target_frame = frontier.pop(0)
+        if frame == source:
+            return T_target_frame
+        for nxt, T_frame_nxt in edges.get(frame, []):
+            if nxt not in seen:
+                seen.add(nxt)
+                frontier.append((nxt, T_target_frame @ T_frame_nxt))
+    return None
+
+
 class RosbagDataset:
     """A LiDAR (+IMU) sequence from a ROS bag, streamed message by message (see the module doc)."""
 
@@ -222,20 +262,30 @@ class RosbagDataset:
         self.skip_bad_frames = cfg.skip_bad_frames
         self.skipped: list[tuple[Path, str]] = []
         self.first = 0
+        self.extrinsics_topic: str | None = None  # /tf_static when T_imu_sensor came from it
         self.ros1 = path.is_file() and path.suffix.lower() == ".bag"
         with open_bag(path) as reader:
             topics = {name: str(info.msgtype) for name, info in reader.topics.items()}
             self.lidar_topic = choose_topic(path, topics, POINTCLOUD2, cfg.lidar_topic, "--lidar-topic", True)
             self.imu_topic = choose_topic(path, topics, IMU, cfg.imu_topic, "--imu-topic", False)
-            wanted = [c for c in reader.connections if c.topic in (self.lidar_topic, self.imu_topic)]
+            wanted = [c for c in reader.connections if c.topic in (self.lidar_topic, self.imu_topic)
+                      or (c.topic == TF_STATIC_TOPIC and c.msgtype == TF_MESSAGE)]
             cloud_ns: list[int] = []
             imu_ns: list[int] = []
             imu_rows: list[list[float]] = []
+            tf_msgs: list = []
+            frames = {"lidar": None, "imu": None}  # header.frame_id of the first message of each
             for conn, _, raw in reader.messages(connections=wanted):
                 if conn.topic == self.lidar_topic:
                     cloud_ns.append(header_stamp_ns(raw, self.ros1))
+                    if frames["lidar"] is None:
+                        frames["lidar"] = _frame_name(reader.deserialize(raw, conn.msgtype).header.frame_id)
+                elif conn.topic == TF_STATIC_TOPIC:
+                    tf_msgs.append(reader.deserialize(raw, conn.msgtype))
                 else:
                     msg = reader.deserialize(raw, conn.msgtype)
+                    if frames["imu"] is None:
+                        frames["imu"] = _frame_name(msg.header.frame_id)
                     imu_ns.append(int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec))
                     w, a = msg.angular_velocity, msg.linear_acceleration
                     imu_rows.append([w.x, w.y, w.z, a.x, a.y, a.z])
@@ -254,9 +304,29 @@ class RosbagDataset:
             if imu.t[-1] < t[0] or imu.t[0] > t[-1]:
                 raise DatasetError(f"{path}: the IMU ({self.imu_topic}) covers t=[{imu.t[0]:.3f}, {imu.t[-1]:.3f}] s "
                                    f"but the clouds span [{t[0]:.3f}, {t[-1]:.3f}] s; their clocks do not match")
+        T_imu_sensor = np.eye(4)
+        if imu is not None:
+            T_imu_sensor = self._extrinsics_from_tf(static_transforms(tf_msgs), frames, cfg)
         self.indices = list(range(len(t)))
         self.info = DatasetInfo(name=path.stem if path.is_file() else path.name, format=FORMAT, root=path,
-                                timestamps=t, gt_poses=None, imu=imu, imu_gaps=gaps)
+                                timestamps=t, gt_poses=None, imu=imu, imu_gaps=gaps, T_imu_sensor=T_imu_sensor)
+
+    def _extrinsics_from_tf(self, transforms, frames: dict, cfg: DatasetConfig) -> np.ndarray:
+        """``T_imu_lidar`` from ``/tf_static`` (the Imu and PointCloud2 header frames), else the identity."""
+        imu_frame, lidar_frame = frames["imu"], frames["lidar"]
+        if imu_frame == lidar_frame:
+            return np.eye(4)
+        T = transform_between(transforms, imu_frame, lidar_frame) if transforms else None
+        if T is not None:
+            self.extrinsics_topic = TF_STATIC_TOPIC
+            log.info("%s: T_imu_sensor from %s (%s <- %s)", self.path, TF_STATIC_TOPIC, imu_frame, lidar_frame)
+            return T
+        if cfg.extrinsics is None:
+            why = f"no {TF_STATIC_TOPIC} in the bag" if not transforms else \
+                f"{TF_STATIC_TOPIC} does not link frame {imu_frame!r} (Imu) to {lidar_frame!r} (PointCloud2)"
+            log.warning("%s: %s: taking the LiDAR to sit at the IMU (T_imu_sensor = identity); pass --extrinsics",
+                        self.path, why)
+        return np.eye(4)
 
     def start_at(self, first: int) -> None:
         """Drop the first ``first`` frames (``dataset.start_frame``); their clouds are never decoded."""

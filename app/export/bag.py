@@ -3,7 +3,9 @@
 The bag holds one ``sensor_msgs/PointCloud2`` per frame on :data:`LIDAR_TOPIC` (float32 ``x y z
 intensity``, plus the per-point times when the frames carry them, in the convention of
 ``time_field``: see :mod:`flockmap.datasets.pointcloud2`) and one ``sensor_msgs/Imu`` per IMU
-sample on :data:`IMU_TOPIC` (orientation unknown: covariance[0] = -1). Every message is recorded at
+sample on :data:`IMU_TOPIC` (orientation unknown: covariance[0] = -1), and the dataset's
+``T_imu_sensor`` on ``/tf_static`` (parent frame ``imu``, child ``lidar``, the frame ids of the
+Imu and PointCloud2 headers), where the reader finds it. Every message is recorded at
 its header stamp, in time order. ``BAG`` ending in ``.bag`` is a ROS1 bag (Noetic types); any
 other name is a ROS2 bag folder (Humble types) in ``sqlite3`` or ``mcap`` storage. The bag is
 written beside its final name and renamed into place when complete; an existing one is refused.
@@ -29,6 +31,8 @@ IMU_TOPIC = "/imu"
 STORAGES = ("sqlite3", "mcap")
 _CLOUD = "sensor_msgs/msg/PointCloud2"
 _IMU = "sensor_msgs/msg/Imu"
+_TF = "tf2_msgs/msg/TFMessage"
+TF_STATIC_TOPIC = "/tf_static"
 
 
 def _ns(t: float) -> int:
@@ -56,10 +60,15 @@ class _BagSink:
             self.writer = Writer(path, version=9, storage_plugin=plugin)
             if compress:
                 self.writer.set_compression(CompressionMode.MESSAGE, CompressionFormat.ZSTD)
+        if _TF not in self.ts.types:  # rosbags' ROS1 store lacks tf2_msgs: its one-line definition
+            from rosbags.typesys import get_types_from_msg
+
+            self.ts.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", _TF))
         self.writer.open()
         self.cloud = self.writer.add_connection(LIDAR_TOPIC, _CLOUD, typestore=self.ts)
         self.imu = self.writer.add_connection(IMU_TOPIC, _IMU, typestore=self.ts)
-        self.seq = {"cloud": 0, "imu": 0}
+        self.tf = None
+        self.seq = {"cloud": 0, "imu": 0, "tf": 0}
 
     def header(self, t: float, frame_id: str, kind: str):
         T = self.ts.types
@@ -86,6 +95,22 @@ class _BagSink:
             data=np.frombuffer(data, dtype=np.uint8), is_dense=True,
         )
         self._write(self.cloud, frame.timestamp, msg, _CLOUD)
+
+    def write_tf_static(self, t: float, T_imu_lidar: np.ndarray) -> None:
+        """``T_imu_lidar`` on ``/tf_static``: parent ``imu``, child ``lidar`` (the headers' frame ids)."""
+        from flockmap.geometry import se3
+
+        T = self.ts.types
+        if self.tf is None:
+            self.tf = self.writer.add_connection(TF_STATIC_TOPIC, _TF, typestore=self.ts)
+        q = se3.to_quat_xyzw(T_imu_lidar[:3, :3])
+        p = T_imu_lidar[:3, 3]
+        tf = T["geometry_msgs/msg/TransformStamped"](
+            header=self.header(t, "imu", "tf"), child_frame_id="lidar",
+            transform=T["geometry_msgs/msg/Transform"](
+                translation=T["geometry_msgs/msg/Vector3"](x=float(p[0]), y=float(p[1]), z=float(p[2])),
+                rotation=T["geometry_msgs/msg/Quaternion"](x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3]))))
+        self._write(self.tf, t, T[_TF](transforms=[tf]), _TF)
 
     def write_imu(self, samples: ImuSamples) -> None:
         T = self.ts.types
@@ -121,13 +146,14 @@ def check_bag_target(out: str | Path, storage: str = "sqlite3") -> Path:
 
 
 def write_bag(frames: Iterable[Frame], imu: ImuSamples | None, out: str | Path, storage: str = "sqlite3",
-              time_field: str | None = "time", compress: bool = False) -> Path:
+              time_field: str | None = "time", compress: bool = False, T_imu_lidar: np.ndarray | None = None) -> Path:
     """Write ``frames`` (LiDAR) and the IMU stream ``imu`` into the bag ``out``; returns ``out``.
 
     IMU samples are interleaved in time order: every sample up to a frame's stamp is written
     before its cloud, the rest after the last one. ``time_field`` names the per-point time
     convention used when a frame has ``point_times`` (None: never write them). ``compress``: lz4
-    chunks (ROS1, as ``rosbag record --lz4``) or zstd messages (ROS2).
+    chunks (ROS1, as ``rosbag record --lz4``) or zstd messages (ROS2). ``T_imu_lidar`` (with an
+    IMU) goes on ``/tf_static`` before the first message, where the reader finds it.
     """
     out = check_bag_target(out, storage)
     tmp = out.with_name(f".{out.name}.partial-{os.getpid()}")
@@ -135,6 +161,8 @@ def write_bag(frames: Iterable[Frame], imu: ImuSamples | None, out: str | Path, 
     try:
         done = 0
         for frame in frames:
+            if done == 0 and T_imu_lidar is not None and imu is not None and len(imu):
+                sink.write_tf_static(min(frame.timestamp, float(imu.t[0])), T_imu_lidar)
             if imu is not None and len(imu):
                 sink.write_imu(imu.between(-np.inf if done == 0 else prev_t, frame.timestamp))
             sink.write_cloud(frame, time_field)
@@ -162,4 +190,5 @@ def export_bag(dataset: Dataset, out: str | Path, storage: str = "sqlite3", time
     if dataset.info.intrinsics is not None:
         raise OutputError(f"{dataset.info.root}: an RGB-D dataset; export-bag writes LiDAR clouds (PointCloud2) only")
     frames = tqdm(dataset, total=len(dataset), desc="export-bag", unit="scan", disable=not progress, leave=False)
-    return write_bag(frames, dataset.info.imu if dataset.info.has_imu else None, out, storage, time_field, compress)
+    return write_bag(frames, dataset.info.imu if dataset.info.has_imu else None, out, storage, time_field, compress,
+                     T_imu_lidar=dataset.info.T_imu_sensor)
