@@ -91,6 +91,7 @@ class DatasetConfig(_Strict):
     skip_bad_frames: bool = False  # true: skip unreadable/empty/non-finite scans with a warning each
     allow_imu_gaps: bool = False  # true: run through IMU gaps, predicting with constant velocity
     imu_gap_factor: AboveOne = 10.0  # a gap is an IMU interval longer than this many nominal periods
+    scan_clock_window: NonNegativeInt = 100  # LiDAR scans in the clock fit that removes stamp jitter (below 3: stamps as given)
     kitti_sequence: str | None = None  # pick a sequence when a KITTI root holds several
     default_rate_hz: Positive = 10.0  # generic folders with no timestamps at all
     depth_scale: Positive | None = None  # RGB-D depth PNG units per metre; null: the format's (icl 1000, tum 5000, flockmap-sim-rgbd meta.yaml)

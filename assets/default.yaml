@@ -6,6 +6,7 @@ dataset:  # Reading datasets (formats, tolerance of bad frames and IMU gaps, RGB
   skip_bad_frames: false  # true: skip unreadable/empty/non-finite scans with a warning each
   allow_imu_gaps: false  # true: run through IMU gaps, predicting with constant velocity
   imu_gap_factor: 10.0  # (> 1) a gap is an IMU interval longer than this many nominal periods
+  scan_clock_window: 100  # (>= 0) LiDAR scans in the clock fit that removes stamp jitter (below 3: stamps as given)
   kitti_sequence: null  # pick a sequence when a KITTI root holds several
   default_rate_hz: 10.0  # (> 0) generic folders with no timestamps at all
   depth_scale: null  # (> 0) RGB-D depth PNG units per metre; null: the format's (icl 1000, tum 5000, flockmap-sim-rgbd meta.yaml)

@@ -120,3 +120,29 @@ def test_imu_after_an_imu_less_start_is_refused_and_changes_nothing():
     with pytest.raises(FlockmapError, match="the first frame came without it"):
         mapper.register_frame(scan, 0.1, imu=np.c_[[0.03, 0.06, 0.09], np.zeros((3, 5)), np.full(3, 9.81)])
     assert len(mapper.trajectory) == 1 and dataclasses.asdict(mapper.stats) == stats
+
+
+def test_scan_clock_removes_stamp_jitter_and_keeps_real_gaps():
+    """10 Hz stamps with +-5 ms of jitter and 10% of the scans lost: the fitted clock is within
+    about a millisecond of the true scan times, every lost scan still leaves its gap, and a change
+    of rate is honoured (a new fit) instead of being bent onto the old line."""
+    from flockmap.mappers.common import ScanClock
+
+    rng = np.random.default_rng(5)
+    true = np.arange(400) / 10.0
+    keep = np.ones(len(true), bool)
+    keep[rng.choice(np.arange(1, len(true)), 40, replace=False)] = False
+    true = np.r_[true[keep], true[keep][-1] + np.arange(1, 101) / 20.0]  # then 20 Hz
+    stamps = true + rng.uniform(-0.005, 0.005, len(true))
+    clock = ScanClock(100)
+    fitted = np.array([clock.correct(t) for t in stamps])
+    assert np.all(np.diff(fitted) > 0)
+    err = np.abs(fitted - true)
+    steady = np.r_[np.arange(30, 360), np.arange(390, len(true))]  # once each fit has 30 scans
+    assert np.sqrt(np.mean(err[steady] ** 2)) < 0.0015, np.sqrt(np.mean(err[steady] ** 2))  # measured 1.0 ms
+    assert np.sqrt(np.mean((stamps - true)[steady] ** 2)) > 0.0025  # the jitter it removed
+    assert err.max() < 0.02  # never worse than the jitter plus a fraction of a period
+    gaps = np.diff(fitted[30:360])
+    assert np.all(np.abs(np.round(gaps / 0.1) - gaps / 0.1) < 0.05)  # whole periods, the lost scans included
+    assert (np.round(gaps / 0.1) == 2).sum() >= 25
+    assert ScanClock(0).correct(1.2345) == 1.2345  # off: the stamps as given

@@ -156,6 +156,72 @@ class ImuClock:
         return self.gap_factor * (self.period or self.DEFAULT_PERIOD_S)
 
 
+class ScanClock:
+    """Scan stamps as the sensor's clock has them: a robust linear fit over the recent stamps.
+
+    A spinning LiDAR sweeps at a near-constant rate, but a host that stamps its packets on
+    arrival adds milliseconds of jitter to every stamp. Each scan is given a whole number of
+    sensor periods since the previous one (a dropped scan counts two); a least-squares line
+    through the last ``window`` (count, stamp) pairs (refitted once without the pairs more than
+    three median deviations off) then gives the scan's time on the sensor's clock, which rejects
+    the per-stamp jitter and keeps real gaps. A stamp more than ``tolerance``
+    periods off the line (the rate changed, the driver restarted) is honoured as given and
+    starts a new fit. ``window`` below 3: the stamps are used as given.
+    """
+
+    MIN_FIT = 3
+
+    def __init__(self, window: int, tolerance: float = 0.25):
+        self.window = int(window)
+        self.tolerance = float(tolerance)
+        self._counts: list[int] = []
+        self._stamps: list[float] = []
+        self._last: float | None = None  # the last corrected stamp
+
+    def correct(self, t: float) -> float:
+        """The stamp ``t`` on the fitted clock (``t`` itself until the fit has enough scans)."""
+        if self.window < self.MIN_FIT:
+            return t
+        fitted = None
+        if len(self._stamps) == 1:  # no period known yet: the next scan
+            fitted, n = t, 1
+        elif self._stamps:
+            counts = np.asarray(self._counts, dtype=np.float64)
+            if len(self._stamps) >= self.MIN_FIT:
+                period, intercept = _robust_line(counts, np.asarray(self._stamps))
+            else:
+                period = float(np.median(np.diff(self._stamps) / np.diff(counts)))
+                intercept = self._stamps[-1] - period * counts[-1]
+            if period > 0:
+                n = self._counts[-1] + max(1, round((t - (intercept + period * self._counts[-1])) / period))
+                fitted = intercept + period * n
+                if not (abs(t - fitted) <= self.tolerance * period and fitted > self._last):
+                    fitted = None  # off the clock: a new segment starts here
+        if fitted is None:
+            self._counts, self._stamps = [0], [t]
+            # never before the last corrected stamp: the filter's time only moves forward
+            self._last = t if self._last is None or t > self._last else np.nextafter(self._last, np.inf)
+            return self._last
+        self._counts.append(n)
+        self._stamps.append(t)
+        del self._counts[:-self.window], self._stamps[:-self.window]
+        if len(self._stamps) < self.MIN_FIT:
+            fitted = t  # two stamps say little: use it as given
+        self._last = fitted
+        return fitted
+
+
+def _robust_line(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """(slope, intercept) of y on x: least squares, refitted without the points more than three
+    median absolute deviations off the first line."""
+    slope, intercept = np.polyfit(x, y, 1)
+    r = np.abs(y - (intercept + slope * x))
+    inliers = r <= 3.0 * max(float(np.median(r)), 1e-9)
+    if 3 <= inliers.sum() < len(x):
+        slope, intercept = np.polyfit(x[inliers], y[inliers], 1)
+    return float(slope), float(intercept)
+
+
 def imu_rate_hz(imu: ImuSamples | None) -> float | None:
     """The nominal rate of a whole IMU stream (the median interval), or None without one."""
     if imu is None or len(imu) < 2:

@@ -37,7 +37,7 @@ from flockmap.geometry import se3
 from flockmap.export.results import write_lidar_run
 from flockmap.io.trajectory import Trajectory
 from flockmap.mappers.common import (
-    ALIGNMENT_WINDOW_S, FrameLog, ImuClock, MapperInputError, Throughput, check_points, imu_samples,
+    ALIGNMENT_WINDOW_S, FrameLog, ImuClock, MapperInputError, ScanClock, Throughput, check_points, imu_samples,
     make_filter, params_from, start_filter,
 )
 from flockmap.mapping.backend import BackendParams, LoopClosingBackend
@@ -109,6 +109,8 @@ class LidarMapper(FrameLog):
             raise MapperInputError("T_imu_sensor must be a rigid 4x4 transform")
         self._imu_noise = imu_noise
         self._clock = ImuClock(cfg.dataset.imu_gap_factor, imu_rate_hz)
+        self._scan_clock = ScanClock(cfg.dataset.scan_clock_window)
+        self._sensor_stamps: list[float] = []  # the scans' times on the fitted clock (the filter's times)
         self._odom = LidarOdometry(odometry_params(cfg))
         self._vmap = VoxelMap(cfg.map.voxel_size)
         self._backend = LoopClosingBackend(backend_params(cfg)) if cfg.backend.enabled else None
@@ -134,14 +136,18 @@ class LidarMapper(FrameLog):
             raise MapperInputError("imu given, but the first frame came without it: the mapper runs LiDAR-only "
                                    "(pass imu=... from the first frame on)")
         t_start = time.perf_counter()
+        # The filter runs on the sensor's clock (stamp jitter removed); the trajectory keeps the
+        # caller's stamps, which name the frames.
+        t_sensor = self._scan_clock.correct(t)
         if point_times is not None:
-            pts = self._deskew(pts, point_times, t)
+            pts = self._deskew(pts, point_times)
         scan = self._odom.prepare(pts)
         self.stats.empty_scans += int(scan.empty)
         if self._ekf is None:
-            self._start(t, samples)
+            self._start(t_sensor, samples)
         else:
-            self._predict_and_update(scan, t, samples)
+            self._predict_and_update(scan, t_sensor, samples)
+        self._sensor_stamps.append(t_sensor)
         T_world_sensor = self._ekf.T_world_imu @ self._T_imu_sensor
         self._odom.update_map(scan, T_world_sensor)
         self._map(scan, T_world_sensor)
@@ -197,14 +203,14 @@ class LidarMapper(FrameLog):
             self._rebuild_map()
             self.stats.map_rebuilds += 1
 
-    def _deskew(self, pts: np.ndarray, point_times, t: float) -> np.ndarray:
+    def _deskew(self, pts: np.ndarray, point_times) -> np.ndarray:
         s = np.asarray(point_times, dtype=np.float64).reshape(-1)
         if len(s) != len(pts) or not np.isfinite(s).all():
             raise MapperInputError(f"point_times must be {len(pts)} finite seconds (one per point), got shape "
                                    f"{np.shape(point_times)}")
         if len(self._poses) < 2:
             return pts  # no motion estimate yet
-        dt = self._stamps[-1] - self._stamps[-2]
+        dt = self._sensor_stamps[-1] - self._sensor_stamps[-2]
         self.stats.deskewed += 1
         return deskew(pts, s, se3.relative(self._poses[-2], self._poses[-1]), dt)
 
