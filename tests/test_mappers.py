@@ -146,3 +146,23 @@ def test_scan_clock_removes_stamp_jitter_and_keeps_real_gaps():
     assert np.all(np.abs(np.round(gaps / 0.1) - gaps / 0.1) < 0.05)  # whole periods, the lost scans included
     assert (np.round(gaps / 0.1) == 2).sum() >= 25
     assert ScanClock(0).correct(1.2345) == 1.2345  # off: the stamps as given
+
+
+def test_stamp_jitter_is_absorbed_by_the_scan_clock(sim_dir):
+    """+-5 ms of jitter on every scan stamp (the faults experiment's): on the fitted clock the run
+    stays within 1.25x of the clean ATE; fed the stamps as given it does not (measured on 80
+    frames of the 50 m world: clean 4.6 mm, jittered 4.5-4.8 mm with the clock, 8.7-8.8 mm
+    without it)."""
+    from flockmap.experiments.faults import inject
+
+    def ate(window: int, jitter: bool) -> float:
+        cfg = flockmap.load_config(overrides={"dataset": {"scan_clock_window": window}})
+        ds = open_dataset(sim_dir, cfg.dataset)
+        if jitter:
+            ds = inject(ds, "timestamp-jitter-5ms", np.random.default_rng(3))
+        res = run_dataset(ds, cfg, progress=False)
+        return evaluate(res.gt, res.trajectory).ate.rmse
+
+    clean = ate(100, False)
+    assert ate(100, True) < 1.25 * clean
+    assert ate(0, True) > 1.4 * clean  # what the clock removes
