@@ -62,6 +62,7 @@ ICL  := $(DATA)/icl_nuim_livingroom1_clean_micro
 bench: install
 	$(VENV)/bin/flockmap experiment fig3 --out results/bench/fig3
 	$(VENV)/bin/flockmap bench registration --trials 30 --out results/bench/registration
+	$(VENV)/bin/flockmap bench registration --indoor --trials 8 --out results/bench/registration_indoor
 	$(VENV)/bin/flockmap bench pose-graph --out results/bench/pose_graph
 	$(VENV)/bin/flockmap simulate --size 100 --seed 1 --out results/bench/sim100
 	$(VENV)/bin/flockmap compare results/bench/sim100 --out results/bench/compare100

@@ -4,6 +4,13 @@
 ``RegistrationResult``; a failure comes back with ``converged=False`` and a reason, never as a
 silent identity. Times measured by callers include each method's own preprocessing (normals,
 FPFH features, the distance field).
+
+Two scales. The global stage (the swarm's sampling, FPFH features, the first ICP) works at
+``icp_voxel`` x the target's diagonal, a scale-free choice that suits object models. Sensor data
+(an indoor RGB-D fragment, a LiDAR scan) has a resolution of its own, finer than that: with
+``voxel`` (metres; ``auto_voxel`` picks it from the point spacing) the answer is refined
+coarse-to-fine, halving the voxel down to ``voxel`` (point-to-plane ICP at each level), and the
+swarm's candidates are ranked at that fine scale, not at the coarse one.
 """
 
 from __future__ import annotations
@@ -46,6 +53,49 @@ class RegistrationParams:
     icp_iterations: int = 30
     icp_coarse_factor: float = 3.0  # a first ICP pass this many times wider, for swarm answers
     min_fitness: float = 0.3  # a refined result with less overlap than this is a failure
+    voxel: float = 0.0  # metres: the data's resolution, the finest ICP level (0: the global stage's voxel only)
+    overlap_trim: float = 1.0  # the swarm scores this fraction of its best-fitting source points (partial overlap)
+    fine_candidates: int = 4  # coarse ICP answers (distinct poses) refined to ``voxel`` and ranked there
+
+
+AUTO_VOXEL_BOUNDS = (1.0 / 300, 1.0 / 50)  # the automatic voxel, as fractions of the target's diagonal
+
+
+def sensor_params(source: np.ndarray, target: np.ndarray, voxel: float | None = None,
+                  params: RegistrationParams = RegistrationParams()) -> RegistrationParams:
+    """``params`` set for sensor data with partial overlap (what ``flockmap register`` runs).
+
+    The fine voxel (``voxel``, else :func:`auto_voxel`), coarse-to-fine refinement down to it,
+    the swarm scoring the best-fitting half of its source points (``overlap_trim`` 0.5), and
+    more candidates (12 per swarm, 6 distinct coarse answers refined and ranked at the fine
+    scale). On a real indoor fragment cut in two parts sharing 57% of each, turned by 120 and
+    170 deg (16 seeded trials, under load), pso-icp succeeded 12/16 with this, 9/16 with the
+    fine voxel alone and 8/16 with more candidates but no trimming.
+    """
+    v = auto_voxel(source, target) if voxel is None else float(voxel)
+    return replace(params, voxel=v, overlap_trim=0.5, icp_candidates=max(params.icp_candidates, 12),
+                   fine_candidates=max(params.fine_candidates, 6))
+
+
+def point_spacing(points: np.ndarray) -> float:
+    """The median distance from a point to its nearest neighbour (Open3D's KD-tree)."""
+    return float(np.median(np.asarray(to_o3d(points).compute_nearest_neighbor_distance())))
+
+
+def auto_voxel(source: np.ndarray, target: np.ndarray) -> float:
+    """A fine voxel (metres) that suits sensor data: the clouds' point spacing, within the extent's bounds.
+
+    The coarser of the two clouds' median nearest-neighbour distances is the finest scale both
+    resolve; it is kept within ``AUTO_VOXEL_BOUNDS`` of the target's diagonal (a dense patch of a
+    LiDAR scan near the sensor would otherwise ask for millimetres over 70 m, and a sparse cloud
+    for a voxel coarser than the global stage). Redwood fragments give their 3 cm, the bunny 4 mm.
+    """
+    _check(source, "source")
+    _check(target, "target")
+    diag = diagonal(target)
+    spacing = max(point_spacing(source), point_spacing(target))
+    lo, hi = AUTO_VOXEL_BOUNDS
+    return float(np.clip(spacing, lo * diag, hi * diag))
 
 
 def diagonal(points: np.ndarray) -> float:
@@ -129,7 +179,7 @@ def pso_search(source: np.ndarray, target: np.ndarray, params: RegistrationParam
     pivot = source.mean(axis=0)
     if offset is None:
         offset = target.mean(axis=0) - pivot
-    objective = RigidObjective(sample, field_, pivot, np.asarray(offset, dtype=np.float64))
+    objective = RigidObjective(sample, field_, pivot, np.asarray(offset, dtype=np.float64), params.overlap_trim)
     half = np.r_[[params.rotation_bound] * 3, [params.translation_bound * diag] * 3]
     swarm = replace(params.swarm, v_max=tuple(params.velocity_fraction * half))
     init = None
@@ -193,16 +243,23 @@ def register(method: str, source: np.ndarray, target: np.ndarray, params: Regist
         raise RegistrationError(f"unknown registration method {method!r} (choose {', '.join(METHODS)})")
     _check(source, "source")
     _check(target, "target")
+    if not (np.isfinite(params.voxel) and params.voxel >= 0):
+        raise RegistrationError(f"the fine voxel must be a finite number >= 0 metres, got {params.voxel!r}")
+    if not 0 < params.overlap_trim <= 1:
+        raise RegistrationError(f"overlap_trim must be a fraction in (0, 1], got {params.overlap_trim!r}")
     diag = diagonal(target)
     voxel = params.icp_voxel * diag
+    levels = _levels(voxel, params.voxel)
+    voxel = levels[0]
     T0 = np.eye(4) if T_init is None else np.asarray(T_init, dtype=np.float64)
+    clouds = _Pyramid(source, target)
     if method == "icp":
-        src, tgt = _Prepared.of(source, voxel, normals=False), _Prepared.of(target, voxel)
-        return _result(src, tgt, _icp(src, tgt, T0, params), params)
+        src, tgt = clouds.at(voxel)
+        return _refine(clouds, levels, _icp(src, tgt, T0, params), params)
     if method in ("pso", "pso-icp"):
         # The swarm scores points drawn from the voxel-downsampled source: an even spread over
         # the structure, not the sensor's density (a LiDAR scan is mostly nearby ground).
-        src, tgt = _Prepared.of(source, voxel, normals=False), _Prepared.of(target, voxel, normals=method == "pso-icp")
+        src, tgt = clouds.at(voxel, target_normals=method == "pso-icp")
         objective, result = pso_search(np.asarray(src.cloud.points), np.asarray(tgt.cloud.points), params, seed, T_init)
         if method == "pso":
             T = objective.transform(result.x)
@@ -212,6 +269,7 @@ def register(method: str, source: np.ndarray, target: np.ndarray, params: Regist
                                       list(result.history),
                                       reason="" if ok else f"overlap {overlap:.2f} below {params.min_fitness:.2f}")
         best, history, iterations = None, list(result.history), result.iterations
+        coarse: list = []  # every candidate's coarse ICP answer
         for attempt in range(1 + params.unsure_restarts):
             if attempt:  # no candidate was clearly right: a fresh swarm, a fresh screen
                 objective, result = pso_search(np.asarray(src.cloud.points), np.asarray(tgt.cloud.points), params,
@@ -220,14 +278,22 @@ def register(method: str, source: np.ndarray, target: np.ndarray, params: Regist
                 iterations += result.iterations
             for T in _distinct_candidates(objective, result, params.icp_candidates):
                 r = _icp(src, tgt, T, params, coarse_first=True)
+                coarse.append(r)
                 if best is None or (r.fitness, -r.inlier_rmse) > (best.fitness, -best.inlier_rmse):
                     best = r
                 if best.fitness >= params.icp_accept_fitness:  # clearly right: skip the other candidates
                     break
             if best.fitness >= params.icp_accept_fitness:
                 break
-        return _result(src, tgt, best, params, iterations=iterations, history=history)
-    src, tgt = _Prepared.of(source, voxel), _Prepared.of(target, voxel)
+        if len(levels) == 1:
+            return _result(src, tgt, best, params, iterations=iterations, history=history)
+        # Rank at the data's resolution: at the coarse voxel a wrong basin (a wall on the wrong
+        # wall, a floor turned about the vertical) can match as many points as the right one.
+        fine = [_refine(clouds, levels, r, params, finish=False)
+                for r in _distinct_results(coarse, params.fine_candidates)]
+        best = max(fine, key=lambda r: (r.fitness, -r.inlier_rmse))
+        return _result(*clouds.at(levels[-1]), best, params, iterations=iterations, history=history)
+    src, tgt = clouds.at(voxel, source_normals=True)
     f_src, f_tgt = src.fpfh(), tgt.fpfh()
     o3d.utility.random.seed(int(seed))  # RANSAC and FGR draw from Open3D's global generator
     if method == "ransac":
@@ -241,7 +307,62 @@ def register(method: str, source: np.ndarray, target: np.ndarray, params: Regist
         coarse = reg.registration_fgr_based_on_feature_matching(
             src.cloud, tgt.cloud, f_src, f_tgt, reg.FastGlobalRegistrationOption(maximum_correspondence_distance=0.5 * voxel)
         )
-    return _result(src, tgt, _icp(src, tgt, np.asarray(coarse.transformation), params), params)
+    return _refine(clouds, levels, _icp(src, tgt, np.asarray(coarse.transformation), params), params)
+
+
+def _levels(coarse: float, fine: float) -> list[float]:
+    """Voxels from the global stage's ``coarse`` down to ``fine``, halving: [coarse, coarse/2, ..., fine].
+
+    ``fine`` 0 (or not finer than ``coarse``) keeps one level: the global stage's voxel, or
+    ``fine`` itself when it is the coarser (a user's ``--voxel`` above the default).
+    """
+    if fine <= 0:
+        return [coarse]
+    if fine >= coarse:
+        return [fine]
+    n = int(np.ceil(np.log2(coarse / fine - 1e-9)))
+    return [coarse / 2**k for k in range(n)] + [fine]
+
+
+class _Pyramid:
+    """The two clouds prepared once per voxel (and per normals need), on demand."""
+
+    def __init__(self, source: np.ndarray, target: np.ndarray):
+        self.source, self.target = source, target
+        self._cache: dict = {}
+
+    def at(self, voxel: float, source_normals: bool = False, target_normals: bool = True):
+        key = (voxel, source_normals, target_normals)
+        if key not in self._cache:
+            self._cache[key] = (_Prepared.of(self.source, voxel, normals=source_normals),
+                                _Prepared.of(self.target, voxel, normals=target_normals))
+        return self._cache[key]
+
+
+def _refine(clouds: _Pyramid, levels: list[float], res, params: RegistrationParams, finish: bool = True):
+    """Point-to-plane ICP from ``res`` (the first level's answer) through the finer levels.
+
+    Returns the finest level's raw ICP result, or (``finish``) the shared result type with the
+    information matrix and checks at that level.
+    """
+    for v in levels[1:]:
+        res = _icp(*clouds.at(v), np.asarray(res.transformation), params)
+    if not finish:
+        return res
+    return _result(*clouds.at(levels[-1]), res, params)
+
+
+def _distinct_results(results: list, k: int, min_angle_deg: float = 2.0) -> list:
+    """Up to ``k`` ICP answers, best fitness first, whose rotations differ by ``min_angle_deg``."""
+    chosen: list = []
+    for r in sorted(results, key=lambda r: (-r.fitness, r.inlier_rmse)):
+        R = np.asarray(r.transformation)[:3, :3]
+        if all(se3.rotation_angle(R.T @ np.asarray(c.transformation)[:3, :3]) > np.radians(min_angle_deg)
+               for c in chosen):
+            chosen.append(r)
+        if len(chosen) == k:
+            break
+    return chosen
 
 
 def _overlap(objective: RigidObjective, x: np.ndarray) -> float:

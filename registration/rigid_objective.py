@@ -69,12 +69,18 @@ class RigidObjective:
     ``T(x) = [R | pivot + offset + dt - R @ pivot]``: the rotation turns the source about
     ``pivot`` (its centroid), then ``offset + dt`` moves it. Truncation makes it robust to
     partial overlap: a source point with no target nearby costs ``truncation**2``, no more.
+
+    ``trim`` < 1 keeps only that fraction of the source's best-fitting points (a trimmed mean,
+    as trimmed ICP does): with half of the source outside the overlap, a plain truncated mean
+    prefers a wrong pose that packs every point near some surface to the right pose that leaves
+    half of them out; the trimmed mean scores the overlap only.
     """
 
     source: np.ndarray  # (N, 3) source points (a subsample)
     field: DistanceField
     pivot: np.ndarray
     offset: np.ndarray
+    trim: float = 1.0  # fraction of the points scored: the best-fitting ones (1: all)
 
     def __post_init__(self) -> None:
         self._source_t = np.ascontiguousarray(self.source.T)
@@ -97,4 +103,8 @@ class RigidObjective:
         inv = 1.0 / self.field.voxel_size
         g = (R * inv) @ self._source_t + ((t - self.field.origin) * inv)[:, :, None]  # (P, 3, N)
         d = self.field.at_grid(g[:, 0], g[:, 1], g[:, 2])
-        return np.mean(d * d, axis=1)
+        d2 = d * d
+        k = int(np.ceil(self.trim * d2.shape[1]))
+        if k < d2.shape[1]:
+            d2 = np.partition(d2, max(k, 1) - 1, axis=1)[:, :max(k, 1)]
+        return np.mean(d2, axis=1)

@@ -268,7 +268,8 @@ def test_cli_register_end_to_end(tmp_path, capsys, tiny_pair, src_ext, tgt_ext):
 
     report = json.loads((out / "result.json").read_text())
     assert set(report) == {"method", "fitness", "inlier_rmse", "time_s", "iterations", "converged", "reason", "seed",
-                           "source", "target", "T_target_source"}
+                           "voxel_m", "voxel_auto", "source", "target", "T_target_source"}
+    assert report["voxel_auto"] is True and 0 < report["voxel_m"] <= diagonal(target) / 50
     assert report["method"] == "pso-icp" and report["seed"] == 1 and report["converged"] is True
     assert report["reason"] == "" and report["fitness"] > 0.8 and 0 < report["inlier_rmse"] < 0.01 * diagonal(target)
     assert 0 < report["time_s"] < 30 and report["iterations"] > 0
@@ -405,3 +406,73 @@ def test_a_degenerate_source_is_not_called_a_success(bunny_model):
     for cloud in (bunny_model, c + np.c_[np.random.default_rng(0).uniform(-0.02, 0.02, (500, 2)), np.zeros(500)]):
         assert conditioning(point_information(cloud), cloud) > 1e4 * DEGENERATE_CONDITION
     assert register("icp", bunny_model[::2], bunny_model, RegistrationParams(), seed=0).converged
+
+
+# ---------------------------------------------------------------------------- sensor data: the fine voxel
+
+FRAGMENT = Path("registration_pairs/open3d_feature_no_gt/cloud_bin_0.pcd")
+
+
+def test_auto_voxel_follows_the_point_spacing_within_the_extent(shared_data, bunny_model):
+    from flockmap.registration.registrars import AUTO_VOXEL_BOUNDS, auto_voxel
+
+    frag = read_points(require(shared_data / FRAGMENT))[0]
+    v = auto_voxel(frag, frag)
+    assert 0.025 < v < 0.035, v  # measured 3.1 cm: the fragment's own spacing, not 1/50 of its 3.1 m diagonal
+    assert v < diagonal(frag) / 50
+    assert 0.003 < auto_voxel(bunny_model, bunny_model) <= diagonal(bunny_model) / 50  # measured 4.3 mm
+    # a dense clump near the sensor does not ask for a millimetre voxel over 20 m
+    rng = np.random.default_rng(0)
+    scan = np.r_[rng.normal(0.0, 0.002, (5000, 3)), rng.uniform(-10.0, 10.0, (500, 3))]
+    assert auto_voxel(scan, scan) == pytest.approx(AUTO_VOXEL_BOUNDS[0] * diagonal(scan))
+
+
+def test_the_fine_voxel_refines_coarse_to_fine(bracket_model):
+    """ICP from a 3 deg start at 1/50 of the diagonal, then down to 1/200: the answer gets closer."""
+    source, T = make_pair(bracket_model, 4)
+    start = T @ se3.make_T(se3.so3_exp(np.radians([2.0, -2.0, 1.0])), [0.004, 0.0, -0.003])
+    diag = diagonal(bracket_model)
+    coarse = register("icp", source, bracket_model, RegistrationParams(), T_init=start)
+    fine = register("icp", source, bracket_model, RegistrationParams(voxel=diag / 200), T_init=start)
+    assert fine.converged and se3.pose_error(T, fine.T_target_source)[0] < se3.pose_error(T, coarse.T_target_source)[0]
+    with pytest.raises(RegistrationError, match="voxel"):
+        register("icp", source, bracket_model, RegistrationParams(voxel=float("nan")))
+
+
+@pytest.mark.parametrize("value", ["0", "-0.05", "nan", "inf", "abc"])
+def test_cli_voxel_must_be_a_finite_positive_length(tmp_path, capsys, value):
+    with pytest.raises(SystemExit) as exc:
+        main(["register", "a.npy", "b.npy", "--voxel", value, "--out", str(tmp_path / "out")])
+    assert exc.value.code == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if "error" in line]
+    assert len(err) == 1 and "--voxel" in err[0], err
+    assert not (tmp_path / "out").exists()
+
+
+def test_cli_register_records_the_voxel(tmp_path, capsys, tiny_pair):
+    source, target, T = tiny_pair
+    src, tgt = _write(tmp_path / "s.npy", source), _write(tmp_path / "t.npy", target)
+    assert main(["register", str(src), str(tgt), "--method", "ransac", "--voxel", "0.004",
+                 "--out", str(tmp_path / "a")]) == 0
+    res = json.loads((tmp_path / "a" / "result.json").read_text())
+    assert res["voxel_m"] == 0.004 and res["voxel_auto"] is False and res["converged"]
+    assert "voxel 0.004 m" in capsys.readouterr().out
+
+
+def test_pso_icp_recovers_a_real_partial_overlap_fragment_pair(shared_data):
+    """A real indoor fragment (every second point of Redwood's cloud_bin_0) cut into two parts that
+    share 57% of each, the source turned by 120 deg about a random axis and shifted (the indoor
+    benchmark's pair and trial, seed 2): pso-icp with the automatic voxel lands within 5 deg and
+    10 cm of the exact ground truth (measured 0.27 deg, 1.2 cm)."""
+    from flockmap.bench.indoor_registration import IndoorPair, crop_pair, make_trial
+    from flockmap.registration.registrars import sensor_params
+
+    frag = read_points(require(shared_data / FRAGMENT))[0][::2]
+    rng = np.random.default_rng(2)
+    src, tgt = crop_pair(frag, rng)
+    source, T = make_trial(IndoorPair("crop", src, tgt, np.eye(4), ""), 120.0, rng)
+    params = sensor_params(source, tgt)
+    assert 0.03 < params.voxel < 0.06  # the halved fragment's spacing
+    res = register("pso-icp", source, tgt, params, seed=0)
+    trans, rot_deg = se3.pose_error(T, res.T_target_source)
+    assert res.converged and rot_deg < 5.0 and trans < 0.10, (rot_deg, trans)

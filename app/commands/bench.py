@@ -14,6 +14,9 @@ def add_parser(subparsers) -> None:
     sub = p.add_subparsers(dest="bench", required=True, metavar="NAME")
     r = sub.add_parser("registration", help="ICP, RANSAC, FGR and PSO->ICP on the bunny, Redwood and LiDAR pairs")
     r.add_argument("--trials", type=int, default=30, help="trials per dataset and rotation bin (default 30)")
+    r.add_argument("--indoor", action="store_true",
+                   help="instead: the real indoor Redwood fragments (cropped pairs with exact ground truth and the "
+                        "real pair against a reference) turned by 60-170 deg, before and after coarse-to-fine")
     r.add_argument("--seed", type=seed, default=0)
     r.add_argument("--data", type=Path, default=None, metavar="DIR",
                    help="shared data root (default: $FLOCKMAP_DATA or ../shared/data)")
@@ -65,10 +68,16 @@ def run_registration_bench(args: argparse.Namespace) -> int:
     root = args.data or shared_data_root()
     if root is None or not (root / "registration_pairs").is_dir():
         raise DatasetError(f"{root or '../shared/data'}: no registration_pairs folder (set --data or FLOCKMAP_DATA)")
-    bench = run_bench(root, trials=args.trials, seed=args.seed, progress=not args.no_progress)
+    markdown = bench_markdown
+    if args.indoor:
+        from flockmap.bench.indoor_registration import bench_markdown as markdown, run_indoor_bench
+
+        bench = run_indoor_bench(root, trials=args.trials, seed=args.seed, progress=not args.no_progress)
+    else:
+        bench = run_bench(root, trials=args.trials, seed=args.seed, progress=not args.no_progress)
     args.out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(args.out / "bench.json", bench)
-    md = bench_markdown(bench)
+    md = markdown(bench)
     atomic_write_text(args.out / "bench.md", md)
     print(md, end="")
     return 0

@@ -10,7 +10,12 @@ means the folder is complete):
   methods that keep no iterative history;
 * ``before_after.png``: source and target at the initial pose (left) and after registration (right);
 * ``result.json``: method, fitness, inlier RMSE, wall time of the registration call, iterations,
-  convergence, reason, seed, input paths and ``T_target_source``.
+  convergence, reason, seed, the fine voxel (``voxel_m``, and whether it was ``auto``), input
+  paths and ``T_target_source``.
+
+``voxel`` (metres) is the data's resolution, the finest scale of the coarse-to-fine refinement;
+None picks it from the point spacing (:func:`flockmap.registration.registrars.auto_voxel`); the
+registration runs with :func:`~flockmap.registration.registrars.sensor_params`.
 
 A registration that did not converge still writes every file, with ``"converged": false`` and
 the reason; the caller decides how loudly to say so. Unusable inputs (missing, empty, NaN, too
@@ -32,7 +37,7 @@ from flockmap.geometry import se3
 from flockmap.io.clouds import read_points, write_points_ply
 from flockmap.errors import CloudFileError, FlockmapError
 from flockmap.registration.errors import RegistrationError
-from flockmap.registration.registrars import METHODS, RegistrationParams, diagonal, register
+from flockmap.registration.registrars import METHODS, RegistrationParams, diagonal, register, sensor_params
 from flockmap.registration.result import RegistrationResult
 
 log = logging.getLogger(__name__)
@@ -89,7 +94,7 @@ def load_cloud(path: str | Path) -> np.ndarray:
 
 def run_registration(src_path: str | Path, tgt_path: str | Path, method: str, out_dir: str | Path,
                      init_path: str | Path | None = None, seed: int = 0,
-                     params: RegistrationParams | None = None) -> dict:
+                     params: RegistrationParams | None = None, voxel: float | None = None) -> dict:
     """Register ``src_path`` onto ``tgt_path`` with ``method`` and write the result folder.
 
     Returns the ``result.json`` content. ``time_s`` is the wall time of the ``register`` call alone
@@ -99,6 +104,8 @@ def run_registration(src_path: str | Path, tgt_path: str | Path, method: str, ou
         raise RegistrationError(f"unknown registration method {method!r} (choose {', '.join(METHODS)})")
     if not isinstance(seed, (int, np.integer)) or seed < 0:
         raise RegistrationError(f"the seed must be a non-negative integer, got {seed!r}")
+    if voxel is not None and not (np.isfinite(voxel) and voxel > 0):
+        raise RegistrationError(f"the voxel must be a finite length > 0 in metres, got {voxel!r}")
     src_path, tgt_path, out_dir = Path(src_path), Path(tgt_path), Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise FlockmapError(f"{out_dir}: exists and is not a directory")
@@ -108,13 +115,16 @@ def run_registration(src_path: str | Path, tgt_path: str | Path, method: str, ou
 
     import open3d as o3d
 
+    auto = voxel is None
+    params = sensor_params(source, target, voxel, params or RegistrationParams())
+
     # Open3D prints its own warnings ("too few correspondences") straight to the terminal; the
     # result says whether registration failed, so keep them for -v only.
     verbosity = o3d.utility.VerbosityLevel.Warning if log.isEnabledFor(logging.DEBUG) else o3d.utility.VerbosityLevel.Error
     with o3d.utility.VerbosityContextManager(verbosity):
         t0 = time.perf_counter()
         try:
-            result = register(method, source, target, params or RegistrationParams(), T_init=T_init, seed=seed)
+            result = register(method, source, target, params, T_init=T_init, seed=seed)
         except RegistrationError as exc:
             raise RegistrationError(f"{src_path} onto {tgt_path}: {exc}") from None
         time_s = time.perf_counter() - t0
@@ -130,6 +140,8 @@ def run_registration(src_path: str | Path, tgt_path: str | Path, method: str, ou
         "converged": bool(result.converged),
         "reason": result.reason,
         "seed": int(seed),
+        "voxel_m": params.voxel,
+        "voxel_auto": auto,
         "source": str(src_path),
         "target": str(tgt_path),
         "T_target_source": T.tolist(),
