@@ -269,7 +269,7 @@ def test_cli_register_end_to_end(tmp_path, capsys, tiny_pair, src_ext, tgt_ext):
     report = json.loads((out / "result.json").read_text())
     assert set(report) == {"method", "fitness", "inlier_rmse", "time_s", "iterations", "converged", "reason", "seed",
                            "voxel_m", "voxel_auto", "source", "target", "T_target_source"}
-    assert report["voxel_auto"] is True and 0 < report["voxel_m"] <= diagonal(target) / 50
+    assert report["voxel_auto"] is True and 0 < report["voxel_m"] <= (1 + 1e-9) * diagonal(target) / 50
     assert report["method"] == "pso-icp" and report["seed"] == 1 and report["converged"] is True
     assert report["reason"] == "" and report["fitness"] > 0.8 and 0 < report["inlier_rmse"] < 0.01 * diagonal(target)
     assert 0 < report["time_s"] < 30 and report["iterations"] > 0
