@@ -10,7 +10,8 @@ Per frame (timing counts this work only, not the caller's loading):
 
 1. The scan is range-cropped and downsampled (:class:`flockmap.registration.odometry.LidarOdometry`),
    after deskewing when ``point_times`` are given (constant velocity, :mod:`flockmap.registration.deskew`).
-2. The EKF (:mod:`flockmap.fusion.ekf`) predicts through the IMU samples since the last frame,
+2. The EKF (:mod:`flockmap.fusion.ekf`) predicts, to the scan's time on the fitted sensor clock
+   (``ScanClock``: stamp jitter removed), through the IMU samples since the last frame,
    or at constant velocity without an IMU.
 3. Point-to-plane ICP against the local map from the prediction; its pose updates the filter
    with the registration's information as R, gated by NIS.
