@@ -25,6 +25,7 @@ LAYERS = [
     {"mappers"},
     {"pipeline"},
     {"experiments", "bench"},
+    {"sweep"},  # flockmap sweep: tasks of the experiments' systems on an engine
     {"commands"},
     {"cli"},
 ]

@@ -171,3 +171,13 @@ def plot_trajectories(path: Path, estimates: dict[str, Trajectory], gt: Trajecto
         fig.savefig(tmp)
     plt.close(fig)
     return path
+
+
+def _run_kiss(dataset, cfg: FlockmapConfig, max_frames: int | None = None, progress: bool = False):
+    kiss_range = cfg.dataset.depth_max if is_rgbd(dataset) else None  # depth clouds: kiss-icp at room scale
+    return run_kiss_icp(dataset, progress=progress, max_frames=max_frames, max_range=kiss_range)
+
+
+#: every system of SYSTEMS but flockmap: ``runner(dataset, cfg, max_frames, progress) -> (Trajectory,
+#: busy seconds)``, as ``compare`` runs it; ``flockmap sweep`` runs whatever is listed here
+BASELINE_RUNNERS = {"kiss-icp": _run_kiss}
