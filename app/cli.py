@@ -84,7 +84,9 @@ def _results_folder_of(args: argparse.Namespace):
         return nullcontext()
     from flockmap.io.results_folder import results_folder
 
-    return results_folder(args.out, [getattr(args, name, None) for name in INPUTS], what=f"flockmap {args.command}")
+    inputs = [getattr(args, name, None) for name in INPUTS]
+    inputs = [p for v in inputs for p in (v if isinstance(v, list) else [v])]  # tune DATA1 DATA2 ...
+    return results_folder(args.out, inputs, what=f"flockmap {args.command}")
 
 
 if __name__ == "__main__":

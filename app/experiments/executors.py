@@ -71,10 +71,14 @@ class Executor:
     def result(self, future) -> Any:
         return future.result()
 
-    def map(self, fn: Callable, *iterables: Iterable) -> list:
-        """``[fn(*args) for args in zip(*iterables)]``, in parallel, in order."""
+    def map(self, fn: Callable, *iterables: Iterable, on_done: Callable[[], None] | None = None) -> list:
+        """``[fn(*args) for args in zip(*iterables)]``, in parallel, in order; ``on_done()`` after each."""
         futures = [self.submit(fn, *args) for args in zip(*iterables)]
         try:
+            for f in self.as_completed(futures):
+                self.result(f)  # the first error stops the map
+                if on_done is not None:
+                    on_done()
             return [self.result(f) for f in futures]
         except BaseException:
             self.cancel(futures)
@@ -146,6 +150,16 @@ class LocalExecutor(Executor):
         return f"local process pool, {self.workers} workers"
 
 
+def _guarded(fn: Callable, *args: Any):
+    """A Dask task: an expected error (a :class:`FlockmapError`: bad data, a failed run) comes back
+    as a value, so the engine does not retry what would fail again; anything else raises, and is
+    retried (``retries``)."""
+    try:
+        return "ok", fn(*args)
+    except FlockmapError as exc:
+        return "error", exc
+
+
 class DaskExecutor(Executor):
     kind = "dask"
 
@@ -190,20 +204,18 @@ class DaskExecutor(Executor):
                 self._client.run(pin_to_one_cpu, rank, workers=[addr])
 
     def submit(self, fn, *args):
-        return self._client.submit(fn, *args, pure=False, retries=self.retries)
+        return self._client.submit(_guarded, fn, *args, pure=False, retries=self.retries)
+
+    def result(self, future):
+        status, value = future.result()
+        if status == "error":  # a FlockmapError on the worker: raised here, as the local pool does
+            raise value
+        return value
 
     def as_completed(self, futures):
         from distributed import as_completed
 
         return as_completed(list(futures))
-
-    def map(self, fn, *iterables):
-        futures = [self.submit(fn, *args) for args in zip(*iterables)]
-        try:
-            return self._client.gather(futures)
-        except BaseException:
-            self.cancel(futures)
-            raise
 
     def cancel(self, futures):
         futures = list(futures)

@@ -1,8 +1,8 @@
 """``flockmap tune``: the paper's PSO feedback loop over the back end's and the EKF's parameters.
 
 The generic swarm (``flockmap.registration.swarm``) searches a small vector of parameters; each particle
-is scored by running the whole pipeline on the data with those parameters, in parallel worker
-processes. The inner optimiser of every run is still gtsam: PSO over thousands of pose
+is scored by running the whole pipeline on the data with those parameters, as parallel tasks on
+an engine (a local process pool or a Dask cluster: ``flockmap.experiments.executors``). The inner optimiser of every run is still gtsam: PSO over thousands of pose
 coordinates would not be a sane optimiser, PSO over six parameters is.
 
 Objective: the ATE RMSE (m) when the data has ground truth. Without it, a self-consistency
@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import logging
 import math
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -108,17 +107,76 @@ def evaluate_config(data: str, config: dict) -> float:
     return float(abs(np.log(max(np.mean(nis), 1e-9) / 6.0))) if len(nis) else float("inf")
 
 
-def tune(data: str | Path, base: FlockmapConfig, names: tuple[str, ...] = DEFAULT_PARAMS, particles: int = 8,
-         iterations: int = 6, seed: int = 0, workers: int = 2, progress: bool = True) -> dict:
-    """PSO over ``names``; returns the best config (as a dict), its cost and the history."""
+def tune(data, base: FlockmapConfig, names: tuple[str, ...] = DEFAULT_PARAMS, particles: int = 8,
+         iterations: int = 6, seed: int = 0, workers: int = 2, progress: bool = True, executor: str = "local",
+         address: str | None = None, retries: int = 2) -> dict:
+    """PSO over ``names``; returns the best config (as a dict), its cost and the history.
+
+    ``data``: one dataset or several; the cost of a config is then the mean of its costs over them
+    (so the tuning does not overfit one sequence). Every PSO iteration's runs (particles x
+    datasets) are parallel tasks on ``executor`` (``local``: a process pool of ``workers``;
+    ``dask``: a Dask cluster at ``address``, or a local one of ``workers`` processes); the swarm is
+    seeded, so the same seed gives the same result on either."""
+    from flockmap.experiments.executors import open_executor
     from flockmap.registration.swarm import SwarmParams, minimize
 
+    datas = [str(d) for d in (data if isinstance(data, (list, tuple)) else [data])]
+    if not datas:
+        raise ConfigError("tune needs at least one dataset")
     unknown = [n for n in names if n not in TUNABLES]
     if unknown:
         raise ConfigError(f"unknown tunable parameter(s) {', '.join(unknown)}; choose from {', '.join(TUNABLES)}")
     if particles < 2 or iterations < 1:
         raise ConfigError(f"need --particles >= 2 and --iterations >= 1, got {particles} and {iterations}")
-    info = _info(data, base)
+    infos = [_info(d, base) for d in datas]
+    kinds = {d: ("RGB-D" if i.intrinsics is not None else "LiDAR") for d, i in zip(datas, infos)}
+    if len(set(kinds.values())) > 1:
+        raise ConfigError("tune: " + ", ".join(f"{d} is {k}" for d, k in kinds.items())
+                          + "; one tune searches one pipeline's parameters, so give datasets of one kind")
+    gts = {d: i.gt_poses is not None for d, i in zip(datas, infos)}
+    if len(set(gts.values())) > 1:
+        raise ConfigError("tune: " + ", ".join(d for d, g in gts.items() if not g) + " has no ground truth and "
+                          + ", ".join(d for d, g in gts.items() if g) + " has: their costs (NIS, ATE) cannot be averaged")
+    for d, info in zip(datas, infos):
+        names = _check_names(d, info, base, names)
+    base_dict = config_to_dict(base)
+    lower = np.array([TUNABLES[n].bounds[0] for n in names])
+    upper = np.array([TUNABLES[n].bounds[1] for n in names])
+    bar = tqdm(total=(particles * (iterations + 1) + 1) * len(datas), desc="tune", unit="run", disable=not progress)
+
+    with open_executor(executor, workers, address, retries) as ex:
+        def objective(x: np.ndarray) -> np.ndarray:
+            configs = [merge(base_dict, overrides_for(names, xi, base)) for xi in x]
+            jobs = [(d, c) for c in configs for d in datas]  # particle-major: the mean is over each row
+            costs = ex.map(evaluate_config, [j[0] for j in jobs], [j[1] for j in jobs], on_done=bar.update)
+            return np.asarray(costs, dtype=float).reshape(len(configs), len(datas)).mean(axis=1)
+
+        default_cost = float(objective(np.array([_default_vector(names, base)]))[0])
+        swarm = SwarmParams(particles=particles, iterations=iterations, v_max=tuple(0.2 * (upper - lower)),
+                            tol=1e-3, patience=3)
+        result = minimize(objective, lower, upper, swarm, seed=seed, init=np.array([_default_vector(names, base)]))
+        described = ex.describe()
+    bar.close()
+    best_over = overrides_for(names, result.x, base)
+    return {
+        "params": {n: TUNABLES[n].value(float(u)) for n, u in zip(names, result.x)},
+        "overrides": best_over,
+        "config": merge(base_dict, best_over),
+        "cost": result.f,
+        "default_cost": default_cost,
+        "objective": ("ATE RMSE [m]" if gts[datas[0]] else "|log(mean NIS / 6)|")
+                     + (f", mean over {len(datas)} datasets" if len(datas) > 1 else ""),
+        "datasets": datas,
+        "executor": described,
+        "history": result.history,
+        "evaluations": result.evaluations + 1,
+        "runs": (result.evaluations + 1) * len(datas),
+        "stopped_early": result.converged,
+    }
+
+
+def _check_names(data: str, info, base: FlockmapConfig, names: tuple[str, ...]) -> tuple[str, ...]:
+    """The parameters that mean something on this dataset (refusing those its pipeline never reads)."""
     rgbd = info.intrinsics is not None
     if rgbd:
         lidar_only = [n for n in names if n == "keyframe_dist"]
@@ -149,53 +207,7 @@ def tune(data: str | Path, base: FlockmapConfig, names: tuple[str, ...] = DEFAUL
         names = tuple(n for n in names if n.startswith("ekf_"))
         if not names:
             raise ConfigError("without ground truth only ekf_q_scale and ekf_r_scale can be tuned")
-    base_dict = config_to_dict(base)
-    lower = np.array([TUNABLES[n].bounds[0] for n in names])
-    upper = np.array([TUNABLES[n].bounds[1] for n in names])
-    data = str(data)
-    bar = tqdm(total=particles * (iterations + 1) + 1, desc="tune", unit="run", disable=not progress)
-
-    pool = ProcessPoolExecutor(max_workers=max(1, workers), initializer=_quiet_worker)
-    try:
-        def objective(x: np.ndarray) -> np.ndarray:
-            configs = [merge(base_dict, overrides_for(names, xi, base)) for xi in x]
-            costs = []
-            for c in pool.map(evaluate_config, [data] * len(configs), configs):
-                costs.append(c)
-                bar.update()
-            return np.array(costs)
-
-        default_cost = float(objective(np.array([_default_vector(names, base)]))[0])
-        swarm = SwarmParams(particles=particles, iterations=iterations, v_max=tuple(0.2 * (upper - lower)),
-                            tol=1e-3, patience=3)
-        result = minimize(objective, lower, upper, swarm, seed=seed, init=np.array([_default_vector(names, base)]))
-    except BaseException:  # Ctrl-C, SIGTERM, an error: no waiting for the queued runs
-        pool.shutdown(wait=False, cancel_futures=True)
-        raise
-    pool.shutdown()
-    bar.close()
-    best_over = overrides_for(names, result.x, base)
-    return {
-        "params": {n: TUNABLES[n].value(float(u)) for n, u in zip(names, result.x)},
-        "overrides": best_over,
-        "config": merge(base_dict, best_over),
-        "cost": result.f,
-        "default_cost": default_cost,
-        "objective": "ATE RMSE [m]" if _has_gt(data, base) else "|log(mean NIS / 6)|",
-        "history": result.history,
-        "evaluations": result.evaluations + 1,
-        "stopped_early": result.converged,
-    }
-
-
-def _quiet_worker() -> None:
-    """Workers log warnings only (a run's loop-by-loop info would drown the progress bar) and leave
-    Ctrl-C to the parent, which stops the sweep with one line instead of a traceback per worker."""
-    import logging
-    import signal
-
-    logging.getLogger().setLevel(logging.WARNING)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    return names
 
 
 def _base_values(base: FlockmapConfig) -> dict:
@@ -230,5 +242,3 @@ def _info(data: str, base: FlockmapConfig):
     return open_dataset(data, base.dataset).info
 
 
-def _has_gt(data: str, base: FlockmapConfig) -> bool:
-    return _info(data, base).gt_poses is not None

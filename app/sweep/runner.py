@@ -75,7 +75,7 @@ def run_sweep(sweep: Sweep, out_dir: str | Path, executor: str = "local", worker
             for done, fut in enumerate(ex.as_completed(futures), 1):
                 task = futures[fut]
                 try:
-                    row = fut.result()
+                    row = ex.result(fut)
                 except Exception as exc:  # noqa: BLE001 - not a FlockmapError: a bug or a lost worker
                     row = error_row(task, _one_line(exc))
                 rows[task.key] = row

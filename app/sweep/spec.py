@@ -112,6 +112,13 @@ class Sweep:
     text: str = ""  # the file as read
 
 
+def _build(overrides: dict, source: str):
+    try:
+        return build_config(overrides, source)
+    except ConfigError as exc:
+        raise SweepError(str(exc)) from None
+
+
 def known_systems() -> tuple[str, ...]:
     """Every system the sweep can run: those ``compare`` knows that have a runner."""
     from flockmap.experiments.compare import BASELINE_RUNNERS, SYSTEMS
@@ -122,10 +129,11 @@ def known_systems() -> tuple[str, ...]:
 def _problems(exc: ValidationError) -> str:
     out = []
     for err in exc.errors():
-        loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
+        loc = ".".join(str(p) for p in err["loc"])
         scalar = isinstance(err.get("input"), (int, float, str, bool)) or err.get("input") is None
         value = f" (got {err['input']!r})" if scalar and err["type"] != "missing" else ""
-        out.append(f"{loc}: {err['msg'].removeprefix('Value error, ')}{value}")
+        msg = err["msg"].removeprefix("Value error, ")
+        out.append(f"{loc}: {msg}{value}" if loc else msg)  # a whole-file rule names its keys itself
     return "; ".join(out)
 
 
@@ -157,7 +165,9 @@ def load_sweep(path: str | Path) -> Sweep:
     for name, over in doc.configs.items():
         if not _NAME.match(str(name)):
             raise SweepError(f"{path}: configs.{name}: a config name is letters, digits and _ . + - only")
-        build_config(over or {}, f"{path}: configs.{name}")  # fails here, before any work
+        if not isinstance(over or {}, dict):
+            raise SweepError(f"{path}: configs.{name}: a mapping of config overrides")
+        _build(over or {}, f"{path}: configs.{name}")  # fails here, before any work
         configs[str(name)] = over or {}
     datasets: list[DatasetSpec] = []
     for i, entry in enumerate(doc.datasets):
@@ -187,10 +197,10 @@ def _datasets_of(entry: _DatasetEntry, i: int, doc: _SweepFile, path: Path) -> l
     sim_frames = opts.pop("frames", frames)
     if sim_frames is not None and (isinstance(sim_frames, bool) or not isinstance(sim_frames, int) or sim_frames < 1):
         raise SweepError(f"{where}.simulate.frames: a whole number >= 1 (got {sim_frames!r})")
-    seeds = [opts["seed"]] if "seed" in opts else (doc.seeds or [build_config().simulator.seed])
+    seeds = [opts["seed"]] if "seed" in opts else (doc.seeds or [_build({}, "defaults").simulator.seed])
     out = []
     for seed in seeds:
-        sim = build_config({"simulator": merge(opts, {"seed": seed})}, f"{where}.simulate").simulator
+        sim = _build({"simulator": merge(opts, {"seed": seed})}, f"{where}.simulate").simulator
         resolved = sim.model_dump(mode="json")
         if sensor == "lidar":
             auto = f"sim{sim.size}{'-rep' if sim.repetitive else ''}-s{sim.seed}"
