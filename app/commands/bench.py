@@ -1,5 +1,5 @@
-"""``flockmap bench registration|pose-graph|rgbd``: registration methods side by side; pose-graph speed;
-RGB-D odometry against Open3D's."""
+"""``flockmap bench registration|pose-graph|rgbd|sweep``: registration methods side by side; pose-graph speed;
+RGB-D odometry against Open3D's; the sweep engines."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from flockmap.commands.common import int_at_least, seed
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("bench", help="benchmarks (registration, pose-graph, rgbd)", description=__doc__.splitlines()[0])
+    p = subparsers.add_parser("bench", help="benchmarks (registration, pose-graph, rgbd, sweep)", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="bench", required=True, metavar="NAME")
     r = sub.add_parser("registration", help="ICP, RANSAC, FGR and PSO->ICP on the bunny, Redwood and LiDAR pairs")
     r.add_argument("--trials", type=int, default=30, help="trials per dataset and rotation bin (default 30)")
@@ -36,6 +36,19 @@ def add_parser(subparsers) -> None:
                         "the first is the one compared with Open3D")
     d.add_argument("--no-progress", action="store_true")
     d.set_defaults(func=run_rgbd_bench, results_folder=True)
+    w = sub.add_parser("sweep", help="a 6-task sweep on 1 and 2 workers (local, Dask), resume, per-task overhead")
+    w.add_argument("--frames", type=int_at_least(40), default=150, help="scans per simulated world (default 150)")
+    w.add_argument("--repeats", type=int_at_least(1, 20), default=2, help="sweeps per worker count (default 2)")
+    w.add_argument("--noops", type=int_at_least(1), default=500, help="no-op tasks for the overhead (default 500)")
+    w.add_argument("--out", type=Path, required=True, metavar="DIR")
+    w.set_defaults(func=run_sweep_bench, results_folder=True)
+
+
+def run_sweep_bench(args: argparse.Namespace) -> int:
+    from flockmap.sweep.bench import bench_markdown, bench_sweep
+
+    print(bench_markdown(bench_sweep(args.out, args.frames, args.repeats, args.noops)), end="")
+    return 0
 
 
 def run_pose_graph_bench(args: argparse.Namespace) -> int:

@@ -20,6 +20,7 @@ in the client, both retrying a killed worker's task.
 
 from __future__ import annotations
 
+import functools
 import logging
 import multiprocessing
 import os
@@ -44,12 +45,15 @@ class ExecutorError(FlockmapError):
 SINGLE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
 
 
-def quiet_worker() -> None:
+def quiet_worker(distributed_level: int = logging.ERROR) -> None:
     """Workers log warnings only (a run's loop-by-loop info would drown the progress bar) and leave
-    Ctrl-C to the parent, which stops with one line instead of a traceback per worker."""
+    Ctrl-C to the parent, which stops with one line instead of a traceback per worker. A Dask
+    worker's own chatter (a cancelled task, a scheduler gone first at shutdown) is kept below
+    ``distributed_level``: what matters comes back to the client with the task."""
     import signal
 
     logging.getLogger().setLevel(logging.WARNING)
+    logging.getLogger("distributed").setLevel(distributed_level)
     try:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
     except ValueError:  # not the main thread (a Dask worker's callback): its nanny handles signals
@@ -101,6 +105,14 @@ class Executor:
         self.close(cancel=exc_type is not None)
 
 
+def _quiet_resource_tracker() -> None:
+    """Worker processes that a Ctrl-C stops leave semaphores for Python's resource tracker (started
+    with this environment) to reap, which it reports at exit: expected, and not news to the user."""
+    warn = os.environ.get("PYTHONWARNINGS", "")
+    if "resource_tracker" not in warn:
+        os.environ["PYTHONWARNINGS"] = ",".join(filter(None, [warn, "ignore:resource_tracker:UserWarning"]))
+
+
 def pin_to_one_cpu(rank: int) -> int | None:
     """Keep this worker process on one CPU of those it may use (the ``rank``-th, cyclically).
 
@@ -131,6 +143,7 @@ class LocalExecutor(Executor):
 
     def __init__(self, workers: int = 2):
         self.workers = max(1, int(workers))
+        _quiet_resource_tracker()
         # spawned, not forked: a fork would inherit this process's OpenMP, already started with every core
         ctx = multiprocessing.get_context("spawn")
         self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx, initializer=_local_worker,
@@ -143,7 +156,11 @@ class LocalExecutor(Executor):
         return _local_as_completed(list(futures))
 
     def close(self, cancel: bool = False) -> None:
-        # Ctrl-C or an error: no waiting for the queued runs
+        # Ctrl-C or an error: no waiting for the queued runs, nor for the running ones (a task's
+        # result.json is written last, so a task stopped halfway is simply run again next time)
+        if cancel:
+            for proc in list(getattr(self._pool, "_processes", {}).values()):
+                proc.terminate()
         self._pool.shutdown(wait=not cancel, cancel_futures=cancel)
 
     def describe(self) -> str:
@@ -175,6 +192,7 @@ class DaskExecutor(Executor):
         # the cluster's chatter (worker start/stop, a restarted worker) stays below warnings
         for name in ("distributed", "distributed.nanny", "distributed.scheduler", "distributed.worker"):
             logging.getLogger(name).setLevel(logging.ERROR)
+        _quiet_resource_tracker()
         try:
             if address is None:
                 self.workers = max(1, int(workers))
@@ -188,7 +206,9 @@ class DaskExecutor(Executor):
         except (OSError, TimeoutError) as exc:
             self._close_cluster()
             raise ExecutorError(f"--address {address}: cannot reach a Dask scheduler ({exc})") from None
-        self._client.register_worker_callbacks(quiet_worker)
+        # the local cluster's workers share this terminal (and its Ctrl-C): silent unless critical
+        self._client.register_worker_callbacks(functools.partial(
+            quiet_worker, logging.CRITICAL if self._cluster is not None else logging.ERROR))
         self._pin_workers()
 
     def _pin_workers(self) -> None:

@@ -4,6 +4,7 @@ sweep's files written. Resumable: a rerun only runs what is missing or failed.""
 from __future__ import annotations
 
 import logging
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,6 +46,9 @@ def prepare_sweep_folder(out_dir: str | Path) -> Path:
         raise OutputError(f"{out}: holds files but no sweep; pick an empty or new folder")
     (out / "tasks").mkdir(parents=True, exist_ok=True)
     atomic_write_text(mark, SWEEP_MARK + "\n")
+    cache = out / "datasets"
+    for stale in cache.glob(".*") if cache.is_dir() else []:  # simulations a killed worker left half-written
+        shutil.rmtree(stale, ignore_errors=True)
     return out
 
 
@@ -62,7 +66,7 @@ def run_sweep(sweep: Sweep, out_dir: str | Path, executor: str = "local", worker
         if row is not None:
             rows[t.key] = row
     reused = len(rows)
-    todo = list({t.key: t for t in tasks if t.key not in rows}.values())  # one run per key
+    todo = _interleaved(list({t.key: t for t in tasks if t.key not in rows}.values()))  # one run per key
     bar = tqdm(total=len(tasks), initial=len(tasks) - sum(t.key not in rows for t in tasks), desc="sweep",
                unit="task", disable=not progress)
     say = echo or bar.write
@@ -87,6 +91,17 @@ def run_sweep(sweep: Sweep, out_dir: str | Path, executor: str = "local", worker
     outcome = SweepOutcome(ordered, len(todo), reused, failed, time.perf_counter() - t0, described, out)
     write_outputs(out, outcome, sweep)
     return outcome
+
+
+def _interleaved(todo: list) -> list:
+    """Submission order: one task of each dataset before a second of any, so that parallel workers
+    start on different datasets (a simulation is generated once, by the first task that needs it)."""
+    seen: dict[str, int] = {}
+    rank = []
+    for t in todo:
+        seen[t.dataset] = seen.get(t.dataset, -1) + 1
+        rank.append(seen[t.dataset])
+    return [t for _, _, t in sorted(zip(rank, range(len(todo)), todo), key=lambda x: (x[0], x[1]))]
 
 
 def _one_line(exc: BaseException) -> str:
