@@ -63,6 +63,7 @@ bench: install
 	$(VENV)/bin/flockmap experiment fig3 --out results/bench/fig3
 	$(VENV)/bin/flockmap bench registration --trials 30 --out results/bench/registration
 	$(VENV)/bin/flockmap bench pose-graph --out results/bench/pose_graph
+	$(VENV)/bin/flockmap bench sweep --out results/bench/sweep
 	$(VENV)/bin/flockmap simulate --size 100 --seed 1 --out results/bench/sim100
 	$(VENV)/bin/flockmap compare results/bench/sim100 --out results/bench/compare100
 	@if [ -d $(DATA)/kitti_odometry_00_scans_1-10 ]; then \

@@ -35,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
     sweep = load_sweep(args.sweep)  # the whole file, before any work
     if args.executor == "ray" or (args.address and args.executor == "local"):
         open_executor(args.executor, args.workers, args.address, args.retries)  # the one-line refusal
-    prepare_sweep_folder(args.out)  # --out checked before any task
+    prepare_sweep_folder(args.out, sweep)  # --out checked before any task
     outcome = run_sweep(sweep, args.out, args.executor, args.workers, args.address, args.retries,
                         progress=not args.no_progress)
     print(f"{len(outcome.rows)} tasks ({outcome.ran} run, {outcome.reused} finished earlier, {outcome.failed} failed) "

@@ -34,10 +34,12 @@ class SweepOutcome:
     out_dir: Path
 
 
-def prepare_sweep_folder(out_dir: str | Path) -> Path:
-    """A new folder, or one an earlier sweep wrote (to resume); anything else is refused. The marker
-    goes in first: a sweep folder is filled task by task and must be recognised when interrupted."""
-    out = check_output_folder(out_dir)
+def prepare_sweep_folder(out_dir: str | Path, sweep: Sweep | None = None) -> Path:
+    """A new folder, or one an earlier sweep wrote (to resume); anything else is refused, and so is
+    a folder inside one of the sweep's datasets. The marker goes in first: a sweep folder is filled
+    task by task and must be recognised when interrupted."""
+    inputs = [d.spec["path"] for d in sweep.datasets if "path" in d.spec] if sweep is not None else []
+    out = check_output_folder(out_dir, inputs)
     mark = out / MARKER
     if mark.is_file() and mark.read_text().strip() != SWEEP_MARK:
         raise OutputError(f"{out}: holds the results of `{mark.read_text().strip()}`, not of a sweep; "
@@ -57,7 +59,7 @@ def run_sweep(sweep: Sweep, out_dir: str | Path, executor: str = "local", worker
     """Run every task of ``sweep`` not finished in ``out_dir`` yet; write results.csv/json, summary.md
     and sweep.png over all tasks. ``echo(line)`` gets one line per finished task."""
     t0 = time.perf_counter()
-    out = prepare_sweep_folder(out_dir)
+    out = prepare_sweep_folder(out_dir, sweep)
     atomic_write_text(out / "sweep.yaml", sweep.text)
     tasks = expand(sweep)
     rows: dict[str, dict] = {}
