@@ -24,6 +24,7 @@ import functools
 import logging
 import multiprocessing
 import os
+import warnings
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures import as_completed as _local_as_completed
 from typing import Any, Callable, Iterable, Iterator
@@ -196,7 +197,10 @@ class DaskExecutor(Executor):
         try:
             if address is None:
                 self.workers = max(1, int(workers))
-                with dask.config.set({"distributed.scheduler.allowed-failures": self.retries}):
+                with dask.config.set({"distributed.scheduler.allowed-failures": self.retries}), \
+                        warnings.catch_warnings():
+                    # its HTTP server moves off a port another cluster holds: news to no one here
+                    warnings.filterwarnings("ignore", message=r"Port \d+ is already in use")
                     self._cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True,
                                                  dashboard_address=None)
                 self._client = Client(self._cluster)
