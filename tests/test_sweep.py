@@ -169,7 +169,8 @@ def test_tune_on_dask_equals_local_and_minimises_the_mean_over_datasets(local_sw
     local, dask = (json.loads((tmp_path / k / "tune.json").read_text()) for k in ("local", "dask"))
     for key in ("params", "cost", "default_cost", "history", "evaluations"):
         assert local[key] == dask[key], key
-    assert local["runs"] == 2 * local["evaluations"] and "mean over 2 datasets" in local["objective"]
+    # 5 swarm evaluations x 2 datasets, less the default config's second visit (the swarm starts there)
+    assert local["runs"] == 2 * (local["evaluations"] - 1) and "mean over 2 datasets" in local["objective"]
     # the default config's cost is the mean of its ATEs on the two datasets, which the sweep measured
     ate = {r["dataset"]: float(r["ate_rmse_m"]) for r in _rows(out) if r["system"] == "flockmap" and r["ate_rmse_m"]}
     assert local["default_cost"] == pytest.approx((ate["sim0"] + ate["sim50-s1"]) / 2, rel=1e-12)

@@ -12,6 +12,7 @@ consistent 6-dof filter produces (it only informs the EKF's parameters).
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 from dataclasses import dataclass
@@ -144,12 +145,17 @@ def tune(data, base: FlockmapConfig, names: tuple[str, ...] = DEFAULT_PARAMS, pa
     upper = np.array([TUNABLES[n].bounds[1] for n in names])
     bar = tqdm(total=(particles * (iterations + 1) + 1) * len(datas), desc="tune", unit="run", disable=not progress)
 
+    known: dict[tuple[str, str], float] = {}  # (config, dataset) -> cost: runs are bit-reproducible
     with open_executor(executor, workers, address, retries) as ex:
         def objective(x: np.ndarray) -> np.ndarray:
             configs = [merge(base_dict, overrides_for(names, xi, base)) for xi in x]
-            jobs = [(d, c) for c in configs for d in datas]  # particle-major: the mean is over each row
-            costs = ex.map(evaluate_config, [j[0] for j in jobs], [j[1] for j in jobs], on_done=bar.update)
-            return np.asarray(costs, dtype=float).reshape(len(configs), len(datas)).mean(axis=1)
+            keys = [json.dumps(c, sort_keys=True) for c in configs]
+            jobs = list(dict.fromkeys((k, d) for k in keys for d in datas if (k, d) not in known))
+            by_key = dict(zip(keys, configs))
+            costs = ex.map(evaluate_config, [d for _, d in jobs], [by_key[k] for k, _ in jobs], on_done=bar.update)
+            known.update(zip(jobs, costs))
+            bar.update((len(keys) * len(datas)) - len(jobs))  # the runs a config already had
+            return np.array([np.mean([known[(k, d)] for d in datas]) for k in keys], dtype=float)
 
         default_cost = float(objective(np.array([_default_vector(names, base)]))[0])
         swarm = SwarmParams(particles=particles, iterations=iterations, v_max=tuple(0.2 * (upper - lower)),
@@ -170,7 +176,7 @@ def tune(data, base: FlockmapConfig, names: tuple[str, ...] = DEFAULT_PARAMS, pa
         "executor": described,
         "history": result.history,
         "evaluations": result.evaluations + 1,
-        "runs": (result.evaluations + 1) * len(datas),
+        "runs": len(known),  # pipeline runs: a config met twice (the default, say) runs once
         "stopped_early": result.converged,
     }
 
