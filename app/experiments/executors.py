@@ -207,9 +207,13 @@ class DaskExecutor(Executor):
             else:
                 self._client = Client(address, timeout="10s")
                 self.workers = len(self._client.scheduler_info().get("workers", {}))
+                if not self.workers:
+                    log.warning("the Dask scheduler at %s has no workers yet: the tasks wait for one", address)
         except (OSError, TimeoutError) as exc:
             self._close_cluster()
-            raise ExecutorError(f"--address {address}: cannot reach a Dask scheduler ({exc})") from None
+            where = f"--address {address}: cannot reach a Dask scheduler" if address else \
+                "cannot start a local Dask cluster"
+            raise ExecutorError(f"{where} ({exc})") from None
         # the local cluster's workers share this terminal (and its Ctrl-C): silent unless critical
         self._client.register_worker_callbacks(functools.partial(
             quiet_worker, logging.CRITICAL if self._cluster is not None else logging.ERROR))
