@@ -75,6 +75,9 @@ def plot_sweep(path: Path, rows: list[dict]) -> Path:
             ax.text(k, 0.5, "no ATE", ha="center", va="center", transform=ax.get_xaxis_transform())
     ax.set_xticks(range(1, len(labels) + 1), labels)
     ax.set_xlim(0.4, len(labels) + 0.6)
+    values = [v for vals in data for v in vals if v > 0]
+    if values and max(values) > 20 * min(values):  # systems an order of magnitude apart: both readable
+        ax.set_yscale("log")
     ax.set_ylabel("ATE RMSE [m]")
     ax.set_title(f"flockmap sweep: ATE per system and config ({sum(map(len, data))} runs)")
     ax.grid(alpha=0.3, axis="y")
