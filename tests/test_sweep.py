@@ -175,3 +175,25 @@ def test_tune_on_dask_equals_local_and_minimises_the_mean_over_datasets(local_sw
     ate = {r["dataset"]: float(r["ate_rmse_m"]) for r in _rows(out) if r["system"] == "flockmap" and r["ate_rmse_m"]}
     assert local["default_cost"] == pytest.approx((ate["sim0"] + ate["sim50-s1"]) / 2, rel=1e-12)
     assert math.isfinite(local["cost"]) and local["cost"] <= local["default_cost"]
+
+
+def test_tasks_and_keys(tmp_path, worlds):
+    """flockmap once per dataset x config, a baseline once per dataset; seeds expand simulations;
+    the key follows what decides the result and nothing else."""
+    from flockmap.sweep.tasks import expand
+
+    path = tmp_path / "s.yaml"
+    path.write_text(f"datasets:\n  - simulate: {{size: 50, frames: 40}}\n  - path: {worlds[0]}\n    name: sim0\n"
+                    "systems: [flockmap, kiss-icp]\nseeds: [4, 5]\n"
+                    "configs:\n  a: {}\n  b: {ekf: {use_imu: false}}\n  c: {ekf: {use_imu: true}}\n")
+    sweep = load_sweep(path)
+    assert [d.name for d in sweep.datasets] == ["sim50-s4", "sim50-s5", "sim0"]
+    assert [d.seed for d in sweep.datasets] == [4, 5, None]
+    tasks = expand(sweep)
+    assert len(tasks) == 3 * 3 + 3  # 3 datasets x 3 configs for flockmap, 3 x 1 for kiss-icp
+    keys = {(t.dataset, t.system, t.config_name): t.key for t in tasks}
+    assert keys[("sim0", "flockmap", "a")] == keys[("sim0", "flockmap", "c")]  # c resolves to the defaults
+    assert keys[("sim0", "flockmap", "a")] != keys[("sim0", "flockmap", "b")]
+    assert keys[("sim50-s4", "flockmap", "a")] != keys[("sim50-s5", "flockmap", "a")]
+    assert keys[("sim0", "kiss-icp", "-")] != keys[("sim0", "flockmap", "a")]
+    assert [t.key for t in expand(load_sweep(path))] == [t.key for t in tasks]  # stable
