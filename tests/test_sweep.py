@@ -197,3 +197,14 @@ def test_tasks_and_keys(tmp_path, worlds):
     assert keys[("sim50-s4", "flockmap", "a")] != keys[("sim50-s5", "flockmap", "a")]
     assert keys[("sim0", "kiss-icp", "-")] != keys[("sim0", "flockmap", "a")]
     assert [t.key for t in expand(load_sweep(path))] == [t.key for t in tasks]  # stable
+
+
+def test_dask_retries_the_task_of_a_worker_that_died(cluster, tmp_path):
+    """The first attempt kills its worker process (os._exit); the scheduler reruns the task on a
+    live worker, and the result comes back. (Last in the module: it costs the cluster a worker.)"""
+    from flockmap.experiments.executors import die_once, open_executor
+
+    flag = tmp_path / "died-once"
+    with open_executor("dask", address=cluster, retries=2) as ex:
+        assert ex.map(die_once, [str(flag)]) == ["ok"]
+    assert flag.is_file()  # the first attempt did run, and die

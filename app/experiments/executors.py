@@ -270,6 +270,21 @@ class DaskExecutor(Executor):
         return f"dask ({where}, {self.workers} workers, {self.retries} retries)"
 
 
+def noop(i: int) -> int:
+    """An engine probe (``flockmap bench sweep``): a task that does nothing, for the per-task cost."""
+    return i
+
+
+def die_once(flag: str) -> str:
+    """An engine probe: the first attempt kills its worker process (``os._exit``) after leaving
+    ``flag``; a retry, in another process, finds the flag and returns. In this light module so a
+    fresh worker imports nothing heavy to run it."""
+    if not os.path.exists(flag):
+        open(flag, "w").close()
+        os._exit(1)
+    return "ok"
+
+
 def open_executor(kind: str = "local", workers: int = 2, address: str | None = None, retries: int = 2) -> Executor:
     """An executor of ``kind`` (``local`` or ``dask``); use it as a context manager."""
     if kind == "local":

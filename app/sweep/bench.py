@@ -20,22 +20,10 @@ import sys
 import time
 from pathlib import Path
 
-from flockmap.experiments.executors import open_executor
+from flockmap.experiments.executors import die_once, noop, open_executor
 from flockmap.io.atomic import atomic_write_json, atomic_write_text
 from flockmap.sweep.runner import run_sweep
 from flockmap.sweep.spec import load_sweep
-
-
-def _noop(i: int) -> int:
-    return i
-
-
-def _die_once(flag: str) -> str:
-    """The first attempt kills its worker process; the retry (another process) finds the flag."""
-    if not os.path.exists(flag):
-        Path(flag).touch()
-        os._exit(1)
-    return "ok"
 
 
 def _sweep_file(folder: Path, frames: int) -> Path:
@@ -50,22 +38,22 @@ def _overhead(kind: str, noops: int) -> dict:
     t0 = time.perf_counter()
     with open_executor(kind, 2) as ex:
         start_s = time.perf_counter() - t0
-        ex.map(_noop, [-1, -2])  # the workers up and importing
+        ex.map(noop, [-1, -2])  # the workers up and importing
         walls = []
         for _ in range(3):
             t = time.perf_counter()
-            assert ex.map(_noop, range(noops)) == list(range(noops))
+            assert ex.map(noop, range(noops)) == list(range(noops))
             walls.append(time.perf_counter() - t)
         t = time.perf_counter()
         for i in range(20):
-            ex.map(_noop, [i])
+            ex.map(noop, [i])
         round_trip = (time.perf_counter() - t) / 20
         killed = None
         if kind == "dask":
             flag = Path(f"/tmp/.flockmap-bench-die-{os.getpid()}")
             flag.unlink(missing_ok=True)
             t = time.perf_counter()
-            killed = {"result": ex.map(_die_once, [str(flag)])[0], "s": time.perf_counter() - t}
+            killed = {"result": ex.map(die_once, [str(flag)])[0], "s": time.perf_counter() - t}
             flag.unlink(missing_ok=True)
     wall = statistics.median(walls)
     return {"start_s": start_s, "noops": noops, "median_s": wall, "ms_per_task": 1e3 * wall / noops,
