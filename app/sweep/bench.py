@@ -66,6 +66,7 @@ def bench_sweep(out_dir: str | Path, frames: int = 150, repeats: int = 2, noops:
     sweep = load_sweep(_sweep_file(out, frames))
     runs: dict[str, list] = {"local-1": [], "local-2": [], "dask-2": []}
     ates: dict[str, list] = {}
+    cpu: dict[str, list] = {k: [] for k in runs}  # the tasks' CPU seconds: what the machine gave them
 
     def one(name: str, kind: str, workers: int, k: int):
         folder = out / f"{name}-{k}"
@@ -73,6 +74,7 @@ def bench_sweep(out_dir: str | Path, frames: int = 150, repeats: int = 2, noops:
         if outcome.failed:
             raise RuntimeError(f"bench sweep {folder}: {outcome.failed} tasks failed")
         runs[name].append(outcome.wall_s)
+        cpu[name].append(sum(r.get("cpu_s") or 0.0 for r in outcome.rows))
         ates[f"{name}-{k}"] = [r["ate_rmse_m"] for r in outcome.rows]
         return folder
 
@@ -91,7 +93,7 @@ def bench_sweep(out_dir: str | Path, frames: int = 150, repeats: int = 2, noops:
     reference = next(iter(ates.values()))
     result = {
         "tasks": len(reference), "frames_per_task": frames, "repeats": repeats, "cpus": len(os.sched_getaffinity(0)),
-        "load_average": os.getloadavg(), "sweep_s": runs, "median_s": med,
+        "load_average": os.getloadavg(), "sweep_s": runs, "median_s": med, "task_cpu_s": cpu,
         "speedup_2_over_1_workers": med["local-1"] / med["local-2"],
         "speedup_dask2_over_local1": med["local-1"] / med["dask-2"],
         "identical_ate": all(v == reference for v in ates.values()), "ate": ates,
@@ -108,9 +110,10 @@ def bench_markdown(r: dict) -> str:
     lines = [
         f"# flockmap bench sweep ({r['tasks']} tasks of {r['frames_per_task']} scans, {r['cpus']} CPUs, "
         f"load average {r['load_average'][0]:.1f})", "",
-        "| run | wall [s], median | runs |", "|---|---|---|"]
+        "| run | wall [s], median | runs | the tasks' CPU time [s] |", "|---|---|---|---|"]
     for name, vals in r["sweep_s"].items():
-        lines.append(f"| {name} | {r['median_s'][name]:.1f} | {', '.join(f'{v:.1f}' for v in vals)} |")
+        cpu = ", ".join(f"{v:.1f}" for v in r.get("task_cpu_s", {}).get(name, []))
+        lines.append(f"| {name} | {r['median_s'][name]:.1f} | {', '.join(f'{v:.1f}' for v in vals)} | {cpu} |")
     lines += ["", f"Speed-up, 2 workers over 1 (local pool, medians): {r['speedup_2_over_1_workers']:.2f}x "
                   f"(Dask 2 workers over local 1: {r['speedup_dask2_over_local1']:.2f}x).",
               f"ATE identical on every task across all runs: {r['identical_ate']}.",

@@ -142,7 +142,7 @@ def run_task(task: Task, out_dir: str) -> dict:
     from flockmap.io.trajectory import Trajectory, write_tum
     from flockmap.pipeline import run_dataset, write_run
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     out = Path(out_dir)
     folder = out / "tasks" / task.key
     row = {"dataset": task.dataset, "system": task.system, "config": task.config_name, "seed": task.seed,
@@ -175,7 +175,8 @@ def run_task(task: Task, out_dir: str) -> dict:
         return {**row, **_empty(), "status": "error", "error": str(exc).splitlines()[0] if str(exc) else type(exc).__name__,
                 "runtime_s": time.perf_counter() - t0}
     row.update({k: entry[k] for k in ("ate_rmse_m", "rpe_trans_rmse_m", "rpe_rot_rmse_deg", "fps", "frames")})
-    row.update({"status": "ok", "error": "", "runtime_s": time.perf_counter() - t0})
+    row.update({"status": "ok", "error": "", "runtime_s": time.perf_counter() - t0,
+                "cpu_s": time.process_time() - c0})  # results.json only: CPU time the task got
     atomic_write_json(folder / RESULT, {"row": row, "task": {"dataset_spec": task.dataset_spec, "system": task.system,
                                                               "config": task.config, "seed": task.seed}})
     return row
