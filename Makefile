@@ -36,7 +36,7 @@ syslibs:
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[test]'
+	$(PY) -m pip install -q -e '.[test,cluster]'
 	touch $(STAMP)
 
 install: syslibs $(STAMP)
@@ -64,6 +64,7 @@ bench: install
 	$(VENV)/bin/flockmap bench registration --trials 30 --out results/bench/registration
 	$(VENV)/bin/flockmap bench registration --indoor --trials 8 --out results/bench/registration_indoor
 	$(VENV)/bin/flockmap bench pose-graph --out results/bench/pose_graph
+	$(VENV)/bin/flockmap bench sweep --out results/bench/sweep
 	$(VENV)/bin/flockmap simulate --size 100 --seed 1 --out results/bench/sim100
 	$(VENV)/bin/flockmap compare results/bench/sim100 --out results/bench/compare100
 	@if [ -d $(DATA)/kitti_odometry_00_scans_1-10 ]; then \
