@@ -269,6 +269,7 @@ class SimulatorConfig(_Strict):
     rate_hz: Positive = 10.0
     stationary_s: NonNegative = 1.0  # the robot stands still first (IMU alignment), then accelerates
     speed_m_s: Positive | None = None  # null: 5, 7 or 9 m/s for the 50, 100 and 150 m worlds
+    motion_distortion: bool = False  # true: rolling sweeps (each column from its own time's pose) and per-point times
     lidar: SimLidarConfig = Field(default_factory=SimLidarConfig)
     imu: SimImuConfig = Field(default_factory=SimImuConfig)
     rgbd: SimRgbdConfig = Field(default_factory=SimRgbdConfig)

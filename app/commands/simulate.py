@@ -34,6 +34,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=seed, help="random seed of world and noise (config: simulator.seed)")
     p.add_argument("--repetitive", action="store_true", default=None,
                    help="lidar: identical blocks and street furniture on a regular grid (config: simulator.repetitive)")
+    p.add_argument("--motion-distortion", action="store_true", default=None,
+                   help="lidar: rolling sweeps (each column cast from its own time's pose, stamped at the sweep's "
+                        "end) and per-point times in point_times/ (config: simulator.motion_distortion)")
     p.add_argument("--config", type=Path, help="YAML merged over the defaults")
     p.add_argument("--frames", type=int_at_least(1), help="stop after this many frames (short runs, tests)")
     p.add_argument("--duration", type=positive_float, metavar="S",
@@ -60,11 +63,12 @@ def _rgbd_overrides(args: argparse.Namespace, base) -> dict:
 
 def run(args: argparse.Namespace) -> int:
     rgbd = args.sensor == "rgbd"
-    wrong = [f"--{k}" for k in (("size", "repetitive") if rgbd else _RGBD_ONLY) if getattr(args, k) is not None]
+    wrong = [f"--{k.replace('_', '-')}" for k in (("size", "repetitive", "motion_distortion") if rgbd else _RGBD_ONLY)
+             if getattr(args, k) is not None]
     if wrong:
         raise SimulationError(f"{' and '.join(wrong)} do{'es' if len(wrong) == 1 else ''} not apply to --sensor {args.sensor}")
-    sim: dict = {k: v for k, v in (("size", args.size), ("seed", args.seed), ("repetitive", args.repetitive))
-                 if v is not None}
+    sim: dict = {k: v for k, v in (("size", args.size), ("seed", args.seed), ("repetitive", args.repetitive),
+                                   ("motion_distortion", args.motion_distortion)) if v is not None}
     cfg = load_config(args.config, overrides={"simulator": sim} if sim else None, overrides_source="command-line options")
     if rgbd:
         extra = _rgbd_overrides(args, cfg)

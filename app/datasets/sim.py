@@ -10,6 +10,9 @@ Layout::
       times.txt          one scan time (s) a line; line k belongs to scans/<k>.bin
       imu.csv            EuRoC layout, ns
       groundtruth.txt    TUM "t tx ty tz qx qy qz qw" of T_world_lidar, one per scan, '#' header
+      point_times/000000.bin  with ``motion_distortion: true`` only: float32 seconds of each point of
+                         the scan of the same name from its stamp (the sweep's end), into
+                         ``Frame.point_times``
 
 The sensor is the LiDAR: ``DatasetInfo.T_imu_sensor`` is ``T_imu_lidar``. Frame index = the
 integer file stem (so a missing scan leaves the others' times right).
@@ -26,6 +29,7 @@ import yaml
 
 from flockmap.config import DatasetConfig
 from flockmap.datasets.base import DatasetInfo
+from flockmap.errors import CloudFileError
 from flockmap.datasets.generic import ScanSequence, check_rigid, gt_for_scans, indexed_bin_scans, load_imu, read_tum, require_folder
 from flockmap.errors import DatasetError
 from flockmap.fusion.imu import ImuNoise
@@ -125,4 +129,22 @@ class SimDataset(ScanSequence):
             name=root.name, format=FORMAT, root=root, timestamps=t, gt_poses=gt_poses,
             imu=imu, T_imu_sensor=T_imu_lidar, imu_noise=noise, imu_gaps=gaps,
         )
+        self._point_times = None
+        if meta.get("motion_distortion") is True:
+            self._point_times = root / "point_times"
+            if not self._point_times.is_dir():
+                raise DatasetError(f"{meta_path}: motion_distortion is true but {self._point_times} is missing")
         super().__init__(info, scans, stems, cfg.skip_bad_frames)
+
+    def read_sensor(self, k: int) -> dict:
+        sensor = super().read_sensor(k)
+        if self._point_times is not None:
+            path = self._point_times / self.scans[k].name
+            if not path.is_file():
+                raise CloudFileError(f"{path}: no such file (the per-point times of {self.scans[k].name})")
+            s = np.fromfile(path, dtype="<f4").astype(np.float64)
+            if len(s) != len(sensor["points"]) or not np.isfinite(s).all():
+                raise CloudFileError(f"{path}: holds {len(s)} times, expected {len(sensor['points'])} finite ones "
+                                     f"(one per point of {self.scans[k].name})")
+            sensor["point_times"] = s
+        return sensor

@@ -31,7 +31,7 @@ from tqdm import tqdm
 from flockmap.config import SimulatorConfig
 from flockmap.simulator import writer
 from flockmap.simulator.imu import ImuModel, imu_meta_entries, sample_times
-from flockmap.simulator.lidar import T_IMU_LIDAR, LidarModel
+from flockmap.simulator.lidar import T_IMU_LIDAR, LidarModel, column_offsets
 from flockmap.simulator.outdir import SimulationError, prepare_out_dir, remove_stale_frames
 from flockmap.simulator.trajectory import Trajectory, default_speed
 from flockmap.simulator.world import World, generate_world
@@ -88,6 +88,13 @@ class Scenario:
         rng = np.random.default_rng([self.cfg.seed, LIDAR_STREAM, index])
         return self.lidar.scan(self.world, T_world_lidar, rng, noise=noise)
 
+    def rolling_scan(self, index: int, noise: bool = True):
+        """Scan ``index`` as a rolling sweep ending at its stamp (``flockmap.simulator.lidar``):
+        ``(scan, point_times)``, each point's time in seconds from the stamp (<= 0)."""
+        offsets = column_offsets(self.cfg.lidar.columns, 1.0 / self.cfg.rate_hz)
+        scan = self.scan(index, self.T_world_lidar(index / self.cfg.rate_hz + offsets), noise=noise)
+        return scan, offsets[scan.column]
+
 
 def build_scenario(cfg: SimulatorConfig) -> Scenario:
     if cfg.seed < 0:
@@ -130,7 +137,10 @@ def _meta(sc: Scenario, frames: int, times: np.ndarray, imu_samples: int) -> lis
         ("tour_duration_s", round(sc.trajectory.duration, 6), "back at rest at the start"),
         ("min_clearance_m", round(sc.min_clearance_m, 6), "driven path to the nearest obstacle"),
         ("gravity_m_s2", GRAVITY_M_S2),
-        ("motion_distortion", False, "instantaneous sweeps: every ray from the scan-time pose"),
+        *([("motion_distortion", True, "rolling sweeps: columns fired in azimuth order over 1 / rate_hz, each from "
+            "its own time's pose; the stamp (and the ground truth) is the sweep's end")]
+          if cfg.motion_distortion else
+          [("motion_distortion", False, "instantaneous sweeps: every ray from the scan-time pose")]),
         ("groundtruth_frame", "lidar", "groundtruth.txt holds T_world_lidar"),
         ("imu_frame", "body", "x forward, y left, z up; IMU = body frame"),
         ("lidar", [
@@ -151,6 +161,8 @@ def _meta(sc: Scenario, frames: int, times: np.ndarray, imu_samples: int) -> lis
             ("imu", f["imu"], "EuRoC: timestamp [ns], gyro xyz [rad/s], accel xyz [m/s^2]"),
             ("groundtruth", f["groundtruth"], "TUM: timestamp tx ty tz qx qy qz qw"),
             ("world", f["world"]),
+            *([("point_times", f["point_times"] + "/", "NNNNNN.bin, float32 seconds of each point of the scan "
+                "from its stamp, <= 0")] if cfg.motion_distortion else []),
         ]),
     ]
 
@@ -178,11 +190,18 @@ def simulate(cfg: SimulatorConfig, out_dir: str | Path, max_frames: int | None =
     scans_dir = out_dir / writer.FILES["scans"]
     scans_dir.mkdir(exist_ok=True)
     total_points = 0
+    times_dir = writer.prepare_point_times(out_dir, cfg.motion_distortion)
     for k in tqdm(range(frames), desc="simulate", unit="scan", disable=not progress):
-        scan = sc.scan(k, poses[k])
+        if cfg.motion_distortion:
+            scan, point_times = sc.rolling_scan(k)
+            writer.write_point_times(writer.point_times_path(out_dir, k), point_times)
+        else:
+            scan = sc.scan(k, poses[k])
         writer.write_scan(writer.scan_path(out_dir, k), scan.points, scan.intensity)
         total_points += len(scan.points)
     remove_stale_frames(scans_dir, frames, _SCAN_RE)
+    if times_dir is not None:
+        remove_stale_frames(times_dir, frames, _SCAN_RE)
 
     imu = sc.imu.measure(sc.trajectory, sample_times(cfg.imu.rate_hz, float(times[-1])), cfg.seed)
     writer.write_imu_csv(out_dir / writer.FILES["imu"], imu)

@@ -1,9 +1,15 @@
 """The spinning LiDAR model and its mount on the robot.
 
-Scans are *instantaneous*: every ray of scan k is cast from the single pose ``T_world_lidar``
-at the scan's timestamp, so the simulated clouds carry no motion distortion (no per-column time
-offsets, nothing to de-skew). A real 10 Hz spinning sensor smears a scan over 100 ms; a later
-feature can add that by giving each column its own pose.
+By default scans are *instantaneous*: every ray of scan k is cast from the single pose
+``T_world_lidar`` at the scan's timestamp, so the clouds carry no motion distortion. With
+``simulator.motion_distortion`` (``flockmap simulate --motion-distortion``) the sweep rolls as a
+real spinning sensor's does: the columns are fired in azimuth order over one scan period
+(``1 / rate_hz``), column ``c`` at :func:`column_offsets` ``[c]`` seconds from the scan's stamp, and
+each column's rays are cast from the ground-truth pose of its own time. The stamp is the *end* of
+the sweep (the last column fires at the stamp, the first one ``(C - 1) / C`` periods before it),
+as kiss-icp (it deskews to the newest point) and FAST-LIO (it deskews to the scan end) expect;
+the ground truth of a scan is the pose at its stamp. Each point is expressed in the LiDAR frame
+of its own time, as a real sensor reports it.
 
 Rays that miss the world or hit beyond ``max_range`` are dropped; the rest get Gaussian range
 noise along the ray. Points are ordered beam-major (beam 0 = lowest elevation, then azimuth from
@@ -30,6 +36,13 @@ class LidarScan:
     points: np.ndarray  # (N, 3) float64, LiDAR frame, metres
     intensity: np.ndarray  # (N,) float32 in [0, 1]
     object_id: np.ndarray  # (N,) int32, the world object each point lies on
+    column: np.ndarray | None = None  # (N,) int, the azimuth column of each point's ray
+
+
+def column_offsets(columns: int, period_s: float) -> np.ndarray:
+    """(columns,) firing times of a rolling sweep's columns, seconds from the stamp (its end): the
+    last column fires at 0, column ``c`` at ``-(columns - 1 - c) * period_s / columns``."""
+    return -(columns - 1 - np.arange(columns)) * (period_s / columns)
 
 
 class LidarModel:
@@ -52,9 +65,9 @@ class LidarModel:
 
     def scan(self, world: World, T_world_lidar: np.ndarray, rng: np.random.Generator | None = None,
              noise: bool = True) -> LidarScan:
-        """One sweep from ``T_world_lidar``. ``noise=False`` (or no ``rng``) gives exact ranges."""
-        R, t = T_world_lidar[:3, :3], T_world_lidar[:3, 3]
-        dirs_world = self.directions @ R.T
+        """One sweep from ``T_world_lidar``: one (4, 4) pose, or (columns, 4, 4) poses, one per
+        column (a rolling sweep). ``noise=False`` (or no ``rng``) gives exact ranges."""
+        t, dirs_world = self._rays_world(np.asarray(T_world_lidar))
         hits = world.raycast(np.broadcast_to(t, dirs_world.shape), dirs_world)
         keep = hits.t <= self.cfg.max_range  # inf (a miss) compares False
         rng_m = hits.t[keep].astype(np.float64)
@@ -67,4 +80,17 @@ class LidarModel:
         obj = hits.object_id[keep]
         intensity = (world.reflectivity[obj] * np.clip(cos_inc, 0.0, 1.0)).astype(np.float32)
         points = self.directions[keep] * rng_m[:, None]
-        return LidarScan(points=points, intensity=intensity, object_id=obj)
+        column = np.flatnonzero(keep) % self.cfg.columns
+        return LidarScan(points=points, intensity=intensity, object_id=obj, column=column)
+
+    def _rays_world(self, T_world_lidar: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Ray origins ((3,) or (rays, 3)) and unit directions (rays, 3) in the world frame."""
+        if T_world_lidar.ndim == 2:
+            return T_world_lidar[:3, 3], self.directions @ T_world_lidar[:3, :3].T
+        C = self.cfg.columns
+        if T_world_lidar.shape != (C, 4, 4):
+            raise ValueError(f"a rolling sweep needs ({C}, 4, 4) poses, got {T_world_lidar.shape}")
+        dirs = self.directions.reshape(-1, C, 3)  # beam-major: (beams, columns, 3)
+        dirs_world = np.einsum("cij,bcj->bci", T_world_lidar[:, :3, :3], dirs).reshape(-1, 3)
+        origins = np.broadcast_to(T_world_lidar[None, :, :3, 3], dirs.shape).reshape(-1, 3)
+        return origins, dirs_world

@@ -3,6 +3,8 @@
 ::
 
     scans/000000.bin ...  float32 little-endian x, y, z, intensity per point, LiDAR frame
+    point_times/000000.bin ...  only with motion distortion: float32 little-endian seconds of each
+                          point of the same scan from its stamp (the sweep's end, so <= 0)
     times.txt             one scan timestamp per line, seconds, '%.9f' (scan k at k / rate_hz)
     imu.csv               EuRoC layout: '#timestamp [ns],w_RS_S_x [rad s^-1],...,a_RS_S_z [m s^-2]'
     groundtruth.txt       TUM 'timestamp tx ty tz qx qy qz qw' of T_world_lidar per scan
@@ -35,6 +37,7 @@ FILES = {
     "groundtruth": "groundtruth.txt",
     "world": "world.ply",
     "meta": "meta.yaml",
+    "point_times": "point_times",
 }
 IMU_HEADER = (
     "#timestamp [ns],w_RS_S_x [rad s^-1],w_RS_S_y [rad s^-1],w_RS_S_z [rad s^-1],"
@@ -53,6 +56,33 @@ def write_scan(path: Path, points: np.ndarray, intensity: np.ndarray) -> Path:
     data[:, :3] = points
     data[:, 3] = intensity
     return atomic_write_bytes(path, data.tobytes())
+
+
+def point_times_path(out_dir: Path, index: int) -> Path:
+    return Path(out_dir) / FILES["point_times"] / SCAN_NAME.format(index)
+
+
+def prepare_point_times(out_dir: Path, enabled: bool) -> Path | None:
+    """The ``point_times`` folder when ``enabled`` (created); else a previous run's is removed."""
+    folder = Path(out_dir) / FILES["point_times"]
+    if enabled:
+        folder.mkdir(exist_ok=True)
+        return folder
+    if folder.is_dir():
+        for p in folder.iterdir():
+            if p.is_file():
+                p.unlink()
+        folder.rmdir()
+    return None
+
+
+def write_point_times(path: Path, seconds: np.ndarray) -> Path:
+    return atomic_write_bytes(path, np.asarray(seconds, dtype="<f4").tobytes())
+
+
+def read_point_times(path: Path) -> np.ndarray:
+    """(N,) float64 seconds from the scan's stamp."""
+    return np.fromfile(path, dtype="<f4").astype(np.float64)
 
 
 def read_scan(path: Path) -> np.ndarray:
