@@ -110,6 +110,8 @@ class DatasetConfig(_Strict):
 class PreprocessConfig(_fields_of(OdometryParams, only=("min_range", "max_range"))):
     """The range crop of every LiDAR scan (``OdometryParams.min_range``/``max_range``)."""
 
+    deskew: Literal["imu", "constant-velocity", "none"] = "imu"  # scans with per-point times: imu (constant velocity without an IMU) | constant-velocity | none
+
     @model_validator(mode="after")
     def _ranges(self):
         if not 0.0 <= self.min_range < self.max_range:

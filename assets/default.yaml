@@ -15,6 +15,7 @@ dataset:  # Reading datasets (formats, tolerance of bad frames and IMU gaps, RGB
 preprocess:  # The range crop of every LiDAR scan (``OdometryParams.min_range``/``max_range``).
   min_range: 1.0  # (>= 0) m, drop returns closer than this (the vehicle itself)
   max_range: 80.0  # (> 0) m
+  deskew: imu  # scans with per-point times: imu (constant velocity without an IMU) | constant-velocity | none
 odometry:  # LiDAR scan-to-map ICP odometry (registration/odometry.py ``OdometryParams``, less the range crop).
   voxel_size: 1.0  # (> 0) m, downsampling of the scan that is registered
   map_voxel_size: 0.8  # (> 0) m, one point per voxel in the local map

@@ -28,6 +28,7 @@ from scipy.stats import chi2
 from flockmap.fusion.adaptive import WindowedNoiseAdapter
 from flockmap.fusion.errors import FusionError
 from flockmap.fusion.imu import GRAVITY_M_S2, ImuNoise, ImuSamples
+from flockmap.fusion.propagation import integrate_nominal, sweep_poses
 from flockmap.geometry import se3
 from flockmap.ranges import NonNegativeInt, Positive, Probability
 
@@ -144,13 +145,7 @@ class PoseEkf:
         R0 = self.R
         w_all = gyro - self.bg
         a_all = accel - self.ba
-        p, v, R = self.p, self.v, self.R
-        for dt, w, a in zip(dts, w_all, a_all):
-            a_world = R @ a + self.g_world
-            p = p + v * dt + (0.5 * dt * dt) * a_world
-            v = v + a_world * dt
-            R = R @ se3.so3_exp(w * dt)
-        self.p, self.v, self.R = p, v, R
+        self.p, self.v, self.R = integrate_nominal(self.p, self.v, self.R, dts, w_all, a_all, self.g_world)
         self.omega = w_all[-1]
         T = float(np.sum(dts))
         n, q = self.params.imu_noise, self.params.q_scale
@@ -240,6 +235,15 @@ class PoseEkf:
             cv = True
         self.t = float(t)
         return Prediction(self.T_world_imu, self.pose_covariance(), cv)
+
+    def sweep_poses(self, imu: ImuSamples, t: float, max_imu_gap: float = 0.05):
+        """The nominal state's poses from the filter's time to ``t`` through ``imu`` (the samples
+        of the interval), with the current velocity and bias estimates, without changing the
+        filter: ``(times, T_world_imu)`` for deskewing the sweep that ends at ``t``, or None when
+        the samples do not cover the interval (:func:`flockmap.fusion.propagation.sweep_poses`)."""
+        if self.t is None or not self.use_imu or t <= self.t:
+            return None
+        return sweep_poses(self.t, self.T_world_imu, self.v, self.ba, self.bg, self.g_world, imu, t, max_imu_gap)
 
     # ---------------------------------------------------------------- update
     def update(self, T_world_imu_meas: np.ndarray, R_meas: np.ndarray) -> UpdateOutcome:

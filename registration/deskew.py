@@ -1,10 +1,15 @@
 """Motion compensation of a LiDAR sweep whose points were measured at different times.
 
 A spinning LiDAR sweeps for about 0.1 s while it moves; each point is in the sensor frame of its
-own time. ``deskew`` moves every point into the sensor frame at the scan's timestamp, given the
-sensor's motion at constant velocity: ``T_prev_curr`` over ``dt`` seconds (the last frame-to-frame
-motion, as kiss-icp does). Rotation is interpolated on the geodesic, translation linearly
-(:func:`flockmap.geometry.se3.interpolate`).
+own time. Both functions move every point into the sensor frame at the scan's timestamp:
+
+* ``deskew``: the sensor's motion at constant velocity, ``T_prev_curr`` over ``dt`` seconds (the
+  last frame-to-frame motion, as kiss-icp does);
+* ``deskew_with_poses``: the sensor's poses at knot times inside the sweep (from the IMU, as LIO
+  systems do: :func:`flockmap.fusion.propagation.sweep_poses`), interpolated per point.
+
+Rotation is interpolated on the geodesic, translation linearly (as :func:`flockmap.geometry.se3.interpolate`),
+once per distinct point time (a spinning sensor's points share one time per column).
 """
 
 from __future__ import annotations
@@ -18,6 +23,26 @@ def deskew(points_sensor: np.ndarray, point_times: np.ndarray, T_prev_curr: np.n
     """``points_sensor`` (N, 3), point ``i`` measured ``point_times[i]`` seconds after the scan's
     timestamp (negative: before), in the frame of the scan's timestamp. ``T_prev_curr`` is the
     motion of one interval of ``dt`` seconds (``T_sensor(t - dt)_sensor(t)``)."""
-    alpha = np.asarray(point_times, dtype=np.float64) / dt
-    T_now_then = se3.interpolate(np.eye(4), T_prev_curr, alpha)  # (N, 4, 4): T_sensor(t)_sensor(t + s_i)
-    return np.einsum("nij,nj->ni", T_now_then[:, :3, :3], points_sensor) + T_now_then[:, :3, 3]
+    return deskew_with_poses(points_sensor, point_times, np.array([0.0, dt]), np.stack([np.eye(4), T_prev_curr]))
+
+
+def deskew_with_poses(points_sensor: np.ndarray, point_times: np.ndarray, knot_times: np.ndarray,
+                      T_now_knot: np.ndarray) -> np.ndarray:
+    """``points_sensor`` (N, 3), point ``i`` measured ``point_times[i]`` seconds from the scan's
+    timestamp, in the frame of the scan's timestamp. ``T_now_knot`` (K, 4, 4) are the sensor's
+    poses at ``knot_times`` (K,) (seconds from the timestamp, increasing, K >= 2) in the sensor
+    frame of the timestamp; each point takes the pose interpolated between its two knots (times
+    outside the knots extrapolate the first or last interval)."""
+    knot_times = np.asarray(knot_times, dtype=np.float64)
+    R_k, t_k = T_now_knot[:, :3, :3], T_now_knot[:, :3, 3]
+    # per interval the rotation R_j exp(alpha log(R_j^T R_j+1)), as se3.interpolate, its log once
+    log_k = np.array([se3.so3_log(R_k[i].T @ R_k[i + 1]) for i in range(len(knot_times) - 1)])
+    # each point's pose once per distinct firing time: a sweep's points share a few thousand
+    s, index = np.unique(np.asarray(point_times, dtype=np.float64), return_inverse=True)
+    j = np.clip(np.searchsorted(knot_times, s, side="right") - 1, 0, len(knot_times) - 2)
+    alpha = (s - knot_times[j]) / (knot_times[j + 1] - knot_times[j])
+    R = R_k[j] @ se3.so3_exp_batch(alpha[:, None] * log_k[j])  # T_sensor(t)_sensor(t + s)
+    t = (1.0 - alpha)[:, None] * t_k[j] + alpha[:, None] * t_k[j + 1]
+    index = index.reshape(-1)
+    R_pt = np.take(R.reshape(-1, 9), index, axis=0).reshape(-1, 3, 3)
+    return np.einsum("nij,nj->ni", R_pt, points_sensor) + np.take(t, index, axis=0)

@@ -43,7 +43,7 @@ from flockmap.mappers.common import (
 from flockmap.mapping.backend import BackendParams, LoopClosingBackend
 from flockmap.mapping.keyframes import KeyframeSelector
 from flockmap.mapping.voxel_map import VoxelMap
-from flockmap.registration.deskew import deskew
+from flockmap.registration.deskew import deskew, deskew_with_poses
 from flockmap.registration.odometry import LidarOdometry, OdometryParams
 
 log = logging.getLogger(__name__)
@@ -60,6 +60,7 @@ class FrameStats:
     constant_velocity_predictions: int = 0
     map_rebuilds: int = 0  # voxel map rebuilt from the graph during the run (the final one not counted)
     deskewed: int = 0  # frames whose points were motion-compensated
+    deskewed_imu: int = 0  # of which with the IMU's motion inside the sweep (the rest: constant velocity)
     empty_scans: int = 0  # frames with no point left after the range crop
     nis: list[float] = field(default_factory=list)
 
@@ -135,7 +136,7 @@ class LidarMapper(FrameLog):
                                    "(pass imu=... from the first frame on)")
         t_start = time.perf_counter()
         if point_times is not None:
-            pts = self._deskew(pts, point_times, t)
+            pts = self._deskew(pts, point_times, t, samples)
         scan = self._odom.prepare(pts)
         self.stats.empty_scans += int(scan.empty)
         if self._ekf is None:
@@ -197,11 +198,25 @@ class LidarMapper(FrameLog):
             self._rebuild_map()
             self.stats.map_rebuilds += 1
 
-    def _deskew(self, pts: np.ndarray, point_times, t: float) -> np.ndarray:
+    def _deskew(self, pts: np.ndarray, point_times, t: float, samples) -> np.ndarray:
+        """``config.preprocess.deskew``: with the IMU, the filter's nominal state propagated through
+        the frame's samples (its velocity and bias estimates) gives the sensor's poses inside the
+        sweep; without one (or through an IMU gap), the last frame-to-frame motion."""
         s = np.asarray(point_times, dtype=np.float64).reshape(-1)
         if len(s) != len(pts) or not np.isfinite(s).all():
             raise MapperInputError(f"point_times must be {len(pts)} finite seconds (one per point), got shape "
                                    f"{np.shape(point_times)}")
+        mode = self.config.preprocess.deskew
+        if mode == "none":
+            return pts
+        if mode == "imu" and self.use_imu and samples is not None and self._ekf is not None:
+            knots = self._ekf.sweep_poses(samples, t, max_imu_gap=self._clock.max_gap)
+            if knots is not None:
+                times, T_world_imu = knots
+                T_now_knot = self._T_sensor_imu @ se3.inv(T_world_imu[-1]) @ T_world_imu @ self._T_imu_sensor
+                self.stats.deskewed += 1
+                self.stats.deskewed_imu += 1
+                return deskew_with_poses(pts, s, times - t, T_now_knot)
         if len(self._poses) < 2:
             return pts  # no motion estimate yet
         dt = self._stamps[-1] - self._stamps[-2]
