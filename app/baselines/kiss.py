@@ -33,10 +33,13 @@ def kiss_config(max_range: float | None = None):
 
 
 def run_kiss_icp(dataset: Dataset, progress: bool = True, max_frames: int | None = None,
-                 max_range: float | None = None) -> tuple[Trajectory, float]:
+                 max_range: float | None = None, use_point_times: bool = True) -> tuple[Trajectory, float]:
     """Poses ``T_world_sensor`` (world = first scan, kiss-icp's convention) and the busy time (s).
 
-    Scans carry no per-point timestamps, so none are passed. RGB-D frames give kiss-icp their
+    Each frame's per-point times (``Frame.point_times``), when the data has them, are passed as
+    kiss-icp's timestamps unless ``use_point_times`` is False: kiss-icp 1.3 normalises them per scan
+    to [0, 1] and deskews to the newest point at its last frame-to-frame motion, the sweep's end
+    that flockmap's frame stamps (and ground truth) stand for. RGB-D frames give kiss-icp their
     depth clouds (``Frame.points``), as kiss-icp's own TUM loader does.
     """
     from kiss_icp.kiss_icp import KissICP
@@ -48,7 +51,8 @@ def run_kiss_icp(dataset: Dataset, progress: bool = True, max_frames: int | None
     n = len(dataset) if max_frames is None else min(len(dataset), max_frames)
     for frame in tqdm(islice(dataset, n), total=n, desc="kiss-icp", unit="scan", disable=not progress, leave=False):
         t0 = time.perf_counter()
-        kiss.register_frame(frame.points, no_stamps)
+        stamps_i = frame.point_times if use_point_times and frame.point_times is not None else no_stamps
+        kiss.register_frame(frame.points, stamps_i)
         busy += time.perf_counter() - t0
         stamps.append(frame.timestamp)
         poses.append(np.array(kiss.last_pose, dtype=np.float64))
