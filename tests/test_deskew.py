@@ -1,0 +1,121 @@
+"""Motion distortion (issue 11): the simulator's rolling sweep, its per-point times, and deskewing
+with the IMU's motion inside the sweep against the simulator's undistorted truth."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from flockmap.cli import main
+from flockmap.config import load_config
+from flockmap.datasets.registry import open_dataset
+from flockmap.fusion.propagation import sweep_poses
+from flockmap.geometry import se3
+from flockmap.pipeline import run_dataset
+from flockmap.registration.deskew import deskew, deskew_with_poses
+from flockmap.simulator import build_scenario, simulate
+from flockmap.simulator.imu import G_WORLD, ImuModel, sample_times
+
+TINY = {"size": 50, "seed": 3, "lidar": {"beams": 8, "columns": 128}, "stationary_s": 0.1}
+
+# sha256 of a tiny simulation (TINY, 4 scans) written by the code before motion distortion existed
+# (commit 096ffc8): without the flag the output must stay byte-identical
+DIGESTS_BEFORE = {
+    "groundtruth.txt": "7654e3bb99542fdb4f99e8c742ed0df66cd3b3542c3352e1d15e02540c6a4f4e",
+    "imu.csv": "1dab4a389711e2544c0de75add3bd73c7e5b56b98b6ca1fcaa51cd861ad7d28f",
+    "meta.yaml": "944b7975dfb5dc046c0acc30e2b933ed0c29950e6903b8b6809509ab3c0429b0",
+    "scans/000000.bin": "337d5037e08b0fa25cd66f5f1d38bb9a8d19d05d75456a01c571b8cf8d789ab8",
+    "scans/000001.bin": "7867bb46cb2761194de8dd909f8d12f494ed2218e635a9ac04d540c6785739d7",
+    "scans/000002.bin": "2e347e9b232ac608a59729298148130a0dcda05a50970fec2b540bd557ef29b2",
+    "scans/000003.bin": "02a310d401b2da26ae7316b76fa9e7da3b1bc73bbecb3c5cc2103565c2e6f456",
+    "times.txt": "7b8e1dfde2b299d40028739f9dee55faf2d7a6bdd92bce7b91de0322eff04f7d",
+    "world.ply": "7f59a96b68cbbfea1a4fe00b7bf34e207c69a6534467d9b8a64b909d21c2d807",
+}
+
+
+def tiny_cfg(**over):
+    return load_config(overrides={"simulator": {**TINY, **over}}).simulator
+
+
+def digests(root: Path) -> dict[str, str]:
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_without_motion_distortion_the_output_is_unchanged(tmp_path):
+    simulate(tiny_cfg(), tmp_path / "a", max_frames=4, progress=False)
+    assert digests(tmp_path / "a") == DIGESTS_BEFORE
+    # a distorted run into the same folder, then a plain one again: back to the same bytes
+    simulate(tiny_cfg(motion_distortion=True), tmp_path / "a", max_frames=4, progress=False)
+    assert (tmp_path / "a" / "point_times").is_dir()
+    simulate(tiny_cfg(), tmp_path / "a", max_frames=4, progress=False)
+    assert digests(tmp_path / "a") == DIGESTS_BEFORE
+
+
+def test_rolling_sweep_times_run_in_azimuth_order_over_one_period(tmp_path):
+    out = tmp_path / "md"
+    assert main(["simulate", "--size", "50", "--seed", "3", "--frames", "12", "--motion-distortion",
+                 "--out", str(out), "--no-progress"]) == 0
+    period, columns = 0.1, 1024
+    frames = list(open_dataset(out, load_config().dataset))
+    assert len(frames) == 12
+    for f in frames:
+        s = f.point_times
+        assert s.shape == (len(f.points),) and s.max() <= 0.0
+        az = np.mod(np.arctan2(f.points[:, 1], f.points[:, 0]), 2 * np.pi)
+        assert np.all(np.diff(s[np.argsort(az, kind="stable")]) >= -1e-7)  # fired in azimuth order
+        # one period: the first column (n - 1) / n periods before the stamp, the last at it
+        assert s.max() - s.min() == pytest.approx(period * (columns - 1) / columns, abs=2 * period / columns)
+    # the robot stands still for the first second: a rolling scan then equals the instantaneous one
+    sc = build_scenario(load_config(overrides={"simulator": {"size": 50, "seed": 3}}).simulator)
+    np.testing.assert_allclose(frames[0].points, sc.scan(0).points, atol=1e-5)
+    assert main(["simulate", "--sensor", "rgbd", "--motion-distortion", "--out", str(tmp_path / "r")]) == 1
+    # the mapper deskews every frame after the first with the IMU, or not at all when told so
+    for mode, expected in (("imu", len(frames) - 1), ("none", 0)):
+        cfg = load_config(overrides={"preprocess": {"deskew": mode}})
+        stats = run_dataset(open_dataset(out, cfg.dataset), cfg, progress=False).stats
+        assert stats.deskewed == stats.deskewed_imu == expected
+
+
+def _sweep(scenario, k: int):
+    """A noise-free rolling scan ``k``, its point times, and the truth: every point in the LiDAR
+    frame of the stamp (what an instantaneous sensor at the stamp would have measured)."""
+    t = k / scenario.cfg.rate_hz
+    scan, s = scenario.rolling_scan(k, noise=False)
+    T_world_then = scenario.T_world_lidar(t + s)
+    world = np.einsum("nij,nj->ni", T_world_then[:, :3, :3], scan.points) + T_world_then[:, :3, 3]
+    truth = se3.transform_points(se3.inv(scenario.T_world_lidar(np.array([t]))[0]), world)
+    return t, scan.points, s, truth
+
+
+@pytest.mark.parametrize("where", ["speeding up", "corner"])
+def test_imu_deskew_lands_within_a_millimetre_and_beats_constant_velocity(where):
+    sc = build_scenario(load_config(overrides={"simulator": {"size": 50, "seed": 3}}).simulator)
+    rate = sc.cfg.rate_hz
+    t_grid = np.arange(1.0, 30.0, 1.0 / rate)
+    st = sc.trajectory.state(t_grid)
+    score = np.abs(st.yaw_rate) if where == "corner" else np.linalg.norm(st.acceleration, axis=1) * (np.abs(st.yaw_rate) < 0.05)
+    k = int(round(t_grid[np.argmax(score)] * rate))
+    t, points, s, truth = _sweep(sc, k)
+    dt = 1.0 / rate
+
+    # constant velocity, as the mapper has it: the last frame-to-frame motion (k-2 -> k-1)
+    T_prev2, T_prev = sc.T_world_lidar(np.array([t - 2 * dt, t - dt]))
+    cv = deskew(points, s, se3.relative(T_prev2, T_prev), dt)
+
+    # the IMU: ideal 200 Hz samples of the frame interval, the state at the previous frame
+    imu = ImuModel.ideal(sc.trajectory, sample_times(200.0, t + 0.5))
+    prev = sc.trajectory.state(np.array([t - dt]))
+    times, T_world_imu = sweep_poses(t - dt, prev.T_world_body[0], prev.velocity[0], np.zeros(3), np.zeros(3),
+                                     G_WORLD, imu.between(t - dt - 0.01, t), t, max_gap=0.05)
+    T_lidar_imu = se3.inv(sc.T_imu_lidar)
+    T_now_knot = T_lidar_imu @ se3.inv(T_world_imu[-1]) @ T_world_imu @ sc.T_imu_lidar
+    fused = deskew_with_poses(points, s, times - t, T_now_knot)
+
+    err = {name: np.linalg.norm(p - truth, axis=1) for name, p in (("raw", points), ("cv", cv), ("imu", fused))}
+    assert err["raw"].max() > 0.1  # the sweep is smeared by decimetres
+    assert err["imu"].max() < 0.002  # within a few mm of the undistorted truth
+    assert err["imu"].max() < 0.2 * err["cv"].max()  # and far better than constant velocity
