@@ -5,11 +5,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from flockmap.commands.common import int_at_least, seed
+from flockmap.commands.common import int_at_least, positive_float, seed
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("experiment", help="reproduce the paper's experiments (fig3, adaptive-noise, imu-fusion) and fault experiments (faults)",
+    p = subparsers.add_parser("experiment", help="reproduce the paper's experiments (fig3, adaptive-noise, imu-fusion), fault experiments (faults) and the real-IMU fusion (real-imu)",
                               description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="experiment", required=True, metavar="NAME")
     f3 = sub.add_parser("fig3", help="Fig. 3: PSO registration of a displaced cloud and its MSE curve")
@@ -36,6 +36,22 @@ def add_parser(subparsers) -> None:
     fa.add_argument("--frames", type=int_at_least(2), default=None, help="stop after this many frames")
     fa.add_argument("--seed", type=seed, default=0)
     fa.set_defaults(func=run_faults_command, results_folder=True)
+    ri = sub.add_parser("real-imu", help="the EKF fusing a real IMU (EuRoC csv) with noisy ground-truth poses: RPE "
+                                         "of the measurements and of the fused poses, the bias estimates over time")
+    ri.add_argument("--imu", type=Path, required=True, metavar="IMU.csv", help="EuRoC-layout IMU csv (a sensor.yaml "
+                    "beside it gives T_body_imu and the noise densities)")
+    ri.add_argument("--groundtruth", type=Path, required=True, metavar="GT",
+                    help="T_world_body as TUM or EuRoC state_groundtruth csv (its biases are compared with ours)")
+    ri.add_argument("--pose-rate", type=positive_float, default=10.0, metavar="HZ", help="measurements per second")
+    ri.add_argument("--pose-noise", type=positive_float, default=0.03, metavar="M", help="position noise sigma per axis")
+    ri.add_argument("--rot-noise-deg", type=positive_float, default=1.0, metavar="DEG",
+                    help="orientation noise sigma per axis")
+    ri.add_argument("--seed", type=seed, default=0)
+    ri.add_argument("--start", type=float, default=0.0, metavar="S", help="skip this many seconds of the ground truth")
+    ri.add_argument("--duration", type=positive_float, default=None, metavar="S", help="use only this many seconds")
+    ri.add_argument("--config", type=Path, help="YAML merged over the defaults (the ekf section)")
+    ri.add_argument("--out", type=Path, required=True, metavar="DIR")
+    ri.set_defaults(func=run_real_imu_command, results_folder=True)
 
 
 def run_fig3_command(args: argparse.Namespace) -> int:
@@ -88,5 +104,30 @@ def run_faults_command(args: argparse.Namespace) -> int:
         ate = "n/a" if r["ate_rmse_m"] is None else f"{r['ate_rmse_m']:.4f} m"
         growth = "n/a" if r["growth"] is None else f"{r['growth']:.2f}x"
         print(f"{r['name']:<22} ATE {ate}  growth {growth}")
+    print(f"-> {args.out}")
+    return 0
+
+
+def run_real_imu_command(args: argparse.Namespace) -> int:
+    from flockmap.config import load_config
+    from flockmap.experiments.real_imu import run_real_imu
+
+    s = run_real_imu(args.imu, args.groundtruth, load_config(args.config), args.out, pose_rate_hz=args.pose_rate,
+                     pose_noise_m=args.pose_noise, rot_noise_deg=args.rot_noise_deg, seed=args.seed,
+                     start_s=args.start, duration_s=args.duration)
+    t, r = s["rpe_trans_rmse_m"], s["rpe_rot_rmse_deg"]
+    print(f"{s['updates']} pose updates over {s['duration_s']:.1f} s: RPE {1000 * t['measurements']:.1f} mm / "
+          f"{r['measurements']:.2f} deg (measurements) -> {1000 * t['fused']:.1f} mm / {r['fused']:.3f} deg (fused, "
+          f"{t['fused'] / t['measurements']:.2f}x); NIS median {s['nis_median']:.2f}")
+    bg = ", ".join(f"{v:+.5f}" for v in s["gyro_bias_rad_s"])
+    ba = ", ".join(f"{v:+.4f}" for v in s["accel_bias_m_s2"])
+    print(f"gyro bias [{bg}] rad/s ({'converged' if s['gyro_bias_converged'] else 'NOT converged'}: "
+          f"{s['gyro_bias_last_half_spread_rad_s']:.4f} rad/s over the last half); accel bias [{ba}] m/s^2")
+    if s["euroc_bias"] is not None:
+        e = s["euroc_bias"]
+        print("EuRoC's estimate: gyro [" + ", ".join(f"{v:+.5f}" for v in e["gyro_bias_rad_s"]) + "] rad/s, accel ["
+              + ", ".join(f"{v:+.4f}" for v in e["accel_bias_m_s2"]) + "] m/s^2")
+    else:
+        print("(the ground truth has no bias columns: only EuRoC's state_groundtruth csv has them)")
     print(f"-> {args.out}")
     return 0

@@ -243,6 +243,19 @@ def read_tum(path: str | Path) -> Trajectory:
     return read_trajectory(path, "tum")
 
 
+def read_euroc_biases(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The bias columns of EuRoC's ``state_groundtruth_estimate0/data.csv`` (17 columns):
+    ``(t (N,) s, gyro bias (N, 3) rad/s, accel bias (N, 3) m/s^2)``, in the IMU frame; None for a
+    file of any other layout (a TUM file has no biases)."""
+    path = Path(path)
+    lines = _data_lines(path)
+    if _resolve_format(path, lines, "auto") != "euroc":
+        return None
+    rows = np.array([_numbers(path, line, 17, "EuRoC: t[ns], p, q, v, bw, ba") for line in lines])
+    order = np.argsort(rows[:, 0], kind="stable")
+    return rows[order, 0] / 1e9, rows[order, 11:14], rows[order, 14:17]
+
+
 def read_kitti(path: str | Path) -> Trajectory:
     return read_trajectory(path, "kitti")
 
