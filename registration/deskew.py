@@ -36,7 +36,7 @@ def deskew_with_poses(points_sensor: np.ndarray, point_times: np.ndarray, knot_t
     knot_times = np.asarray(knot_times, dtype=np.float64)
     R_k, t_k = T_now_knot[:, :3, :3], T_now_knot[:, :3, 3]
     # per interval the rotation R_j exp(alpha log(R_j^T R_j+1)), as se3.interpolate, its log once
-    log_k = np.array([se3.so3_log(R_k[i].T @ R_k[i + 1]) for i in range(len(knot_times) - 1)])
+    log_k = se3.so3_log(np.einsum("kji,kjl->kil", R_k[:-1], R_k[1:])).reshape(-1, 3)  # one batched call
     # each point's pose once per distinct firing time: a sweep's points share a few thousand
     s, index = np.unique(np.asarray(point_times, dtype=np.float64), return_inverse=True)
     j = np.clip(np.searchsorted(knot_times, s, side="right") - 1, 0, len(knot_times) - 2)

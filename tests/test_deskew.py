@@ -4,6 +4,7 @@ with the IMU's motion inside the sweep against the simulator's undistorted truth
 from __future__ import annotations
 
 import hashlib
+import json
 from pathlib import Path
 
 import numpy as np
@@ -55,10 +56,16 @@ def test_without_motion_distortion_the_output_is_unchanged(tmp_path):
     assert digests(tmp_path / "a") == DIGESTS_BEFORE
 
 
-def test_rolling_sweep_times_run_in_azimuth_order_over_one_period(tmp_path):
-    out = tmp_path / "md"
+@pytest.fixture(scope="module")
+def distorted(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("md") / "sim"
     assert main(["simulate", "--size", "50", "--seed", "3", "--frames", "12", "--motion-distortion",
                  "--out", str(out), "--no-progress"]) == 0
+    return out
+
+
+def test_rolling_sweep_times_run_in_azimuth_order_over_one_period(distorted, tmp_path):
+    out = distorted
     period, columns = 0.1, 1024
     frames = list(open_dataset(out, load_config().dataset))
     assert len(frames) == 12
@@ -119,3 +126,20 @@ def test_imu_deskew_lands_within_a_millimetre_and_beats_constant_velocity(where)
     assert err["raw"].max() > 0.1  # the sweep is smeared by decimetres
     assert err["imu"].max() < 0.002  # within a few mm of the undistorted truth
     assert err["imu"].max() < 0.2 * err["cv"].max()  # and far better than constant velocity
+
+
+def test_deskew_experiment_runs_every_variant(distorted, tmp_path, capsys):
+    out = tmp_path / "dk"
+    assert main(["experiment", "deskew", str(distorted), "--frames", "8", "--out", str(out)]) == 0
+    s = json.loads((out / "deskew.json").read_text())
+    runs = {(r["system"], r["deskew"]): r for r in s["runs"]}
+    assert set(runs) == {("flockmap", "none"), ("flockmap", "constant-velocity"), ("flockmap", "imu"),
+                         ("kiss-icp", "none"), ("kiss-icp", "constant-velocity")}
+    assert runs["flockmap", "imu"]["deskewed_with_imu"] == 7 and runs["flockmap", "none"]["deskewed_frames"] == 0
+    assert all(r["frames"] == 8 and r["fps"] > 0 for r in s["runs"])  # (a robot at rest: no ATE to align)
+    assert (out / "deskew.md").is_file() and "kiss-icp" in capsys.readouterr().out
+    # data without per-point times: one line, exit 1
+    plain = tmp_path / "plain"
+    simulate(tiny_cfg(), plain, max_frames=4, progress=False)
+    assert main(["experiment", "deskew", str(plain), "--out", str(tmp_path / "x")]) == 1
+    assert "no per-point times" in capsys.readouterr().err

@@ -36,6 +36,15 @@ def add_parser(subparsers) -> None:
     fa.add_argument("--frames", type=int_at_least(2), default=None, help="stop after this many frames")
     fa.add_argument("--seed", type=seed, default=0)
     fa.set_defaults(func=run_faults_command, results_folder=True)
+    dk = sub.add_parser("deskew", help="flockmap without, with constant-velocity and with IMU deskewing, and kiss-icp "
+                                       "without and with the per-point times, on data that has them")
+    dk.add_argument("data", type=Path, metavar="DATA", help="dataset with per-point times and ground truth "
+                    "(flockmap simulate --motion-distortion)")
+    dk.add_argument("--out", type=Path, required=True, metavar="DIR")
+    dk.add_argument("--config", type=Path, help="YAML merged over the defaults")
+    dk.add_argument("--format", default=None, help="dataset format (default: config, auto)")
+    dk.add_argument("--frames", type=int_at_least(2), default=None, help="stop after this many frames")
+    dk.set_defaults(func=run_deskew_command, results_folder=True)
     ri = sub.add_parser("real-imu", help="the EKF fusing a real IMU (EuRoC csv) with noisy ground-truth poses: RPE "
                                          "of the measurements and of the fused poses, the bias estimates over time")
     ri.add_argument("--imu", type=Path, required=True, metavar="IMU.csv", help="EuRoC-layout IMU csv (a sensor.yaml "
@@ -129,5 +138,20 @@ def run_real_imu_command(args: argparse.Namespace) -> int:
               + ", ".join(f"{v:+.4f}" for v in e["accel_bias_m_s2"]) + "] m/s^2")
     else:
         print("(the ground truth has no bias columns: only EuRoC's state_groundtruth csv has them)")
+    print(f"-> {args.out}")
+    return 0
+
+
+def run_deskew_command(args: argparse.Namespace) -> int:
+    from flockmap.config import load_config
+    from flockmap.experiments.deskew import run_deskew
+
+    overrides = {"dataset": {"format": args.format}} if args.format else None
+    cfg = load_config(args.config, overrides, overrides_source="command-line options")
+    s = run_deskew(args.data, cfg, args.out, max_frames=args.frames, progress=not getattr(args, "quiet", False))
+    for r in s["runs"]:
+        ate = "n/a" if r["ate_rmse_m"] is None else f"{r['ate_rmse_m']:.4f} m"
+        rpe = "n/a" if r["rpe_trans_rmse_m"] is None else f"{r['rpe_trans_rmse_m']:.4f} m"
+        print(f"{r['system']:<9} deskew {r['deskew']:<18} ATE {ate}, RPE {rpe}, {r['fps'] or float('nan'):.1f} fps")
     print(f"-> {args.out}")
     return 0
