@@ -55,7 +55,8 @@ fuzz: install
 defaults: install
 	$(PY) -m flockmap.config assets/default.yaml
 
-# Heavy comparisons, not part of the test suite: the 100 m world (plain and repetitive), the real
+# Heavy comparisons, not part of the test suite: the 100 m world (plain and repetitive), deskewing on
+# the motion-distorted 100 and 150 m worlds, the real EuRoC IMU fused with noisy poses, the real
 # KITTI scans, the simulated RGB-D room (with and without the IMU) and the real ICL-NUIM frames.
 DATA ?= ../shared/data
 ICL  := $(DATA)/icl_nuim_livingroom1_clean_micro
@@ -68,6 +69,15 @@ bench: install
 	@if [ -d $(DATA)/kitti_odometry_00_scans_1-10 ]; then \
 	  $(VENV)/bin/flockmap compare $(DATA)/kitti_odometry_00_scans_1-10 --format kitti --out results/bench/kitti; \
 	else echo "skipping KITTI: $(DATA)/kitti_odometry_00_scans_1-10 not found"; fi
+	$(VENV)/bin/flockmap simulate --size 100 --seed 1 --motion-distortion --out results/bench/sim100_md --no-progress
+	$(VENV)/bin/flockmap experiment deskew results/bench/sim100_md --out results/bench/deskew100
+	$(VENV)/bin/flockmap simulate --size 150 --seed 1 --motion-distortion --out results/bench/sim150_md --no-progress
+	$(VENV)/bin/flockmap experiment deskew results/bench/sim150_md --out results/bench/deskew150
+	@if [ -d $(DATA)/euroc_V1_01_easy_micro ]; then \
+	  $(VENV)/bin/flockmap experiment real-imu --imu $(DATA)/euroc_V1_01_easy_micro/mav0/imu0/data.csv \
+	    --groundtruth $(DATA)/euroc_V1_01_easy_micro/groundtruth_evo/V101_gt.txt --pose-rate 10 --pose-noise 0.03 \
+	    --rot-noise-deg 1.0 --seed 0 --out results/bench/real_imu; \
+	else echo "skipping the real IMU: $(DATA)/euroc_V1_01_easy_micro not found"; fi
 	$(VENV)/bin/flockmap simulate --size 100 --seed 7 --repetitive --out results/bench/sim100_rep --no-progress
 	$(VENV)/bin/flockmap compare results/bench/sim100_rep --out results/bench/compare100_rep
 	$(VENV)/bin/flockmap simulate --sensor rgbd --seed 0 --out results/bench/rgbd --no-progress
