@@ -143,3 +143,21 @@ def test_deskew_experiment_runs_every_variant(distorted, tmp_path, capsys):
     simulate(tiny_cfg(), plain, max_frames=4, progress=False)
     assert main(["experiment", "deskew", str(plain), "--out", str(tmp_path / "x")]) == 1
     assert "no per-point times" in capsys.readouterr().err
+
+
+def test_sweep_poses_refuse_an_imu_gap_and_match_the_filter_prediction():
+    from flockmap.fusion.ekf import EkfParams, PoseEkf
+    from flockmap.fusion.imu import ImuSamples
+
+    t = np.arange(1, 21) * 0.005  # 200 Hz over (0, 0.1]
+    imu = ImuSamples(t, np.tile([0.0, 0.0, 0.5], (20, 1)), np.tile([1.0, 0.0, 9.80665], (20, 1)))
+    ekf = PoseEkf(EkfParams())
+    ekf.initialize(0.0, np.eye(4), v_world=np.array([2.0, 0.0, 0.0]))
+    times, T_world_imu = ekf.sweep_poses(imu, 0.1)
+    assert len(times) == 21 and times[0] == 0.0 and times[-1] == pytest.approx(0.1)
+    assert ekf.t == 0.0  # the filter itself is untouched
+    pred = ekf.predict(imu, 0.1)
+    np.testing.assert_allclose(T_world_imu[-1], pred.T_world_imu, atol=1e-12)  # the same integration
+    gap = ImuSamples(t[[0, 1, 18, 19]], imu.gyro[:4], imu.accel[:4])
+    ekf.initialize(0.0, np.eye(4))
+    assert ekf.sweep_poses(gap, 0.1, max_imu_gap=0.02) is None  # the mapper then deskews at constant velocity
