@@ -32,7 +32,8 @@ def integrate_nominal(p: np.ndarray, v: np.ndarray, R: np.ndarray, dts: np.ndarr
 def sweep_poses(t0: float, T_world_imu0: np.ndarray, v_world0: np.ndarray, ba: np.ndarray, bg: np.ndarray,
                 g_world: np.ndarray, imu: ImuSamples, t1: float, max_gap: float):
     """The IMU's poses from ``t0`` (pose ``T_world_imu0``, velocity ``v_world0``) to ``t1``, at
-    ``t0``, at every sample of ``(t0, t1]`` and at ``t1`` (the last sample held over the tail):
+    ``t0``, at every sample of ``(t0, t1]`` and at ``t1`` (the last sample held over the tail),
+    each interval integrated at the mean of its two samples:
     ``(times (K,), T_world_imu (K, 4, 4))``. None when the samples do not cover the interval
     (a step longer than ``max_gap`` seconds, or no sample at all)."""
     inside = (imu.t > t0) & (imu.t <= t1)
@@ -47,6 +48,10 @@ def sweep_poses(t0: float, T_world_imu0: np.ndarray, v_world0: np.ndarray, ba: n
     dts = np.diff(times)
     if np.any(dts > max_gap):
         return None
+    # each interval at the mean of the samples that bound it (FAST-LIO's midpoint rule; the first
+    # interval, whose opening sample belongs to the previous frame, at its closing one): holding
+    # the closing sample alone errs by half a sample of the turn rate's change
+    gyro[1:], accel[1:] = 0.5 * (gyro[1:] + gyro[:-1]), 0.5 * (accel[1:] + accel[:-1])
     poses = [np.asarray(T_world_imu0, dtype=np.float64)]
     integrate_nominal(T_world_imu0[:3, 3], np.asarray(v_world0, dtype=np.float64), T_world_imu0[:3, :3], dts,
                       gyro, accel, g_world, poses)

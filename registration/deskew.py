@@ -4,7 +4,8 @@ A spinning LiDAR sweeps for about 0.1 s while it moves; each point is in the sen
 own time. Both functions move every point into the sensor frame at the scan's timestamp:
 
 * ``deskew``: the sensor's motion at constant velocity, ``T_prev_curr`` over ``dt`` seconds (the
-  last frame-to-frame motion, as kiss-icp does);
+  last frame-to-frame motion, as kiss-icp does), as a screw (a constant twist, kiss-icp's
+  ``exp(s * log(delta))``: an arc in a turn), sampled at :data:`CONSTANT_VELOCITY_KNOTS` knots;
 * ``deskew_with_poses``: the sensor's poses at knot times inside the sweep (from the IMU, as LIO
   systems do: :func:`flockmap.fusion.propagation.sweep_poses`), interpolated per point.
 
@@ -18,12 +19,17 @@ import numpy as np
 
 from flockmap.geometry import se3
 
+#: poses of the constant-velocity screw per interval ``dt``, interpolated between (the chord of an
+#: arc 1/20 as long deviates from it 400x less: 0.1 mm on a 0.3 rad, 1.2 m turn)
+CONSTANT_VELOCITY_KNOTS = 21
+
 
 def deskew(points_sensor: np.ndarray, point_times: np.ndarray, T_prev_curr: np.ndarray, dt: float) -> np.ndarray:
     """``points_sensor`` (N, 3), point ``i`` measured ``point_times[i]`` seconds after the scan's
     timestamp (negative: before), in the frame of the scan's timestamp. ``T_prev_curr`` is the
     motion of one interval of ``dt`` seconds (``T_sensor(t - dt)_sensor(t)``)."""
-    return deskew_with_poses(points_sensor, point_times, np.array([0.0, dt]), np.stack([np.eye(4), T_prev_curr]))
+    alpha = np.linspace(-1.0, 0.0, CONSTANT_VELOCITY_KNOTS)
+    return deskew_with_poses(points_sensor, point_times, alpha * dt, se3.screw_power(T_prev_curr, alpha))
 
 
 def deskew_with_poses(points_sensor: np.ndarray, point_times: np.ndarray, knot_times: np.ndarray,

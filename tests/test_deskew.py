@@ -98,13 +98,16 @@ def _sweep(scenario, k: int):
     return t, scan.points, s, truth
 
 
-@pytest.mark.parametrize("where", ["speeding up", "corner"])
+@pytest.mark.parametrize("where", ["speeding up", "turning into a corner"])
 def test_imu_deskew_lands_within_a_millimetre_and_beats_constant_velocity(where):
     sc = build_scenario(load_config(overrides={"simulator": {"size": 50, "seed": 3}}).simulator)
     rate = sc.cfg.rate_hz
     t_grid = np.arange(1.0, 30.0, 1.0 / rate)
     st = sc.trajectory.state(t_grid)
-    score = np.abs(st.yaw_rate) if where == "corner" else np.linalg.norm(st.acceleration, axis=1) * (np.abs(st.yaw_rate) < 0.05)
+    if where == "speeding up":  # the largest acceleration on a straight
+        score = np.linalg.norm(st.acceleration, axis=1) * (np.abs(st.yaw_rate) < 0.05)
+    else:  # the largest change of the turn rate
+        score = np.abs(np.gradient(st.yaw_rate, t_grid))
     k = int(round(t_grid[np.argmax(score)] * rate))
     t, points, s, truth = _sweep(sc, k)
     dt = 1.0 / rate
@@ -157,7 +160,19 @@ def test_sweep_poses_refuse_an_imu_gap_and_match_the_filter_prediction():
     assert len(times) == 21 and times[0] == 0.0 and times[-1] == pytest.approx(0.1)
     assert ekf.t == 0.0  # the filter itself is untouched
     pred = ekf.predict(imu, 0.1)
-    np.testing.assert_allclose(T_world_imu[-1], pred.T_world_imu, atol=1e-12)  # the same integration
+    np.testing.assert_allclose(T_world_imu[-1], pred.T_world_imu, atol=1e-12)  # constant rates: the same
     gap = ImuSamples(t[[0, 1, 18, 19]], imu.gyro[:4], imu.accel[:4])
     ekf.initialize(0.0, np.eye(4))
     assert ekf.sweep_poses(gap, 0.1, max_imu_gap=0.02) is None  # the mapper then deskews at constant velocity
+
+
+def test_screw_power_matches_the_matrix_exponential():
+    import scipy.linalg
+
+    rng = np.random.default_rng(5)
+    for _ in range(10):
+        T = se3.random_T(rng, max_angle=2.5, max_trans=3.0)
+        alpha = rng.uniform(-2.0, 2.0, 6)
+        ref = np.array([scipy.linalg.expm(a * np.real(scipy.linalg.logm(T))) for a in alpha])
+        np.testing.assert_allclose(se3.screw_power(T, alpha), ref, atol=1e-9)
+    np.testing.assert_allclose(se3.screw_power(T, [-1.0, 0.0, 1.0]), [se3.inv(T), np.eye(4), T], atol=1e-12)

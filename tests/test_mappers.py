@@ -10,6 +10,7 @@ import dataclasses
 import json
 
 import numpy as np
+import scipy.linalg
 import pytest
 
 import flockmap
@@ -81,10 +82,12 @@ def test_deskew_undoes_a_constant_velocity_sweep():
     dt = 0.1
     T_prev_curr = se3.from_rotvec_translation([0.0, 0.02, 0.3], [1.2, 0.1, 0.0])  # 12 m/s, 17 deg/s
     s = rng.uniform(-dt, 0.0, len(world))  # each point's time from the scan's timestamp
-    T_then = se3.interpolate(np.eye(4), T_prev_curr, s / dt)  # T_sensor(t)_sensor(t + s)
+    # constant velocity is a constant twist: T_sensor(t)_sensor(t + s) = expm(s / dt logm(T_prev_curr))
+    twist = np.real(scipy.linalg.logm(T_prev_curr))
+    T_then = np.array([scipy.linalg.expm(si / dt * twist) for si in s])
     measured = np.einsum("nij,nj->ni", np.linalg.inv(T_then)[:, :3, :3], world) + np.linalg.inv(T_then)[:, :3, 3]
     assert np.abs(measured - world).max() > 0.3  # the sweep is smeared by decimetres
-    np.testing.assert_allclose(deskew(measured, s, T_prev_curr, dt), world, atol=1e-9)
+    np.testing.assert_allclose(deskew(measured, s, T_prev_curr, dt), world, atol=2e-4)  # 21 knots on the arc
 
 
 @pytest.mark.parametrize("points, timestamp, imu, message", [

@@ -156,6 +156,35 @@ def interpolate(T_w_a: np.ndarray, T_w_b: np.ndarray, alpha: np.ndarray) -> np.n
     return out
 
 
+def _left_jacobians(rotvecs: np.ndarray) -> np.ndarray:
+    """(P, 3, 3) left Jacobians of SO(3), ``V(phi) = I + (1 - cos)/theta^2 K + (theta - sin)/theta^3 K^2``."""
+    theta = np.linalg.norm(rotvecs, axis=1)
+    K = np.zeros((len(rotvecs), 3, 3))
+    x, y, z = rotvecs[:, 0], rotvecs[:, 1], rotvecs[:, 2]
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -z, y, -x
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = z, -y, x
+    small = theta < 1e-6
+    th = np.where(small, 1.0, theta)
+    a = np.where(small, 0.5 - theta**2 / 24.0, (1.0 - np.cos(th)) / th**2)
+    b = np.where(small, 1.0 / 6.0 - theta**2 / 120.0, (th - np.sin(th)) / th**3)
+    return np.eye(3)[None] + a[:, None, None] * K + b[:, None, None] * (K @ K)
+
+
+def screw_power(T: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) ``exp(alpha_i log(T))``: the pose after the fraction ``alpha_i`` of the motion ``T``
+    at a constant twist (a screw motion; ``alpha = -1`` gives ``inv(T)``), for rotation angles
+    below pi. Unlike :func:`interpolate` it couples translation to rotation, so a turning
+    vehicle's path is an arc, not a chord."""
+    alpha = np.atleast_1d(np.asarray(alpha, dtype=np.float64))
+    phi = so3_log(T[:3, :3])
+    rho = np.linalg.solve(_left_jacobians(phi[None])[0], T[:3, 3])
+    phis = alpha[:, None] * phi[None]
+    out = np.tile(np.eye(4), (len(alpha), 1, 1))
+    out[:, :3, :3] = so3_exp_batch(phis)
+    out[:, :3, 3] = np.einsum("nij,nj->ni", _left_jacobians(phis), alpha[:, None] * rho[None])
+    return out
+
+
 def rotation_zyx(yaw: np.ndarray, pitch: np.ndarray, roll: np.ndarray) -> np.ndarray:
     """(N,3,3) ``Rz(yaw) @ Ry(pitch) @ Rx(roll)`` (intrinsic z-y'-x'' Euler angles, radians)."""
     cz, sz = np.cos(yaw), np.sin(yaw)
