@@ -21,6 +21,7 @@ dataset:  # Reading datasets (formats, tolerance of bad frames and IMU gaps, RGB
 preprocess:  # The range crop of every LiDAR scan (``OdometryParams.min_range``/``max_range``).
   min_range: 1.0  # (>= 0) m, drop returns closer than this (the vehicle itself)
   max_range: 80.0  # (> 0) m
+  deskew: imu  # scans with per-point times: imu (constant velocity without an IMU) | constant-velocity | none
 odometry:  # LiDAR scan-to-map ICP odometry (registration/odometry.py ``OdometryParams``, less the range crop).
   voxel_size: 1.0  # (> 0) m, downsampling of the scan that is registered
   map_voxel_size: 0.8  # (> 0) m, one point per voxel in the local map
@@ -184,6 +185,7 @@ simulator:  # flockmap simulate: seeded worlds with ground truth.
   rate_hz: 10.0  # (> 0)
   stationary_s: 1.0  # (>= 0) the robot stands still first (IMU alignment), then accelerates
   speed_m_s: null  # (> 0) null: 5, 7 or 9 m/s for the 50, 100 and 150 m worlds
+  motion_distortion: false  # true: rolling sweeps (each column from its own time's pose) and per-point times
   lidar:  # The simulated spinning LiDAR.
     beams: 32  # (>= 1)
     columns: 1024  # (>= 1)
