@@ -269,6 +269,7 @@ class SimulatorConfig(_Strict):
     rate_hz: Positive = 10.0
     stationary_s: NonNegative = 1.0  # the robot stands still first (IMU alignment), then accelerates
     speed_m_s: Positive | None = None  # null: 5, 7 or 9 m/s for the 50, 100 and 150 m worlds
+    dynamic: Fraction = 0.0  # about this fraction of LiDAR returns hit moving cars and pedestrians (0: none)
     lidar: SimLidarConfig = Field(default_factory=SimLidarConfig)
     imu: SimImuConfig = Field(default_factory=SimImuConfig)
     rgbd: SimRgbdConfig = Field(default_factory=SimRgbdConfig)

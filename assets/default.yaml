@@ -178,6 +178,7 @@ simulator:  # flockmap simulate: seeded worlds with ground truth.
   rate_hz: 10.0  # (> 0)
   stationary_s: 1.0  # (>= 0) the robot stands still first (IMU alignment), then accelerates
   speed_m_s: null  # (> 0) null: 5, 7 or 9 m/s for the 50, 100 and 150 m worlds
+  dynamic: 0.0  # (>= 0, <= 1) about this fraction of LiDAR returns hit moving cars and pedestrians (0: none)
   lidar:  # The simulated spinning LiDAR.
     beams: 32  # (>= 1)
     columns: 1024  # (>= 1)

@@ -17,6 +17,17 @@ from flockmap.simulator.outdir import SimulationError
 _RGBD_ONLY = ("duration", "width", "height")
 
 
+def fraction(text: str) -> float:
+    """An argparse ``type``: a number in [0, 1]."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be within [0, 1], got {value}")
+    return value
+
+
 
 
 
@@ -34,6 +45,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=seed, help="random seed of world and noise (config: simulator.seed)")
     p.add_argument("--repetitive", action="store_true", default=None,
                    help="lidar: identical blocks and street furniture on a regular grid (config: simulator.repetitive)")
+    p.add_argument("--dynamic", type=fraction, metavar="F",
+                   help="lidar: moving cars and pedestrians on the streets, so that about F of the returns hit "
+                   "them; writes dynamic/labels and dynamic/tracks.csv (config: simulator.dynamic)")
     p.add_argument("--config", type=Path, help="YAML merged over the defaults")
     p.add_argument("--frames", type=int_at_least(1), help="stop after this many frames (short runs, tests)")
     p.add_argument("--duration", type=positive_float, metavar="S",
@@ -60,10 +74,11 @@ def _rgbd_overrides(args: argparse.Namespace, base) -> dict:
 
 def run(args: argparse.Namespace) -> int:
     rgbd = args.sensor == "rgbd"
-    wrong = [f"--{k}" for k in (("size", "repetitive") if rgbd else _RGBD_ONLY) if getattr(args, k) is not None]
+    wrong = [f"--{k}" for k in (("size", "repetitive", "dynamic") if rgbd else _RGBD_ONLY) if getattr(args, k) is not None]
     if wrong:
         raise SimulationError(f"{' and '.join(wrong)} do{'es' if len(wrong) == 1 else ''} not apply to --sensor {args.sensor}")
-    sim: dict = {k: v for k, v in (("size", args.size), ("seed", args.seed), ("repetitive", args.repetitive))
+    sim: dict = {k: v for k, v in (("size", args.size), ("seed", args.seed), ("repetitive", args.repetitive),
+                                                   ("dynamic", args.dynamic))
                  if v is not None}
     cfg = load_config(args.config, overrides={"simulator": sim} if sim else None, overrides_source="command-line options")
     if rgbd:

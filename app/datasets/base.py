@@ -44,6 +44,7 @@ class Frame:
     depth: np.ndarray | None = None
     intrinsics: CameraIntrinsics | None = None
     point_times: np.ndarray | None = None
+    dynamic: np.ndarray | None = None  # (N,) bool: the point lies on a moving object (simulator labels; evaluation only)
 
 
 @dataclass

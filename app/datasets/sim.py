@@ -10,6 +10,9 @@ Layout::
       times.txt          one scan time (s) a line; line k belongs to scans/<k>.bin
       imu.csv            EuRoC layout, ns
       groundtruth.txt    TUM "t tx ty tz qx qy qz qw" of T_world_lidar, one per scan, '#' header
+      dynamic/labels/    (``simulate --dynamic``) NNNNNN.npy per scan: int16 mover index per point,
+                         -1 static; ``Frame.dynamic`` is ``labels >= 0`` (for evaluation: the
+                         mappers never see it)
 
 The sensor is the LiDAR: ``DatasetInfo.T_imu_sensor`` is ``T_imu_lidar``. Frame index = the
 integer file stem (so a missing scan leaves the others' times right).
@@ -126,3 +129,19 @@ class SimDataset(ScanSequence):
             imu=imu, T_imu_sensor=T_imu_lidar, imu_noise=noise, imu_gaps=gaps,
         )
         super().__init__(info, scans, stems, cfg.skip_bad_frames)
+        labels = root / "dynamic" / "labels"
+        self.labels_dir = labels if labels.is_dir() else None
+
+    def read_sensor(self, k: int) -> dict:
+        sensor = super().read_sensor(k)
+        if self.labels_dir is not None:
+            path = self.labels_dir / f"{self.indices[k]:06d}.npy"
+            try:
+                labels = np.load(path, allow_pickle=False)
+            except (OSError, ValueError) as exc:
+                raise DatasetError(f"{path}: cannot read the dynamic labels ({exc})") from None
+            if labels.shape != (len(sensor["points"]),):
+                raise DatasetError(f"{path}: {labels.shape} labels for {len(sensor['points'])} points of "
+                                   f"{self.scans[k].name}")
+            sensor["dynamic"] = labels >= 0
+        return sensor

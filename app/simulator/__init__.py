@@ -7,6 +7,7 @@
 * :mod:`~flockmap.simulator.trajectory` the tour: periodic spline by arc length, time law, analytic states
 * :mod:`~flockmap.simulator.lidar`      the LiDAR model and ``T_IMU_LIDAR``
 * :mod:`~flockmap.simulator.imu`        ideal and noisy IMU readings
+* :mod:`~flockmap.simulator.movers`     moving cars and pedestrians (``simulator.dynamic``)
 * :mod:`~flockmap.simulator.writer`     the output files
 
 The RGB-D simulator (a furnished room, a handheld camera) is :mod:`flockmap.simulator.rgbd`.
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import logging
 import re
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,8 +34,10 @@ from flockmap.config import SimulatorConfig
 from flockmap.simulator import writer
 from flockmap.simulator.imu import ImuModel, imu_meta_entries, sample_times
 from flockmap.simulator.lidar import T_IMU_LIDAR, LidarModel
+from flockmap.simulator.movers import MoverSet
 from flockmap.simulator.outdir import SimulationError, prepare_out_dir, remove_stale_frames
 from flockmap.simulator.trajectory import Trajectory, default_speed
+from flockmap.simulator.dynamic import DYNAMIC_DIR, DynamicWriter, add_movers, dynamic_files, dynamic_meta
 from flockmap.simulator.world import World, generate_world
 from flockmap.fusion.imu import GRAVITY_M_S2
 
@@ -67,6 +71,8 @@ class Scenario:
     imu: ImuModel
     T_imu_lidar: np.ndarray
     min_clearance_m: float
+    movers: MoverSet | None = None  # with simulator.dynamic > 0
+    calibrated_fraction: float = 0.0  # the movers' share of the returns over the calibration scans
 
     @property
     def total_frames(self) -> int:
@@ -86,7 +92,8 @@ class Scenario:
         if T_world_lidar is None:
             T_world_lidar = self.T_world_lidar(np.array([index / self.cfg.rate_hz]))[0]
         rng = np.random.default_rng([self.cfg.seed, LIDAR_STREAM, index])
-        return self.lidar.scan(self.world, T_world_lidar, rng, noise=noise)
+        return self.lidar.scan(self.world, T_world_lidar, rng, noise=noise, movers=self.movers,
+                               time_s=index / self.cfg.rate_hz)
 
 
 def build_scenario(cfg: SimulatorConfig) -> Scenario:
@@ -104,15 +111,18 @@ def build_scenario(cfg: SimulatorConfig) -> Scenario:
     clearance = float(world.clearance(trajectory.path_xy()).min())
     if clearance < MIN_CLEARANCE_M:  # a generator bug, not a user error
         raise RuntimeError(f"tour passes {clearance:.2f} m from an obstacle (< {MIN_CLEARANCE_M} m)")
-    return Scenario(cfg, world, trajectory, LidarModel(cfg.lidar), ImuModel(cfg.imu), T_IMU_LIDAR.copy(),
-                    clearance)
+    sc = Scenario(cfg, world, trajectory, LidarModel(cfg.lidar), ImuModel(cfg.imu), T_IMU_LIDAR.copy(), clearance)
+    if cfg.dynamic > 0:
+        add_movers(sc)
+    return sc
 
 
-_OURS = set(writer.FILES.values())
+_OURS = set(writer.FILES.values()) | {DYNAMIC_DIR}
 _SCAN_RE = re.compile(r"^\d{6}\.bin$")
 
 
-def _meta(sc: Scenario, frames: int, times: np.ndarray, imu_samples: int) -> list[tuple]:
+def _meta(sc: Scenario, frames: int, times: np.ndarray, imu_samples: int,
+          dynamic_fraction: float | None = None) -> list[tuple]:
     cfg, li, im = sc.cfg, sc.cfg.lidar, sc.cfg.imu
     f = writer.FILES
     return [
@@ -131,6 +141,7 @@ def _meta(sc: Scenario, frames: int, times: np.ndarray, imu_samples: int) -> lis
         ("min_clearance_m", round(sc.min_clearance_m, 6), "driven path to the nearest obstacle"),
         ("gravity_m_s2", GRAVITY_M_S2),
         ("motion_distortion", False, "instantaneous sweeps: every ray from the scan-time pose"),
+        *(dynamic_meta(sc, dynamic_fraction) if sc.movers is not None else []),
         ("groundtruth_frame", "lidar", "groundtruth.txt holds T_world_lidar"),
         ("imu_frame", "body", "x forward, y left, z up; IMU = body frame"),
         ("lidar", [
@@ -151,6 +162,7 @@ def _meta(sc: Scenario, frames: int, times: np.ndarray, imu_samples: int) -> lis
             ("imu", f["imu"], "EuRoC: timestamp [ns], gyro xyz [rad/s], accel xyz [m/s^2]"),
             ("groundtruth", f["groundtruth"], "TUM: timestamp tx ty tz qx qy qz qw"),
             ("world", f["world"]),
+            *(dynamic_files() if sc.movers is not None else []),
         ]),
     ]
 
@@ -177,18 +189,27 @@ def simulate(cfg: SimulatorConfig, out_dir: str | Path, max_frames: int | None =
     writer.write_world_ply(out_dir / writer.FILES["world"], sc.world.mesh())
     scans_dir = out_dir / writer.FILES["scans"]
     scans_dir.mkdir(exist_ok=True)
-    total_points = 0
+    total_points = dynamic_points = 0
+    labels = DynamicWriter(out_dir, sc) if sc.movers is not None else None
     for k in tqdm(range(frames), desc="simulate", unit="scan", disable=not progress):
         scan = sc.scan(k, poses[k])
         writer.write_scan(writer.scan_path(out_dir, k), scan.points, scan.intensity)
         total_points += len(scan.points)
+        if labels is not None:
+            dynamic_points += labels.write_labels(k, scan.mover_id)
     remove_stale_frames(scans_dir, frames, _SCAN_RE)
+    if labels is None and (out_dir / DYNAMIC_DIR).is_dir():  # a previous dynamic run's labels
+        shutil.rmtree(out_dir / DYNAMIC_DIR)
+    dynamic_fraction = None
+    if labels is not None:
+        labels.finish(frames, times)
+        dynamic_fraction = dynamic_points / max(total_points, 1)
 
     imu = sc.imu.measure(sc.trajectory, sample_times(cfg.imu.rate_hz, float(times[-1])), cfg.seed)
     writer.write_imu_csv(out_dir / writer.FILES["imu"], imu)
     writer.write_times(out_dir / writer.FILES["times"], times)
     writer.write_groundtruth(out_dir / writer.FILES["groundtruth"], times, poses)
-    writer.write_meta(out_dir / writer.FILES["meta"], _meta(sc, frames, times, len(imu)))
+    writer.write_meta(out_dir / writer.FILES["meta"], _meta(sc, frames, times, len(imu), dynamic_fraction))
     return SimulationSummary(
         out_dir=out_dir,
         frames=frames,

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from flockmap.config import SimLidarConfig
+from flockmap.simulator.movers import MoverSet
 from flockmap.simulator.world import World
 from flockmap.geometry import se3
 
@@ -30,6 +31,7 @@ class LidarScan:
     points: np.ndarray  # (N, 3) float64, LiDAR frame, metres
     intensity: np.ndarray  # (N,) float32 in [0, 1]
     object_id: np.ndarray  # (N,) int32, the world object each point lies on
+    mover_id: np.ndarray | None = None  # (N,) int32, the mover each point lies on (-1: static); with movers only
 
 
 class LidarModel:
@@ -51,11 +53,17 @@ class LidarModel:
         return len(self.directions)
 
     def scan(self, world: World, T_world_lidar: np.ndarray, rng: np.random.Generator | None = None,
-             noise: bool = True) -> LidarScan:
-        """One sweep from ``T_world_lidar``. ``noise=False`` (or no ``rng``) gives exact ranges."""
+             noise: bool = True, movers: MoverSet | None = None, time_s: float = 0.0) -> LidarScan:
+        """One sweep from ``T_world_lidar``. ``noise=False`` (or no ``rng``) gives exact ranges.
+        ``movers``: moving objects, posed at ``time_s``, that occlude the static world."""
         R, t = T_world_lidar[:3, :3], T_world_lidar[:3, 3]
         dirs_world = self.directions @ R.T
         hits = world.raycast(np.broadcast_to(t, dirs_world.shape), dirs_world)
+        reflectivity, mover = world.reflectivity, None
+        if movers is not None:
+            hits, mover = movers.occlude(hits, np.broadcast_to(t, dirs_world.shape), dirs_world, time_s,
+                                         self.cfg.max_range)
+            reflectivity = np.concatenate([reflectivity, movers.reflectivity])
         keep = hits.t <= self.cfg.max_range  # inf (a miss) compares False
         rng_m = hits.t[keep].astype(np.float64)
         if noise and rng is not None and self.cfg.range_noise_sigma > 0:
@@ -65,6 +73,7 @@ class LidarModel:
             rng_m = rng_m[ok]
         cos_inc = np.abs(np.einsum("ij,ij->i", hits.normal[keep].astype(np.float64), dirs_world[keep]))
         obj = hits.object_id[keep]
-        intensity = (world.reflectivity[obj] * np.clip(cos_inc, 0.0, 1.0)).astype(np.float32)
+        intensity = (reflectivity[obj] * np.clip(cos_inc, 0.0, 1.0)).astype(np.float32)
         points = self.directions[keep] * rng_m[:, None]
-        return LidarScan(points=points, intensity=intensity, object_id=obj)
+        return LidarScan(points=points, intensity=intensity, object_id=obj,
+                         mover_id=None if mover is None else mover[keep])
