@@ -34,6 +34,7 @@ from flockmap.io.atomic import atomic_write_text
 from flockmap.mapping.backend import BackendParams
 from flockmap.mapping.rgbd_backend import RgbdBackendParams
 from flockmap.mapping.tsdf import TsdfParams
+from flockmap.mapping.visibility import VisibilityParams
 from flockmap.registration.odometry import OdometryParams
 from flockmap.registration.vo_params import VoParams
 from flockmap.ranges import AboveOne, Count, Degrees, Elevation, Fraction, NonNegative, NonNegativeInt, Positive, describe
@@ -161,12 +162,17 @@ class EkfConfig(_fields_of(EkfParams, exclude=("imu_noise", "gravity_m_s2"))):
         return self
 
 
+class VisibilityConfig(_fields_of(VisibilityParams)):
+    """Removal of moving objects' trails (mapping/visibility.py ``VisibilityParams``): map points a keyframe sees through."""
+
+
 class MapConfig(_Strict):
     """The exported voxel map (LiDAR)."""
 
     voxel_size: Positive = 0.2  # m, exported voxel point map (first point per voxel kept)
     keyframe_distance: Positive = 1.0  # m, without a back end a scan joins the map after this much travel ...
     keyframe_angle_deg: Degrees = 10.0  # ... or this much rotation since the last scan that joined it
+    visibility: VisibilityConfig = Field(default_factory=VisibilityConfig)
 
 
 class BackendConfig(_fields_of(BackendParams)):

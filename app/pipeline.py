@@ -50,6 +50,7 @@ def run_dataset(dataset: Dataset, cfg: FlockmapConfig, progress: bool = True, de
     n = len(dataset) if max_frames is None else min(len(dataset), max_frames)
     gt = []
     first = True
+    labelled = False
     for frame in tqdm(islice(dataset, n), total=n, desc=desc, unit="frame" if rgbd else "scan",
                       disable=not progress, leave=False):
         imu = None
@@ -66,11 +67,27 @@ def run_dataset(dataset: Dataset, cfg: FlockmapConfig, progress: bool = True, de
             raise type(exc)(f"{frame.source}: {exc}") from None
         if frame.T_world_sensor_gt is not None:
             gt.append(frame.T_world_sensor_gt)
+        labelled = labelled or frame.dynamic is not None
     if first:
         raise DatasetError(f"{info.root}: no frame was usable (all {len(dataset)} were skipped as unreadable)")
     traj = mapper.finish()
     ground_truth = Trajectory(np.array(gt), traj.timestamps) if gt and len(gt) == len(traj) else None
-    return mapper.result(ground_truth)
+    result = mapper.result(ground_truth)
+    if labelled and not rgbd:
+        result.ghosts = lidar_ghosts(dataset, result, cfg, n)
+    return result
+
+
+def lidar_ghosts(dataset: Dataset, result, cfg: FlockmapConfig, n: int) -> dict | None:
+    """The moving objects' share of a LiDAR map (:mod:`flockmap.evaluation.ghosts`), from the
+    dataset's dynamic labels, read again after the run (the mapper never saw them)."""
+    from flockmap.evaluation.ghosts import ghost_report
+
+    b = result.backend
+    return ghost_report(islice(dataset, n), result.trajectory.poses,
+                        [k.frame_index for k in b.keyframes] if b is not None else None,
+                        b.map_points() if b is not None else None, result.voxel_map.points,
+                        cfg.map.voxel_size, cfg.preprocess.min_range, cfg.preprocess.max_range)
 
 
 def write_run(out_dir, result, cfg: FlockmapConfig, dataset_name: str, snapshot: bool = True) -> dict:

@@ -48,6 +48,16 @@ map:  # The exported voxel map (LiDAR).
   voxel_size: 0.2  # (> 0) m, exported voxel point map (first point per voxel kept)
   keyframe_distance: 1.0  # (> 0) m, without a back end a scan joins the map after this much travel ...
   keyframe_angle_deg: 10.0  # (> 0, <= 180) ... or this much rotation since the last scan that joined it
+  visibility:  # Removal of moving objects' trails (mapping/visibility.py ``VisibilityParams``): map points a keyframe sees through.
+    enabled: true  # remove map points that a keyframe's scan sees through (moving objects' trails)
+    local_map: false  # also drop the odometry's local-map points that each new scan sees through
+    azimuth_res_deg: 0.5  # (> 0) deg, range image columns
+    elevation_res_deg: 1.0  # (> 0) deg, range image rows
+    window: 3  # (>= 1) pixels, the minimum filter's width (odd): the nearest return of the neighbourhood
+    margin_m: 0.2  # (>= 0) m, a point must lie this far in front of the measured range ...
+    margin_frac: 0.01  # (>= 0) ... plus this fraction of its range
+    min_range: 1.0  # (>= 0) m, nearer map points are not judged (the vehicle)
+    max_range: 40.0  # (> 0) m, farther map points are not judged (a pixel spans too much there)
 backend:  # The LiDAR back end (mapping/backend.py ``BackendParams``): keyframes, loop closure, gtsam graph.
   keyframe_distance: 2.0  # (> 0) m
   keyframe_angle_deg: 15.0  # (> 0, <= 180)

@@ -38,6 +38,12 @@ class VoxelMap:
     def __len__(self) -> int:
         return self._n
 
+    def subset(self, keep: np.ndarray) -> "VoxelMap":
+        """A new map of the points where ``keep`` (N bool, in :attr:`points` order) is true."""
+        out = VoxelMap(self.voxels.voxel_size)
+        out.integrate(self.points[np.asarray(keep, dtype=bool)])
+        return out
+
     def write_ply(self, path: str | Path) -> Path:
         pts = self.points
         return write_points_ply(path, pts, colors=height_colors(pts[:, 2]))

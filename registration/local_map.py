@@ -49,6 +49,17 @@ class LocalMap:
         self.voxels.insert(keys)
         self._keys = np.concatenate([self._keys, keys])
 
+    def remove(self, drop: np.ndarray) -> None:
+        """Drop the points where ``drop`` ((N,) bool, in :attr:`points` order) is true."""
+        keep = ~np.asarray(drop, dtype=bool)
+        if keep.all():
+            return
+        pts, nrm = self.points[keep], self.normals[keep]
+        self.cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+        self.cloud.normals = o3d.utility.Vector3dVector(nrm)
+        self._keys = self._keys[keep]
+        self.voxels.keys = np.sort(self._keys)
+
     def remove_far(self, center_world: np.ndarray) -> None:
         """Drop points beyond ``radius``; checked each time the sensor has moved ``prune_every_m``."""
         if self._last_prune is not None and np.linalg.norm(center_world - self._last_prune) < self.prune_every_m:

@@ -79,7 +79,10 @@ def write_lidar_run(out_dir: str | Path, result: RunResult, cfg: FlockmapConfig,
                            f"{result.frames} scans held no point within {p.min_range:g}-{p.max_range:g} m of the sensor)")
     report = _run_report(out_dir, result, cfg, dataset_name, cfg.map.voxel_size)
     map_path = result.voxel_map.write_ply(out_dir / "map.ply")
-    report["map"] = {"points": len(result.voxel_map), "path": str(map_path)}
+    report["map"] = {"points": len(result.voxel_map), "path": str(map_path),
+                     "seen_through_removed": result.stats.seen_through_removed}
+    if result.ghosts is not None:  # the data labels its moving objects (flockmap.evaluation.ghosts)
+        report["map"].update(result.ghosts)
     report["odometry"] = {
         "registered": result.stats.registered,
         "registration_failures": result.stats.registration_failures,

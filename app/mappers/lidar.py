@@ -42,6 +42,7 @@ from flockmap.mappers.common import (
 )
 from flockmap.mapping.backend import BackendParams, LoopClosingBackend
 from flockmap.mapping.keyframes import KeyframeSelector
+from flockmap.mapping.visibility import RangeImage, VisibilityParams, seen_through_mask
 from flockmap.mapping.voxel_map import VoxelMap
 from flockmap.registration.deskew import deskew
 from flockmap.registration.odometry import LidarOdometry, OdometryParams
@@ -61,6 +62,8 @@ class FrameStats:
     map_rebuilds: int = 0  # voxel map rebuilt from the graph during the run (the final one not counted)
     deskewed: int = 0  # frames whose points were motion-compensated
     empty_scans: int = 0  # frames with no point left after the range crop
+    local_map_removed: int = 0  # local-map points dropped as seen through by a later scan
+    seen_through_removed: int = 0  # map points the last map build removed as seen through (moving objects)
     nis: list[float] = field(default_factory=list)
 
 
@@ -73,6 +76,7 @@ class RunResult(Throughput):
     stats: FrameStats
     odometry: Trajectory | None = None  # the front end's poses, when a back end re-anchored them
     backend: "LoopClosingBackend | None" = None
+    ghosts: dict | None = None  # with dynamic labels in the data: flockmap.evaluation.ghosts.ghost_report
 
 
 def backend_params(cfg: FlockmapConfig) -> BackendParams:
@@ -114,6 +118,9 @@ class LidarMapper(FrameLog):
         self._backend = LoopClosingBackend(backend_params(cfg)) if cfg.backend.enabled else None
         self._map_keyframes = KeyframeSelector(cfg.map.keyframe_distance, cfg.map.keyframe_angle_deg)
         self._rot_floor = np.radians(cfg.ekf.r_rot_floor_deg)
+        self._visibility = params_from(VisibilityParams, cfg.map.visibility)
+        self._views: list[RangeImage] = []  # per map keyframe (backend keyframe), with visibility removal
+        self._view_poses: list[np.ndarray] = []  # without a back end: the poses they entered the map at
         self.stats = FrameStats()
         self._ekf = None
         self.use_imu = False
@@ -144,6 +151,7 @@ class LidarMapper(FrameLog):
             self._predict_and_update(scan, t, samples)
         T_world_sensor = self._ekf.T_world_imu @ self._T_imu_sensor
         self._odom.update_map(scan, T_world_sensor)
+        self._clear_local_map(scan, T_world_sensor)
         self._map(scan, T_world_sensor)
         return self._log(t, T_world_sensor, t_start)
 
@@ -186,11 +194,13 @@ class LidarMapper(FrameLog):
         if backend is None:
             if self._map_keyframes.is_keyframe(T_world_sensor):
                 self._vmap.integrate(se3.transform_points(T_world_sensor, scan.points))
+                self._add_view(scan.points, T_world_sensor)
             return
         if not backend.is_keyframe(T_world_sensor, scan.source_points):
             return
         closed = backend.add_keyframe(len(self._poses), T_world_sensor, scan.points)
         key = len(backend.keyframes) - 1
+        self._add_view(scan.points)
         self._vmap.integrate(backend.keyframe_points_world(key))
         backend.mark_keyframe_mapped(key)
         if closed and backend.map_needs_rebuild:
@@ -208,10 +218,39 @@ class LidarMapper(FrameLog):
         self.stats.deskewed += 1
         return deskew(pts, s, se3.relative(self._poses[-2], self._poses[-1]), dt)
 
+    def _add_view(self, points_sensor: np.ndarray, T_world_sensor: np.ndarray | None = None) -> None:
+        if self._visibility.enabled:
+            self._views.append(RangeImage.from_points(points_sensor, self._visibility))
+            if T_world_sensor is not None:
+                self._view_poses.append(T_world_sensor.copy())
+
+    def _clear_local_map(self, scan, T_world_sensor: np.ndarray) -> None:
+        """The odometry's local map without what this scan sees through (moving objects left behind)."""
+        v = self._visibility
+        if not (v.enabled and v.local_map) or scan.empty:
+            return
+        local = self._odom.map
+        removed = seen_through_mask(local.points, [(T_world_sensor, RangeImage.from_points(scan.points, v))], v)
+        self.stats.local_map_removed += int(removed.sum())
+        local.remove(removed)
+
+    def _remove_seen_through(self) -> None:
+        """Drop the map points some keyframe's scan saw through (:mod:`flockmap.mapping.visibility`)."""
+        if not self._visibility.enabled or not self._views:
+            return
+        if self._backend is not None:
+            poses = [self._backend.graph.pose(k.key) for k in self._backend.keyframes]
+        else:
+            poses = self._view_poses
+        removed = seen_through_mask(self._vmap.points, list(zip(poses, self._views)), self._visibility)
+        self.stats.seen_through_removed = int(removed.sum())
+        self._vmap = self._vmap.subset(~removed)
+
     def _rebuild_map(self) -> None:
-        """The voxel map from every keyframe at the graph's current poses."""
+        """The voxel map from every keyframe at the graph's current poses, without what was seen through."""
         self._vmap = VoxelMap(self.config.map.voxel_size)
         self._vmap.integrate(self._backend.map_points())
+        self._remove_seen_through()
         self._backend.mark_map_rebuilt()
 
     # --------------------------------------------------------------------------------- the end
@@ -222,6 +261,10 @@ class LidarMapper(FrameLog):
             self._backend.finish()
             odometry, traj = traj, Trajectory(self._backend.reanchor(traj.poses), traj.timestamps)
             self._rebuild_map()
+            self._busy += time.perf_counter() - t_start
+        else:
+            t_start = time.perf_counter()
+            self._remove_seen_through()
             self._busy += time.perf_counter() - t_start
         return RunResult(traj, None, self._busy, self._vmap, self.stats, odometry, self._backend)
 

@@ -1,0 +1,119 @@
+"""Visibility-based removal of moving objects from the map (the Removert / ERASOR / Dynablox family).
+
+A map point that some keyframe's scan *sees through* was not there when that scan was taken: a
+ray of the scan passed the point's position and hit something farther away. Moving cars and
+pedestrians leave trails of such points; static surfaces never do (a ray cannot pass through a
+wall). So, for each keyframe:
+
+1. its full-resolution scan becomes a spherical range image (``azimuth_res_deg`` x
+   ``elevation_res_deg`` pixels, the nearest return per pixel), kept as float16 with the keyframe;
+2. the image is eroded with a ``window`` x ``window`` minimum filter, so a pixel reads the nearest
+   return of its neighbourhood: a static point between two beams, at a surface's edge, on a thin
+   pole or on the ground at grazing incidence always has a neighbour at or in front of it;
+3. every map point within ``max_range`` of the keyframe is projected into the image (at the
+   keyframe's current graph pose); it is seen through, and removed, when the eroded range of its
+   pixel exceeds its own range by more than ``margin_m + margin_frac * range``. Pixels without
+   any return in the neighbourhood (sky, dropouts) say nothing; points outside the image's
+   elevation span are kept.
+
+Every keyframe judges every map point near it, before and after it in time, so a parked car that
+drives off is removed by the later scans and a car that parks later by the earlier ones; what
+stays is what no scan ever saw through. Everything is vectorised per keyframe.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.ndimage import minimum_filter
+
+from flockmap.geometry import se3
+from flockmap.ranges import Count, NonNegative, Positive
+
+
+@dataclass(frozen=True)
+class VisibilityParams:
+    enabled: bool = True  # remove map points that a keyframe's scan sees through (moving objects' trails)
+    local_map: bool = False  # also drop the odometry's local-map points that each new scan sees through
+    azimuth_res_deg: Positive = 0.5  # deg, range image columns
+    elevation_res_deg: Positive = 1.0  # deg, range image rows
+    window: Count = 3  # pixels, the minimum filter's width (odd): the nearest return of the neighbourhood
+    margin_m: NonNegative = 0.2  # m, a point must lie this far in front of the measured range ...
+    margin_frac: NonNegative = 0.01  # ... plus this fraction of its range
+    min_range: NonNegative = 1.0  # m, nearer map points are not judged (the vehicle)
+    max_range: Positive = 40.0  # m, farther map points are not judged (a pixel spans too much there)
+
+
+@dataclass(frozen=True)
+class RangeImage:
+    """The nearest return per (elevation, azimuth) pixel of one scan, eroded; inf: no return near."""
+
+    ranges: np.ndarray  # (rows, cols) float16, metres
+    el0: float  # rad, elevation of the lower edge of row 0
+    az_res: float  # rad
+    el_res: float  # rad
+
+    @staticmethod
+    def from_points(points_sensor: np.ndarray, params: VisibilityParams) -> "RangeImage":
+        az_res, el_res = np.radians(params.azimuth_res_deg), np.radians(params.elevation_res_deg)
+        cols = int(np.ceil(2.0 * np.pi / az_res))
+        r, az, el = _spherical(points_sensor)
+        ok = r > 0
+        r, az, el = r[ok], az[ok], el[ok]
+        if len(r) == 0:
+            return RangeImage(np.full((1, cols), np.inf, dtype=np.float16), 0.0, az_res, el_res)
+        el0 = float(el.min())
+        rows = int(np.floor((el.max() - el0) / el_res)) + 1
+        img = np.full(rows * cols, np.inf)
+        idx = _pixel(az, el, el0, az_res, el_res, rows, cols)
+        np.minimum.at(img, idx, r)
+        img = img.reshape(rows, cols)
+        w = int(params.window) | 1
+        if w > 1:  # wrap in azimuth, not in elevation (infinite rows beyond the ends)
+            img = minimum_filter(img, size=(w, w), mode=("constant", "wrap"), cval=np.inf)
+        return RangeImage(img.astype(np.float16), el0, az_res, el_res)
+
+    def seen_through(self, points_sensor: np.ndarray, params: VisibilityParams) -> np.ndarray:
+        """(N,) bool: the scan saw past each point (sensor-frame points)."""
+        r, az, el = _spherical(points_sensor)
+        rows, cols = self.ranges.shape
+        row = np.floor((el - self.el0) / self.el_res).astype(np.int64)
+        inside = (row >= 0) & (row < rows) & (r >= params.min_range) & (r <= params.max_range)
+        out = np.zeros(len(r), dtype=bool)
+        if not inside.any():
+            return out
+        idx = _pixel(az[inside], el[inside], self.el0, self.az_res, self.el_res, rows, cols)
+        measured = self.ranges.reshape(-1)[idx].astype(np.float64)
+        rp = r[inside]
+        out[inside] = np.isfinite(measured) & (measured > rp + params.margin_m + params.margin_frac * rp)
+        return out
+
+
+def _spherical(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    p = np.asarray(points, dtype=np.float64)
+    r = np.linalg.norm(p, axis=1)
+    az = np.mod(np.arctan2(p[:, 1], p[:, 0]), 2.0 * np.pi)
+    el = np.arcsin(np.clip(p[:, 2] / np.maximum(r, 1e-12), -1.0, 1.0))
+    return r, az, el
+
+
+def _pixel(az, el, el0, az_res, el_res, rows, cols) -> np.ndarray:
+    row = np.clip(np.floor((el - el0) / el_res).astype(np.int64), 0, rows - 1)
+    col = np.floor(az / az_res).astype(np.int64) % cols
+    return row * cols + col
+
+
+def seen_through_mask(points_world: np.ndarray, views: list[tuple[np.ndarray, RangeImage]],
+                      params: VisibilityParams) -> np.ndarray:
+    """(N,) bool: the world points that at least one view ``(T_world_sensor, RangeImage)`` saw through."""
+    pts = np.asarray(points_world, dtype=np.float64)
+    removed = np.zeros(len(pts), dtype=bool)
+    for T_world_sensor, image in views:
+        d2 = np.sum((pts - T_world_sensor[:3, 3]) ** 2, axis=1)
+        near = np.flatnonzero((d2 <= params.max_range ** 2) & ~removed)
+        if len(near) == 0:
+            continue
+        local = se3.transform_points(se3.inv(T_world_sensor), pts[near])
+        removed[near[image.seen_through(local, params)]] = True
+    return removed
