@@ -9,7 +9,7 @@ from flockmap.commands.common import int_at_least, seed
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("experiment", help="reproduce the paper's experiments (fig3, adaptive-noise, imu-fusion) and fault experiments (faults)",
+    p = subparsers.add_parser("experiment", help="reproduce the paper's experiments (fig3, adaptive-noise, imu-fusion, dynamic) and fault experiments (faults)",
                               description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="experiment", required=True, metavar="NAME")
     f3 = sub.add_parser("fig3", help="Fig. 3: PSO registration of a displaced cloud and its MSE curve")
@@ -36,6 +36,26 @@ def add_parser(subparsers) -> None:
     fa.add_argument("--frames", type=int_at_least(2), default=None, help="stop after this many frames")
     fa.add_argument("--seed", type=seed, default=0)
     fa.set_defaults(func=run_faults_command, results_folder=True)
+    dy = sub.add_parser("dynamic", help="moving cars and pedestrians: flockmap's and kiss-icp's ATE/RPE, the map's "
+                                        "ghosts and precision at each fraction of moving returns")
+    dy.add_argument("--fractions", type=_fractions, default=[0.0, 0.1, 0.3], metavar="F,F,...",
+                    help="fractions of the LiDAR returns on moving objects (default: 0,0.1,0.3)")
+    dy.add_argument("--out", type=Path, required=True, metavar="DIR")
+    dy.add_argument("--size", type=int, choices=[50, 100, 150], default=50, help="world side in metres (default: 50)")
+    dy.add_argument("--seed", type=seed, default=0)
+    dy.add_argument("--config", type=Path, help="YAML merged over the defaults")
+    dy.add_argument("--frames", type=int_at_least(3), default=None, help="simulate only this many scans")
+    dy.set_defaults(func=run_dynamic_command, results_folder=True)
+
+
+def _fractions(text: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a comma-separated list of numbers: {text!r}") from None
+    if not values or any(not 0.0 <= v <= 0.5 for v in values):
+        raise argparse.ArgumentTypeError(f"fractions must lie within [0, 0.5], got {text!r}")
+    return values
 
 
 def run_fig3_command(args: argparse.Namespace) -> int:
@@ -89,4 +109,32 @@ def run_faults_command(args: argparse.Namespace) -> int:
         growth = "n/a" if r["growth"] is None else f"{r['growth']:.2f}x"
         print(f"{r['name']:<22} ATE {ate}  growth {growth}")
     print(f"-> {args.out}")
+    return 0
+
+
+def run_dynamic_command(args: argparse.Namespace) -> int:
+    from flockmap.config import load_config
+    from flockmap.experiments.dynamic import run_dynamic
+
+    cfg = load_config(args.config)
+    s = run_dynamic(args.fractions, cfg, args.out, size=args.size, seed=args.seed, max_frames=args.frames,
+                    progress=not getattr(args, "quiet", False))
+
+    def m(v):
+        return "n/a" if v is None else f"{v:.4f} m"
+
+    def x(v):
+        return "n/a" if v is None else f"{v:.2f}x"
+
+    def pct(v):
+        return "n/a" if v is None else f"{100 * v:.1f}%"
+
+    for r in s["rows"]:
+        line = (f"F={r['fraction_target']:<4g} (measured {100 * r['fraction_measured']:.1f}%) {r['system']:<9} "
+                f"ATE {m(r['ate_rmse_m'])} ({x(r['ate_growth'])})  RPE {m(r['rpe_trans_rmse_m'])}")
+        if r["system"] == "flockmap":
+            line += (f"  ghosts {pct(r.get('ghost_fraction'))}  precision {pct(r.get('map_precision'))} "
+                     f"(no removal {pct(r.get('map_precision_no_removal'))})")
+        print(line)
+    print(f"targets at 30%: ATE growth <= 1.5x, ghosts <= 5%; paper: {s['paper']['claim']} -> {args.out}")
     return 0
