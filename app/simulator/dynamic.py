@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from flockmap.io.atomic import atomic_write_bytes, atomic_write_text
-from flockmap.simulator.movers import CALIBRATION_SCANS, calibrate, draw_pool
+from flockmap.simulator.movers import CALIBRATION_SCANS, calibrate, draw_pool, pose_cache
 from flockmap.simulator.outdir import SimulationError, remove_stale_frames
 
 DYNAMIC_DIR = "dynamic"
@@ -47,6 +47,7 @@ def add_movers(sc) -> None:
     pool = draw_pool(sc.world, cfg.seed, sensor_xy, times)
     sample = np.unique(np.linspace(0, len(times) - 1, CALIBRATION_SCANS).round().astype(int))
     poses = sc.T_world_lidar(times[sample])
+    cache = pose_cache(pool, times[sample])
 
     def measure(movers) -> float:
         on, total = 0, 0
@@ -57,7 +58,7 @@ def add_movers(sc) -> None:
         return on / max(total, 1)
 
     try:
-        sc.movers, sc.calibrated_fraction = calibrate(pool, len(sc.world.objects), cfg.dynamic, measure)
+        sc.movers, sc.calibrated_fraction = calibrate(pool, len(sc.world.objects), cfg.dynamic, measure, cache)
     except ValueError as exc:
         raise SimulationError(f"simulator.dynamic = {cfg.dynamic:g} is out of reach on the {cfg.size} m world "
                               f"({exc}); ask for less") from None

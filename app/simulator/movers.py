@@ -121,8 +121,9 @@ def _template(m: Mover) -> tuple[np.ndarray, np.ndarray]:
 class MoverSet:
     """The movers of a run: their poses at any time, their meshes, and rays cast against them."""
 
-    def __init__(self, movers: list[Mover], id_offset: int):
+    def __init__(self, movers: list[Mover], id_offset: int, cache: dict | None = None):
         self.movers = movers
+        self._cache = cache  # time -> ((M', 2) xy, (M',) heading) of movers[:M'] (M' >= M), precomputed
         self.id_offset = id_offset  # a return on mover m gets object id id_offset + m.id
         self._templates = [_template(m) for m in movers]
         self.reflectivity = np.array([m.reflectivity for m in movers], dtype=np.float32)
@@ -134,6 +135,9 @@ class MoverSet:
         """(M, 2) xy and (M,) heading of every mover at time ``t``."""
         if not self.movers:
             return np.zeros((0, 2)), np.zeros(0)
+        if self._cache is not None and t in self._cache:
+            xy, heading = self._cache[t]
+            return xy[:len(self.movers)], heading[:len(self.movers)]
         states = [m.state(np.array([t])) for m in self.movers]
         return np.array([s[0][0] for s in states]), np.array([s[1][0] for s in states])
 
@@ -265,18 +269,27 @@ def renumbered(movers: list[Mover]) -> list[Mover]:
     return [Mover(i, m.kind, m.path, m.loop, m.speed, m.phase, m.size, m.reflectivity) for i, m in enumerate(movers)]
 
 
-def calibrate(pool: list[Mover], id_offset: int, target: float, measure) -> tuple[MoverSet, float]:
+def pose_cache(pool: list[Mover], times: np.ndarray) -> dict:
+    """Every pool mover's pose at each of ``times``, for :class:`MoverSet` (calibration casts the
+    same scans many times)."""
+    states = [m.state(times) for m in pool]
+    return {float(t): (np.array([s[0][k] for s in states]), np.array([s[1][k] for s in states]))
+            for k, t in enumerate(times)}
+
+
+def calibrate(pool: list[Mover], id_offset: int, target: float, measure, cache: dict | None = None
+              ) -> tuple[MoverSet, float]:
     """The shortest prefix of ``pool`` whose ``measure(MoverSet)`` (a fraction of returns on movers)
     reaches ``target``, and that fraction. Raises ValueError when the whole pool falls short."""
     if target <= 0.0:
         return MoverSet([], id_offset), 0.0
-    full = measure(MoverSet(pool, id_offset))
+    full = measure(MoverSet(pool, id_offset, cache))
     if full < target:
         raise ValueError(f"even {len(pool)} movers cover only {full:.3f} of the returns")
     lo, hi, f_hi = 0, len(pool), full
     while hi - lo > 1:
         mid = (lo + hi) // 2
-        f = measure(MoverSet(pool[:mid], id_offset))
+        f = measure(MoverSet(pool[:mid], id_offset, cache))
         if f >= target:
             hi, f_hi = mid, f
         else:

@@ -1,0 +1,154 @@
+"""Dynamic scenes: the simulator's movers and labels, visibility-based removal, ghost_fraction."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from flockmap.cli import main
+from flockmap.config import load_config
+from flockmap.geometry import se3
+from flockmap.mapping.visibility import RangeImage, VisibilityParams, seen_through_mask
+from flockmap.simulator import simulate
+from flockmap.simulator.writer import read_scan
+
+SEED = 3
+FRAMES = 40
+TARGET = 0.3
+# sha256 of the "path sha256" lines of every file of `flockmap simulate --seed 3 --frames 3`,
+# computed with main's code before moving objects existed: a static run must keep these bytes.
+STATIC_DIGEST = "55c011cb232b2c5df9305a5da29ff5a0a450c5ab5ac726a7ecfb7c980eaf71d3"
+
+
+def tree_digest(root: Path) -> str:
+    lines = "".join(f"{p.relative_to(root).as_posix()} {hashlib.sha256(p.read_bytes()).hexdigest()}\n"
+                    for p in sorted(root.rglob("*")) if p.is_file())
+    return hashlib.sha256(lines.encode()).hexdigest()
+
+
+@pytest.fixture(scope="module")
+def dyn_dir(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("dyn") / "sim"
+    cfg = load_config(overrides={"simulator": {"seed": SEED, "dynamic": TARGET}}).simulator
+    simulate(cfg, out, max_frames=FRAMES, progress=False)
+    return out
+
+
+def test_static_simulation_is_byte_identical(tmp_path):
+    out = tmp_path / "static"
+    assert main(["simulate", "--seed", "3", "--frames", "3", "--out", str(out), "--no-progress"]) == 0
+    assert not (out / "dynamic").exists()
+    assert tree_digest(out) == STATIC_DIGEST
+
+
+def _tracks(path: Path) -> dict[tuple[float, int], tuple]:
+    rows = {}
+    for line in path.read_text().splitlines()[1:]:
+        t, i, kind, x, y, z, yaw, L, W, H = line.split(",")
+        rows[(round(float(t), 6), int(i))] = (kind, float(x), float(y), float(yaw), float(L), float(W), float(H))
+    return rows
+
+
+def test_labels_lie_on_the_movers_at_scan_time(dyn_dir):
+    import yaml
+
+    meta = yaml.safe_load((dyn_dir / "meta.yaml").read_text())
+    # about F of the returns: calibrated over the whole tour, measured here over its first scans
+    assert abs(meta["dynamic_fraction"] - TARGET) < 0.12
+    assert meta["movers"]["cars"] > 0 and meta["movers"]["pedestrians"] > 0
+    times = np.loadtxt(dyn_dir / "times.txt")
+    gt = np.loadtxt(dyn_dir / "groundtruth.txt", comments="#")
+    tracks = _tracks(dyn_dir / "dynamic" / "tracks.csv")
+    on_movers = 0
+    for k in (5, 20, 39):
+        scan = read_scan(dyn_dir / "scans" / f"{k:06d}.bin")
+        labels = np.load(dyn_dir / "dynamic" / "labels" / f"{k:06d}.npy")
+        assert labels.shape == (len(scan),)
+        T_world_lidar = se3.from_quat_translation(gt[k, 4:8], gt[k, 1:4])
+        world = se3.transform_points(T_world_lidar, scan[:, :3].astype(np.float64))
+        ids = np.unique(labels[labels >= 0])
+        inside_any = np.zeros(len(world), dtype=bool)
+        for i in {key[1] for key in tracks}:
+            kind, x, y, yaw, L, W, H = tracks[(round(float(times[k]), 6), i)]
+            if i not in ids and np.hypot(x - T_world_lidar[0, 3], y - T_world_lidar[1, 3]) > 30.0:
+                continue  # no return of this scan can lie inside a mover this far away (hits are < 30 m here)
+            c, s = np.cos(yaw), np.sin(yaw)
+            d = world[:, :2] - (x, y)
+            local = np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], world[:, 2]])
+            if kind == "car":
+                ext = np.array([L / 2, W / 2])
+                gap = np.abs(local[:, :2]) - ext  # <= 0 inside the outline
+                to_face = np.minimum(np.min(np.abs(gap), axis=1), np.abs(local[:, 2] - H))
+                within = np.all(gap < 0.1, axis=1) & (local[:, 2] > -0.1) & (local[:, 2] < H + 0.1)
+                deep = np.all(gap < -0.15, axis=1) & (local[:, 2] > 0.15) & (local[:, 2] < H - 0.15)
+            else:
+                rad = np.linalg.norm(local[:, :2], axis=1)
+                to_face = np.minimum(np.abs(rad - L / 2), np.abs(local[:, 2] - H))
+                within = (rad < L / 2 + 0.1) & (local[:, 2] > -0.1) & (local[:, 2] < H + 0.1)
+                deep = (rad < L / 2 - 0.15) & (local[:, 2] > 0.15) & (local[:, 2] < H - 0.15)
+            mine = labels == i
+            if i in ids:  # every labelled return lies on its mover's surface at the scan's time
+                assert within[mine].all() and (to_face[mine] < 0.1).all(), (k, i, kind)
+            inside_any |= deep
+        on_movers += int((labels >= 0).sum())
+        # no static return lies inside a mover (the static world behind it is occluded)
+        assert not (inside_any & (labels < 0)).any()
+    assert on_movers > 1000
+
+
+def test_tracks_have_plausible_speeds(dyn_dir):
+    tracks = _tracks(dyn_dir / "dynamic" / "tracks.csv")
+    times = sorted({t for t, _ in tracks})
+    for i in sorted({i for _, i in tracks})[:60]:
+        xy = np.array([tracks[(t, i)][1:3] for t in times])
+        kind = tracks[(times[0], i)][0]
+        v = np.linalg.norm(np.diff(xy, axis=0), axis=1) / np.diff(times)
+        v = np.median(v)  # a car's corner and a pedestrian's turn-around make one odd step
+        lo, hi = (5.0, 12.0) if kind == "car" else (1.0, 1.5)
+        assert lo - 1e-6 <= v <= hi + 1e-6, (i, kind, v)
+
+
+def _plane(x0: float, ys: np.ndarray, zs: np.ndarray) -> np.ndarray:
+    y, z = np.meshgrid(ys, zs)
+    return np.column_stack([np.full(y.size, x0), y.ravel(), z.ravel()])
+
+
+def test_removal_deletes_a_trail_seen_through_and_keeps_the_wall():
+    """A wall 20 m ahead; a car stood 8 m ahead when keyframe 0 was taken and has gone when
+    keyframe 1 (0.5 m farther back) looks: its points go, the wall's and a pole's stay."""
+    p = VisibilityParams()
+    wall = _plane(20.0, np.arange(-8.0, 8.0, 0.1), np.arange(-1.5, 3.0, 0.1))
+    car = _plane(8.0, np.arange(-1.0, 1.0, 0.05), np.arange(-1.2, 0.0, 0.05))  # its rear face, sensor frame
+    pole = _plane(12.0, np.array([3.0, 3.02]), np.arange(-1.5, 3.0, 0.05))  # thin, beside the trail
+    shadow = (np.abs(wall[:, 1]) < 2.6) & (wall[:, 2] < 0.2)  # wall behind the car: unseen from kf 0
+    gx, gy = np.meshgrid(np.arange(2.0, 20.0, 0.1), np.arange(-8.0, 8.0, 0.1))
+    ground = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, -1.8)])
+    g_shadow = (ground[:, 0] > 8.0) & (np.abs(ground[:, 1]) < 1.2 * ground[:, 0] / 8.0)  # behind the car
+    T0 = np.eye(4)
+    T1 = se3.make_T(t=(-0.5, 0.0, 0.0))
+    scan0 = np.concatenate([wall[~shadow], ground[~g_shadow], car, pole])
+    scan1 = se3.transform_points(se3.inv(T1), np.concatenate([wall, ground, pole]))
+    views = [(T0, RangeImage.from_points(scan0, p)), (T1, RangeImage.from_points(scan1, p))]
+    map_points = scan0
+    removed = seen_through_mask(map_points, views, p)
+    n_static, n_car = int((~shadow).sum()) + int((~g_shadow).sum()), len(car)
+    assert not removed[:n_static].any()  # the wall and the ground stay
+    assert removed[n_static:n_static + n_car].mean() > 0.95  # the trail goes
+    assert not removed[n_static + n_car:].any()  # the pole stays
+    # without the later view nothing is seen through
+    assert not seen_through_mask(map_points, views[:1], p).any()
+
+
+def test_cli_run_on_a_dynamic_simulation_reports_ghost_fraction(dyn_dir, tmp_path):
+    out = tmp_path / "run"
+    assert main(["run", str(dyn_dir), "--out", str(out), "--no-progress", "--no-snapshot"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    m = report["map"]
+    assert m["integrated_voxels"] > 100
+    assert 0.0 <= m["ghost_fraction"] < 1.0  # some trails were seen through in 4 s
+    assert m["surviving_voxels"] == round(m["ghost_fraction"] * m["integrated_voxels"])
+    assert m["seen_through_removed"] > 0
