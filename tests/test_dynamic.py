@@ -75,7 +75,7 @@ def test_labels_lie_on_the_movers_at_scan_time(dyn_dir):
         for i in {key[1] for key in tracks}:
             kind, x, y, yaw, L, W, H = tracks[(round(float(times[k]), 6), i)]
             if i not in ids and np.hypot(x - T_world_lidar[0, 3], y - T_world_lidar[1, 3]) > 30.0:
-                continue  # no return of this scan can lie inside a mover this far away (hits are < 30 m here)
+                continue  # the inside check covers the movers near the sensor
             c, s = np.cos(yaw), np.sin(yaw)
             d = world[:, :2] - (x, y)
             local = np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], world[:, 2]])
