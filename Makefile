@@ -77,6 +77,7 @@ bench: install
 	  $(VENV)/bin/flockmap compare $(ICL) --reference $(ICL)/estimated_open3d/test_scene/trajectory.log --out results/bench/icl; \
 	  $(VENV)/bin/flockmap bench rgbd --data $(ICL) --out results/bench/rgbd_odometry; \
 	else echo "skipping ICL-NUIM: $(ICL) not found"; fi
+	$(VENV)/bin/flockmap experiment dynamic --fractions 0,0.1,0.3 --out results/bench/dynamic
 
 clean:
 	rm -rf $(VENV) results build *.egg-info

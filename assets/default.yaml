@@ -51,6 +51,8 @@ map:  # The exported voxel map (LiDAR).
   visibility:  # Removal of moving objects' trails (mapping/visibility.py ``VisibilityParams``): map points a keyframe sees through.
     enabled: true  # remove map points that a keyframe's scan sees through (moving objects' trails)
     local_map: false  # also drop the odometry's local-map points that each new scan sees through
+    odometry_filter: false  # register and map only the scan points in space that the scan lag_s earlier saw free
+    lag_s: 0.5  # (> 0) s, the age of the earlier scan that odometry_filter compares with
     azimuth_res_deg: 0.5  # (> 0) deg, range image columns
     elevation_res_deg: 1.0  # (> 0) deg, range image rows
     window: 3  # (>= 1) pixels, the minimum filter's width (odd): the nearest return of the neighbourhood

@@ -24,6 +24,7 @@ the map from the optimised poses.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
@@ -62,6 +63,7 @@ class FrameStats:
     map_rebuilds: int = 0  # voxel map rebuilt from the graph during the run (the final one not counted)
     deskewed: int = 0  # frames whose points were motion-compensated
     empty_scans: int = 0  # frames with no point left after the range crop
+    moving_points_dropped: int = 0  # ICP points left out as moving (map.visibility.odometry_filter)
     local_map_removed: int = 0  # local-map points dropped as seen through by a later scan
     seen_through_removed: int = 0  # map points the last map build removed as seen through (moving objects)
     nis: list[float] = field(default_factory=list)
@@ -120,6 +122,7 @@ class LidarMapper(FrameLog):
         self._rot_floor = np.radians(cfg.ekf.r_rot_floor_deg)
         self._visibility = params_from(VisibilityParams, cfg.map.visibility)
         self._views: list[RangeImage] = []  # per map keyframe (backend keyframe), with visibility removal
+        self._recent: list[tuple] = []  # (t, T_world_sensor guess, RangeImage) of recent scans (odometry_filter)
         self._view_poses: list[np.ndarray] = []  # without a back end: the poses they entered the map at
         self.stats = FrameStats()
         self._ekf = None
@@ -148,7 +151,7 @@ class LidarMapper(FrameLog):
         if self._ekf is None:
             self._start(t, samples)
         else:
-            self._predict_and_update(scan, t, samples)
+            scan = self._predict_and_update(scan, t, samples)
         T_world_sensor = self._ekf.T_world_imu @ self._T_imu_sensor
         self._odom.update_map(scan, T_world_sensor)
         self._clear_local_map(scan, T_world_sensor)
@@ -166,19 +169,22 @@ class LidarMapper(FrameLog):
             window = samples.between(t - ALIGNMENT_WINDOW_S, t + ALIGNMENT_WINDOW_S)
         self.gravity_aligned = start_filter(self._ekf, t, window)
 
-    def _predict_and_update(self, scan, t: float, samples) -> None:
+    def _predict_and_update(self, scan, t: float, samples):
+        """Predict, register, update; returns the scan as registered (without moving points when
+        ``map.visibility.odometry_filter``)."""
         cfg, ekf, st = self.config, self._ekf, self.stats
         if self.use_imu and samples is not None:
             self._clock.observe(samples)
         pred = ekf.predict(samples if self.use_imu and samples is not None else _NO_IMU, t,
                            max_imu_gap=self._clock.max_gap)
         st.constant_velocity_predictions += int(pred.constant_velocity and self.use_imu)
+        scan = self._without_moving(scan, pred.T_world_imu @ self._T_imu_sensor, t)
         result = self._odom.register(scan, pred.T_world_imu @ self._T_imu_sensor)
         if not result.converged:
             st.registration_failures += 1
             log.warning("frame %d (t=%.3f s): registration failed (%s); keeping the prediction",
                         len(self._poses), t, result.reason)
-            return
+            return scan
         st.registered += 1
         R_meas = pose_measurement_covariance(
             result.information, result.inlier_rmse, ekf.T_world_imu, self._T_imu_sensor,
@@ -188,6 +194,27 @@ class LidarMapper(FrameLog):
         st.nis.append(outcome.nis)
         st.nis_rejections += int(not outcome.accepted)
         st.reanchors += int(outcome.reanchored)
+        return scan
+
+    def _without_moving(self, scan, T_world_sensor_guess: np.ndarray, t: float):
+        """``scan`` without the ICP and local-map points that lie where the scan ``lag_s`` earlier
+        saw through (something arrived there since: a moving object); the full-resolution points
+        stay for the keyframes. Also remembers this scan for later frames."""
+        v = self._visibility
+        if not (v.enabled and v.odometry_filter) or scan.empty:
+            return scan
+        self._recent.append((t, T_world_sensor_guess, RangeImage.from_points(scan.points, v)))
+        while len(self._recent) > 1 and t - self._recent[1][0] >= v.lag_s:
+            self._recent.pop(0)
+        t_old, T_old, image = self._recent[0]
+        if t - t_old < 0.5 * v.lag_s:
+            return scan
+        views = [(T_old, image)]
+        keep_src = ~seen_through_mask(se3.transform_points(T_world_sensor_guess, scan.source_points), views, v)
+        keep_map = ~seen_through_mask(se3.transform_points(T_world_sensor_guess, scan.map_points), views, v)
+        self.stats.moving_points_dropped += int((~keep_src).sum())
+        return dataclasses.replace(scan, source_points=scan.source_points[keep_src],
+                                   map_points=scan.map_points[keep_map])
 
     def _map(self, scan, T_world_sensor: np.ndarray) -> None:
         backend = self._backend
