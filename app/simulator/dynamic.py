@@ -49,12 +49,22 @@ def add_movers(sc) -> None:
     poses = sc.T_world_lidar(times[sample])
     cache = pose_cache(pool, times[sample])
 
+    # the static world's hits of the calibration scans are cast once; each trial casts only its movers
+    max_range = sc.lidar.cfg.max_range
+    rays = []
+    for T in poses:
+        dirs = sc.lidar.directions @ T[:3, :3].T
+        origins = np.broadcast_to(T[:3, 3], dirs.shape)
+        rays.append((origins, dirs, sc.world.raycast(origins, dirs)))
+
     def measure(movers) -> float:
+        """The movers' share of the noise-free returns (those within max_range) of the sample scans."""
         on, total = 0, 0
-        for k, T in zip(sample, poses):
-            scan = sc.lidar.scan(sc.world, T, None, noise=False, movers=movers, time_s=float(times[k]))
-            on += int(np.count_nonzero(scan.mover_id >= 0))
-            total += len(scan.points)
+        for k, (origins, dirs, static) in zip(sample, rays):
+            hits, mover = movers.occlude(static, origins, dirs, float(times[k]), max_range)
+            kept = hits.t <= max_range
+            on += int(np.count_nonzero(mover[kept] >= 0))
+            total += int(np.count_nonzero(kept))
         return on / max(total, 1)
 
     try:
