@@ -56,8 +56,8 @@ map:  # The exported voxel map (LiDAR).
     azimuth_res_deg: 0.5  # (> 0) deg, range image columns
     elevation_res_deg: 1.0  # (> 0) deg, range image rows
     window: 3  # (>= 1) pixels, the minimum filter's width (odd): the nearest return of the neighbourhood
-    margin_m: 0.15  # (>= 0) m, a point must lie this far in front of the measured range ...
-    margin_frac: 0.005  # (>= 0) ... plus this fraction of its range
+    margin_m: 0.1  # (>= 0) m, a point must lie this far in front of the measured range ...
+    margin_frac: 0.0025  # (>= 0) ... plus this fraction of its range
     min_range: 1.0  # (>= 0) m, nearer map points are not judged (the vehicle)
     max_range: 40.0  # (> 0) m, farther map points are not judged (a pixel spans too much there)
 backend:  # The LiDAR back end (mapping/backend.py ``BackendParams``): keyframes, loop closure, gtsam graph.

@@ -41,8 +41,8 @@ class VisibilityParams:
     azimuth_res_deg: Positive = 0.5  # deg, range image columns
     elevation_res_deg: Positive = 1.0  # deg, range image rows
     window: Count = 3  # pixels, the minimum filter's width (odd): the nearest return of the neighbourhood
-    margin_m: NonNegative = 0.15  # m, a point must lie this far in front of the measured range ...
-    margin_frac: NonNegative = 0.005  # ... plus this fraction of its range
+    margin_m: NonNegative = 0.1  # m, a point must lie this far in front of the measured range ...
+    margin_frac: NonNegative = 0.0025  # ... plus this fraction of its range
     min_range: NonNegative = 1.0  # m, nearer map points are not judged (the vehicle)
     max_range: Positive = 40.0  # m, farther map points are not judged (a pixel spans too much there)
 
