@@ -17,6 +17,17 @@ from flockmap.simulator.outdir import SimulationError
 _RGBD_ONLY = ("duration", "width", "height")
 
 
+def fraction(text: str) -> float:
+    """An argparse ``type``: a number in [0, 1]."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be within [0, 1], got {value}")
+    return value
+
+
 
 
 
@@ -37,6 +48,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--motion-distortion", action="store_true", default=None,
                    help="lidar: rolling sweeps (each column cast from its own time's pose, stamped at the sweep's "
                         "end) and per-point times in point_times/ (config: simulator.motion_distortion)")
+    p.add_argument("--dynamic", type=fraction, metavar="F",
+                   help="lidar: moving cars and pedestrians on the streets, so that about F of the returns hit "
+                   "them; writes dynamic/labels and dynamic/tracks.csv (config: simulator.dynamic)")
     p.add_argument("--config", type=Path, help="YAML merged over the defaults")
     p.add_argument("--frames", type=int_at_least(1), help="stop after this many frames (short runs, tests)")
     p.add_argument("--duration", type=positive_float, metavar="S",
@@ -63,12 +77,14 @@ def _rgbd_overrides(args: argparse.Namespace, base) -> dict:
 
 def run(args: argparse.Namespace) -> int:
     rgbd = args.sensor == "rgbd"
-    wrong = [f"--{k.replace('_', '-')}" for k in (("size", "repetitive", "motion_distortion") if rgbd else _RGBD_ONLY)
+    wrong = [f"--{k.replace('_', '-')}" for k in (("size", "repetitive", "motion_distortion", "dynamic") if rgbd
+                                                  else _RGBD_ONLY)
              if getattr(args, k) is not None]
     if wrong:
         raise SimulationError(f"{' and '.join(wrong)} do{'es' if len(wrong) == 1 else ''} not apply to --sensor {args.sensor}")
     sim: dict = {k: v for k, v in (("size", args.size), ("seed", args.seed), ("repetitive", args.repetitive),
-                                   ("motion_distortion", args.motion_distortion)) if v is not None}
+                                   ("motion_distortion", args.motion_distortion), ("dynamic", args.dynamic))
+                 if v is not None}
     cfg = load_config(args.config, overrides={"simulator": sim} if sim else None, overrides_source="command-line options")
     if rgbd:
         extra = _rgbd_overrides(args, cfg)

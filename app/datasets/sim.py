@@ -13,6 +13,9 @@ Layout::
       point_times/000000.bin  with ``motion_distortion: true`` only: float32 seconds of each point of
                          the scan of the same name from its stamp (the sweep's end), into
                          ``Frame.point_times``
+      dynamic/labels/    (``simulate --dynamic``) NNNNNN.npy per scan: int16 mover index per point,
+                         -1 static; ``Frame.dynamic`` is ``labels >= 0`` (for evaluation: the
+                         mappers never see it)
 
 The sensor is the LiDAR: ``DatasetInfo.T_imu_sensor`` is ``T_imu_lidar``. Frame index = the
 integer file stem (so a missing scan leaves the others' times right).
@@ -135,6 +138,8 @@ class SimDataset(ScanSequence):
             if not self._point_times.is_dir():
                 raise DatasetError(f"{meta_path}: motion_distortion is true but {self._point_times} is missing")
         super().__init__(info, scans, stems, cfg.skip_bad_frames)
+        labels = root / "dynamic" / "labels"
+        self.labels_dir = labels if labels.is_dir() else None
 
     def read_sensor(self, k: int) -> dict:
         sensor = super().read_sensor(k)
@@ -147,4 +152,14 @@ class SimDataset(ScanSequence):
                 raise CloudFileError(f"{path}: holds {len(s)} times, expected {len(sensor['points'])} finite ones "
                                      f"(one per point of {self.scans[k].name})")
             sensor["point_times"] = s
+        if self.labels_dir is not None:
+            path = self.labels_dir / f"{self.indices[k]:06d}.npy"
+            try:
+                labels = np.load(path, allow_pickle=False)
+            except (OSError, ValueError) as exc:
+                raise DatasetError(f"{path}: cannot read the dynamic labels ({exc})") from None
+            if labels.shape != (len(sensor["points"]),):
+                raise DatasetError(f"{path}: {labels.shape} labels for {len(sensor['points'])} points of "
+                                   f"{self.scans[k].name}")
+            sensor["dynamic"] = labels >= 0
         return sensor

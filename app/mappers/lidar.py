@@ -25,6 +25,7 @@ the map from the optimised poses.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
@@ -43,6 +44,7 @@ from flockmap.mappers.common import (
 )
 from flockmap.mapping.backend import BackendParams, LoopClosingBackend
 from flockmap.mapping.keyframes import KeyframeSelector
+from flockmap.mapping.visibility import RangeImage, VisibilityParams, seen_through_mask
 from flockmap.mapping.voxel_map import VoxelMap
 from flockmap.registration.deskew import deskew, deskew_with_poses
 from flockmap.registration.odometry import LidarOdometry, OdometryParams
@@ -63,6 +65,9 @@ class FrameStats:
     deskewed: int = 0  # frames whose points were motion-compensated
     deskewed_imu: int = 0  # of which with the IMU's motion inside the sweep (the rest: constant velocity)
     empty_scans: int = 0  # frames with no point left after the range crop
+    moving_points_dropped: int = 0  # ICP points left out as moving (map.visibility.odometry_filter)
+    local_map_removed: int = 0  # local-map points dropped as seen through by a later scan
+    seen_through_removed: int = 0  # map points the last map build removed as seen through (moving objects)
     nis: list[float] = field(default_factory=list)
 
 
@@ -75,6 +80,7 @@ class RunResult(Throughput):
     stats: FrameStats
     odometry: Trajectory | None = None  # the front end's poses, when a back end re-anchored them
     backend: "LoopClosingBackend | None" = None
+    ghosts: dict | None = None  # with dynamic labels in the data: flockmap.evaluation.ghosts.ghost_report
 
 
 def backend_params(cfg: FlockmapConfig) -> BackendParams:
@@ -118,6 +124,10 @@ class LidarMapper(FrameLog):
         self._backend = LoopClosingBackend(backend_params(cfg)) if cfg.backend.enabled else None
         self._map_keyframes = KeyframeSelector(cfg.map.keyframe_distance, cfg.map.keyframe_angle_deg)
         self._rot_floor = np.radians(cfg.ekf.r_rot_floor_deg)
+        self._visibility = params_from(VisibilityParams, cfg.map.visibility)
+        self._views: list[RangeImage] = []  # per map keyframe (backend keyframe), with visibility removal
+        self._recent: list[tuple] = []  # (t, T_world_sensor guess, RangeImage) of recent scans (odometry_filter)
+        self._view_poses: list[np.ndarray] = []  # without a back end: the poses they entered the map at
         self.stats = FrameStats()
         self._ekf = None
         self.use_imu = False
@@ -148,10 +158,11 @@ class LidarMapper(FrameLog):
         if self._ekf is None:
             self._start(t_sensor, samples)
         else:
-            self._predict_and_update(scan, t_sensor, samples)
+            scan = self._predict_and_update(scan, t_sensor, samples)
         self._sensor_stamps.append(t_sensor)
         T_world_sensor = self._ekf.T_world_imu @ self._T_imu_sensor
         self._odom.update_map(scan, T_world_sensor)
+        self._clear_local_map(scan, T_world_sensor)
         self._map(scan, T_world_sensor)
         return self._log(t, T_world_sensor, t_start)
 
@@ -166,19 +177,22 @@ class LidarMapper(FrameLog):
             window = samples.between(t - ALIGNMENT_WINDOW_S, t + ALIGNMENT_WINDOW_S)
         self.gravity_aligned = start_filter(self._ekf, t, window)
 
-    def _predict_and_update(self, scan, t: float, samples) -> None:
+    def _predict_and_update(self, scan, t: float, samples):
+        """Predict, register, update; returns the scan as registered (without moving points when
+        ``map.visibility.odometry_filter``)."""
         cfg, ekf, st = self.config, self._ekf, self.stats
         if self.use_imu and samples is not None:
             self._clock.observe(samples)
         pred = ekf.predict(samples if self.use_imu and samples is not None else _NO_IMU, t,
                            max_imu_gap=self._clock.max_gap)
         st.constant_velocity_predictions += int(pred.constant_velocity and self.use_imu)
+        scan = self._without_moving(scan, pred.T_world_imu @ self._T_imu_sensor, t)
         result = self._odom.register(scan, pred.T_world_imu @ self._T_imu_sensor)
         if not result.converged:
             st.registration_failures += 1
             log.warning("frame %d (t=%.3f s): registration failed (%s); keeping the prediction",
                         len(self._poses), t, result.reason)
-            return
+            return scan
         st.registered += 1
         R_meas = pose_measurement_covariance(
             result.information, result.inlier_rmse, ekf.T_world_imu, self._T_imu_sensor,
@@ -188,17 +202,40 @@ class LidarMapper(FrameLog):
         st.nis.append(outcome.nis)
         st.nis_rejections += int(not outcome.accepted)
         st.reanchors += int(outcome.reanchored)
+        return scan
+
+    def _without_moving(self, scan, T_world_sensor_guess: np.ndarray, t: float):
+        """``scan`` without the ICP and local-map points that lie where the scan ``lag_s`` earlier
+        saw through (something arrived there since: a moving object); the full-resolution points
+        stay for the keyframes. Also remembers this scan for later frames."""
+        v = self._visibility
+        if not (v.enabled and v.odometry_filter) or scan.empty:
+            return scan
+        self._recent.append((t, T_world_sensor_guess, RangeImage.from_points(scan.points, v)))
+        while len(self._recent) > 1 and t - self._recent[1][0] >= v.lag_s:
+            self._recent.pop(0)
+        t_old, T_old, image = self._recent[0]
+        if t - t_old < 0.5 * v.lag_s:
+            return scan
+        views = [(T_old, image)]
+        keep_src = ~seen_through_mask(se3.transform_points(T_world_sensor_guess, scan.source_points), views, v)
+        keep_map = ~seen_through_mask(se3.transform_points(T_world_sensor_guess, scan.map_points), views, v)
+        self.stats.moving_points_dropped += int((~keep_src).sum())
+        return dataclasses.replace(scan, source_points=scan.source_points[keep_src],
+                                   map_points=scan.map_points[keep_map])
 
     def _map(self, scan, T_world_sensor: np.ndarray) -> None:
         backend = self._backend
         if backend is None:
             if self._map_keyframes.is_keyframe(T_world_sensor):
                 self._vmap.integrate(se3.transform_points(T_world_sensor, scan.points))
+                self._add_view(scan.points, T_world_sensor)
             return
         if not backend.is_keyframe(T_world_sensor, scan.source_points):
             return
         closed = backend.add_keyframe(len(self._poses), T_world_sensor, scan.points)
         key = len(backend.keyframes) - 1
+        self._add_view(scan.points)
         self._vmap.integrate(backend.keyframe_points_world(key))
         backend.mark_keyframe_mapped(key)
         if closed and backend.map_needs_rebuild:
@@ -230,10 +267,39 @@ class LidarMapper(FrameLog):
         self.stats.deskewed += 1
         return deskew(pts, s, se3.relative(self._poses[-2], self._poses[-1]), dt)
 
+    def _add_view(self, points_sensor: np.ndarray, T_world_sensor: np.ndarray | None = None) -> None:
+        if self._visibility.enabled:
+            self._views.append(RangeImage.from_points(points_sensor, self._visibility))
+            if T_world_sensor is not None:
+                self._view_poses.append(T_world_sensor.copy())
+
+    def _clear_local_map(self, scan, T_world_sensor: np.ndarray) -> None:
+        """The odometry's local map without what this scan sees through (moving objects left behind)."""
+        v = self._visibility
+        if not (v.enabled and v.local_map) or scan.empty:
+            return
+        local = self._odom.map
+        removed = seen_through_mask(local.points, [(T_world_sensor, RangeImage.from_points(scan.points, v))], v)
+        self.stats.local_map_removed += int(removed.sum())
+        local.remove(removed)
+
+    def _remove_seen_through(self) -> None:
+        """Drop the map points some keyframe's scan saw through (:mod:`flockmap.mapping.visibility`)."""
+        if not self._visibility.enabled or not self._views:
+            return
+        if self._backend is not None:
+            poses = [self._backend.graph.pose(k.key) for k in self._backend.keyframes]
+        else:
+            poses = self._view_poses
+        removed = seen_through_mask(self._vmap.points, list(zip(poses, self._views)), self._visibility)
+        self.stats.seen_through_removed = int(removed.sum())
+        self._vmap = self._vmap.subset(~removed)
+
     def _rebuild_map(self) -> None:
-        """The voxel map from every keyframe at the graph's current poses."""
+        """The voxel map from every keyframe at the graph's current poses, without what was seen through."""
         self._vmap = VoxelMap(self.config.map.voxel_size)
         self._vmap.integrate(self._backend.map_points())
+        self._remove_seen_through()
         self._backend.mark_map_rebuilt()
 
     # --------------------------------------------------------------------------------- the end
@@ -244,6 +310,10 @@ class LidarMapper(FrameLog):
             self._backend.finish()
             odometry, traj = traj, Trajectory(self._backend.reanchor(traj.poses), traj.timestamps)
             self._rebuild_map()
+            self._busy += time.perf_counter() - t_start
+        else:
+            t_start = time.perf_counter()
+            self._remove_seen_through()
             self._busy += time.perf_counter() - t_start
         return RunResult(traj, None, self._busy, self._vmap, self.stats, odometry, self._backend)
 

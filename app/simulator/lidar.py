@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from flockmap.config import SimLidarConfig
+from flockmap.simulator.movers import MoverSet
 from flockmap.simulator.world import World
 from flockmap.geometry import se3
 
@@ -37,6 +38,7 @@ class LidarScan:
     intensity: np.ndarray  # (N,) float32 in [0, 1]
     object_id: np.ndarray  # (N,) int32, the world object each point lies on
     column: np.ndarray | None = None  # (N,) int, the azimuth column of each point's ray
+    mover_id: np.ndarray | None = None  # (N,) int32, the mover each point lies on (-1: static); with movers only
 
 
 def column_offsets(columns: int, period_s: float) -> np.ndarray:
@@ -64,11 +66,18 @@ class LidarModel:
         return len(self.directions)
 
     def scan(self, world: World, T_world_lidar: np.ndarray, rng: np.random.Generator | None = None,
-             noise: bool = True) -> LidarScan:
+             noise: bool = True, movers: MoverSet | None = None, time_s: float = 0.0) -> LidarScan:
         """One sweep from ``T_world_lidar``: one (4, 4) pose, or (columns, 4, 4) poses, one per
-        column (a rolling sweep). ``noise=False`` (or no ``rng``) gives exact ranges."""
+        column (a rolling sweep). ``noise=False`` (or no ``rng``) gives exact ranges. ``movers``:
+        moving objects, posed at ``time_s`` (the whole sweep's, also for a rolling one), that
+        occlude the static world."""
         t, dirs_world = self._rays_world(np.asarray(T_world_lidar))
         hits = world.raycast(np.broadcast_to(t, dirs_world.shape), dirs_world)
+        reflectivity, mover = world.reflectivity, None
+        if movers is not None:
+            hits, mover = movers.occlude(hits, np.broadcast_to(t, dirs_world.shape), dirs_world, time_s,
+                                         self.cfg.max_range)
+            reflectivity = np.concatenate([reflectivity, movers.reflectivity])
         keep = hits.t <= self.cfg.max_range  # inf (a miss) compares False
         rng_m = hits.t[keep].astype(np.float64)
         if noise and rng is not None and self.cfg.range_noise_sigma > 0:
@@ -78,10 +87,11 @@ class LidarModel:
             rng_m = rng_m[ok]
         cos_inc = np.abs(np.einsum("ij,ij->i", hits.normal[keep].astype(np.float64), dirs_world[keep]))
         obj = hits.object_id[keep]
-        intensity = (world.reflectivity[obj] * np.clip(cos_inc, 0.0, 1.0)).astype(np.float32)
+        intensity = (reflectivity[obj] * np.clip(cos_inc, 0.0, 1.0)).astype(np.float32)
         points = self.directions[keep] * rng_m[:, None]
         column = np.flatnonzero(keep) % self.cfg.columns
-        return LidarScan(points=points, intensity=intensity, object_id=obj, column=column)
+        return LidarScan(points=points, intensity=intensity, object_id=obj, column=column,
+                         mover_id=None if mover is None else mover[keep])
 
     def _rays_world(self, T_world_lidar: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Ray origins ((3,) or (rays, 3)) and unit directions (rays, 3) in the world frame."""
