@@ -145,7 +145,7 @@ def test_cli_compare_and_bad_config(sim_dir, tmp_path, capsys):
     out = tmp_path / "cmp"
     assert main(["compare", str(sim_dir), "--out", str(out), "--no-progress"]) == 0
     summary = json.loads((out / "compare.json").read_text())
-    assert set(summary["systems"]) == {"flockmap", "kiss-icp"}
+    assert set(summary["systems"]) == {"flockmap", "flockmap-lidar-only", "kiss-icp"}
     for s in summary["systems"].values():
         assert s["frames"] == FRAMES and s["fps"] > 0 and s["ate_rmse_m"] is not None
     assert (out / "trajectories.png").is_file() and "kiss-icp" in (out / "compare.md").read_text()

@@ -1,0 +1,14 @@
+"""The comparison baselines (kiss-icp, KISS-SLAM, a small_gicp odometry), by name: see
+:mod:`flockmap.baselines.registry` (``baseline_names``, ``installed_baselines``,
+``parse_baselines``, ``run_baseline``). Importing this package loads none of them."""
+
+from flockmap.baselines.registry import (  # noqa: F401
+    BASELINES,
+    DEFAULT_BASELINES,
+    BaselineError,
+    BaselineRun,
+    baseline_names,
+    installed_baselines,
+    parse_baselines,
+    run_baseline,
+)

@@ -197,6 +197,18 @@ def is_rigid(T: np.ndarray, atol: float = 1e-6) -> bool:
     )
 
 
+def nearest_rigid(T: np.ndarray) -> np.ndarray:
+    """The rigid transform nearest to a 4x4 ``T`` whose rotation block has drifted off SO(3) (a
+    product of many poses, or one from a library that does not re-orthonormalise): the rotation
+    block's orthogonal polar factor (SVD, determinant +1), the translation kept."""
+    T = np.asarray(T, dtype=np.float64)
+    u, _, vt = np.linalg.svd(T[:3, :3])
+    R = u @ vt
+    if np.linalg.det(R) < 0:
+        R = u @ np.diag([1.0, 1.0, -1.0]) @ vt
+    return make_T(R, T[:3, 3])
+
+
 def pose_error(T_ref: np.ndarray, T_est: np.ndarray) -> tuple[float, float]:
     """(translation error in metres, rotation error in degrees) between two poses."""
     E = inv(T_ref) @ T_est
