@@ -9,7 +9,7 @@ from flockmap.commands.common import int_at_least, seed
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("experiment", help="reproduce the paper's experiments (fig3, adaptive-noise, imu-fusion) and fault experiments (faults)",
+    p = subparsers.add_parser("experiment", help="reproduce the paper's experiments (fig3, fig8, adaptive-noise, imu-fusion) and fault experiments (faults)",
                               description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="experiment", required=True, metavar="NAME")
     f3 = sub.add_parser("fig3", help="Fig. 3: PSO registration of a displaced cloud and its MSE curve")
@@ -36,6 +36,22 @@ def add_parser(subparsers) -> None:
     fa.add_argument("--frames", type=int_at_least(2), default=None, help="stop after this many frames")
     fa.add_argument("--seed", type=seed, default=0)
     fa.set_defaults(func=run_faults_command, results_folder=True)
+    f8 = sub.add_parser("fig8", help="Fig. 8: ATE and RPE of flockmap against kiss-icp and the other baselines "
+                                     "(a dataset with ground truth, or --sizes 50,100,150 simulated worlds)")
+    f8.add_argument("data", type=Path, nargs="?", default=None, metavar="DATA",
+                    help="dataset folder with ground truth (without it: --sizes, simulated)")
+    f8.add_argument("--out", type=Path, required=True, metavar="DIR")
+    f8.add_argument("--sizes", default=None, metavar="50,100,150",
+                    help="without DATA: simulate these seeded worlds (default 50,100,150), one figure each")
+    f8.add_argument("--seed", type=seed, default=None, help="simulated worlds' seed (default: config simulator.seed)")
+    f8.add_argument("--baselines", default=None, metavar="A,B",
+                    help="baselines (default: kiss-icp, plus kiss-slam and gicp when installed)")
+    f8.add_argument("--config", type=Path, help="YAML merged over the defaults")
+    f8.add_argument("--format", default=None, help="dataset format (default: config, auto)")
+    f8.add_argument("--frames", type=int_at_least(2), default=None,
+                    help="with --sizes: simulate only this many scans per world (short runs)")
+    f8.add_argument("--no-progress", action="store_true", help="no progress bars")
+    f8.set_defaults(func=run_fig8_command, results_folder=True)
 
 
 def run_fig3_command(args: argparse.Namespace) -> int:
@@ -88,5 +104,47 @@ def run_faults_command(args: argparse.Namespace) -> int:
         ate = "n/a" if r["ate_rmse_m"] is None else f"{r['ate_rmse_m']:.4f} m"
         growth = "n/a" if r["growth"] is None else f"{r['growth']:.2f}x"
         print(f"{r['name']:<22} ATE {ate}  growth {growth}")
+    print(f"-> {args.out}")
+    return 0
+
+
+def _sizes(text: str) -> list[int]:
+    from flockmap.errors import ConfigError
+
+    try:
+        sizes = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        sizes = []
+    if not sizes or any(x not in (50, 100, 150) for x in sizes):
+        raise ConfigError(f"--sizes: comma-separated world sizes out of 50, 100, 150, got {text!r}")
+    return sizes
+
+
+def run_fig8_command(args: argparse.Namespace) -> int:
+    from flockmap.config import load_config
+    from flockmap.errors import ConfigError
+    from flockmap.experiments.fig8 import SIZES, run_fig8, run_fig8_sizes
+
+    if args.data is not None and (args.sizes is not None or args.seed is not None or args.frames is not None):
+        raise ConfigError("fig8: --sizes, --seed and --frames simulate worlds; give them or DATA, not both")
+    overrides = {"dataset": {"format": args.format}} if args.format else None
+    cfg = load_config(args.config, overrides, overrides_source="command-line options")
+    progress = not (args.no_progress or getattr(args, "quiet", False))
+    if args.data is not None:
+        worlds = [run_fig8(args.data, cfg, args.out, baselines=args.baselines, progress=progress)]
+    else:
+        sizes = _sizes(args.sizes) if args.sizes is not None else list(SIZES)
+        worlds = list(run_fig8_sizes(sizes, cfg, args.out, seed=args.seed, baselines=args.baselines,
+                                     progress=progress, max_frames=args.frames)["worlds"].values())
+    for s in worlds:
+        f = s["systems"]["flockmap"]
+        print(f"{s['dataset']}: flockmap ATE {f['ate_rmse_m']:.4f} m, RPE {f['rpe_trans_rmse_m']:.4f} m")
+        for name in s["baselines"]:
+            b = s["systems"][name]
+            print(f"  {name:<10} ATE {b['ate_rmse_m']:.4f} m, RPE {b['rpe_trans_rmse_m']:.4f} m")
+        fmt = lambda x: "n/a" if x is None else f"{x:.1f}%"  # noqa: E731
+        print(f"  reduction vs kiss-icp: ATE {fmt(s['ate_reduction_pct'])}, RPE {fmt(s['rpe_reduction_pct'])} "
+              f"(paper 32.7% / 33.3%); vs the best baseline: ATE {fmt(s['ate_reduction_vs_best_pct'])} "
+              f"({s['best_baseline']}), RPE {fmt(s['rpe_reduction_vs_best_pct'])} ({s['best_baseline_rpe']})")
     print(f"-> {args.out}")
     return 0
