@@ -59,17 +59,23 @@ defaults: install
 # KITTI scans, the simulated RGB-D room (with and without the IMU) and the real ICL-NUIM frames.
 DATA ?= ../shared/data
 ICL  := $(DATA)/icl_nuim_livingroom1_clean_micro
+# every installed LiDAR baseline (kiss-slam is the optional extra '.[baselines]')
+BASELINES ?= $(shell $(PY) -c "from flockmap.baselines import installed_baselines as i; print(','.join(i()))")
 bench: install
 	$(VENV)/bin/flockmap experiment fig3 --out results/bench/fig3
 	$(VENV)/bin/flockmap bench registration --trials 30 --out results/bench/registration
 	$(VENV)/bin/flockmap bench pose-graph --out results/bench/pose_graph
 	$(VENV)/bin/flockmap simulate --size 100 --seed 1 --out results/bench/sim100
-	$(VENV)/bin/flockmap compare results/bench/sim100 --out results/bench/compare100
+	$(VENV)/bin/flockmap compare results/bench/sim100 --baselines $(BASELINES) --out results/bench/compare100
 	@if [ -d $(DATA)/kitti_odometry_00_scans_1-10 ]; then \
-	  $(VENV)/bin/flockmap compare $(DATA)/kitti_odometry_00_scans_1-10 --format kitti --out results/bench/kitti; \
+	  $(VENV)/bin/flockmap compare $(DATA)/kitti_odometry_00_scans_1-10 --format kitti --baselines $(BASELINES) --out results/bench/kitti; \
 	else echo "skipping KITTI: $(DATA)/kitti_odometry_00_scans_1-10 not found"; fi
 	$(VENV)/bin/flockmap simulate --size 100 --seed 7 --repetitive --out results/bench/sim100_rep --no-progress
-	$(VENV)/bin/flockmap compare results/bench/sim100_rep --out results/bench/compare100_rep
+	$(VENV)/bin/flockmap compare results/bench/sim100_rep --baselines $(BASELINES) --out results/bench/compare100_rep
+	@if [ -d $(DATA)/nuscenes_scene_39frames ]; then \
+	  $(VENV)/bin/flockmap compare $(DATA)/nuscenes_scene_39frames --baselines $(BASELINES) --out results/bench/nuscenes; \
+	else echo "skipping nuScenes: $(DATA)/nuscenes_scene_39frames not found"; fi
+	$(VENV)/bin/flockmap experiment fig8 --sizes 50,100,150 --out results/bench/fig8
 	$(VENV)/bin/flockmap simulate --sensor rgbd --seed 0 --out results/bench/rgbd --no-progress
 	$(VENV)/bin/flockmap compare results/bench/rgbd --out results/bench/compare_rgbd
 	$(VENV)/bin/flockmap experiment imu-fusion results/bench/rgbd --out results/bench/imu_fusion_rgbd
