@@ -194,9 +194,10 @@ def plot_fig8(path: Path, summary: dict, gt, runs: dict, evals: dict, title: str
     dist = _distance_travelled(gt.positions)
     for name in names:
         err = evals[name].ate_errors
-        inset.plot(dist[: len(err)], err, "-", color=colors[name], lw=0.9)
+        inset.plot(dist[: len(err)], np.maximum(err, 1e-4), "-", color=colors[name], lw=0.9)
+    inset.set_yscale("log")  # centimetres and metres on one axis: a baseline's spike hides nothing
     inset.set_xlabel("distance travelled [m]", fontsize=7)
-    inset.set_ylabel("position error [m]", fontsize=7)
+    inset.set_ylabel("position error [m], log", fontsize=7)
     inset.tick_params(labelsize=6)
     inset.grid(alpha=0.3)
     inset.patch.set_alpha(0.9)
