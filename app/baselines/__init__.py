@@ -2,7 +2,7 @@
 :mod:`flockmap.baselines.registry` (``baseline_names``, ``installed_baselines``,
 ``parse_baselines``, ``run_baseline``). Importing this package loads none of them."""
 
-from flockmap.baselines.registry import (  # noqa: F401
+from flockmap.baselines.registry import (
     BASELINES,
     DEFAULT_BASELINES,
     BaselineError,
@@ -12,3 +12,6 @@ from flockmap.baselines.registry import (  # noqa: F401
     parse_baselines,
     run_baseline,
 )
+
+__all__ = ["BASELINES", "DEFAULT_BASELINES", "BaselineError", "BaselineRun", "baseline_names",
+           "installed_baselines", "parse_baselines", "run_baseline"]
