@@ -72,9 +72,6 @@ bench: install
 	else echo "skipping KITTI: $(DATA)/kitti_odometry_00_scans_1-10 not found"; fi
 	$(VENV)/bin/flockmap simulate --size 100 --seed 7 --repetitive --out results/bench/sim100_rep --no-progress
 	$(VENV)/bin/flockmap compare results/bench/sim100_rep --baselines $(BASELINES) --out results/bench/compare100_rep
-	@if [ -d $(DATA)/nuscenes_scene_39frames ]; then \
-	  $(VENV)/bin/flockmap compare $(DATA)/nuscenes_scene_39frames --baselines $(BASELINES) --out results/bench/nuscenes; \
-	else echo "skipping nuScenes: $(DATA)/nuscenes_scene_39frames not found"; fi
 	$(VENV)/bin/flockmap experiment fig8 --sizes 50,100,150 --out results/bench/fig8
 	$(VENV)/bin/flockmap simulate --sensor rgbd --seed 0 --out results/bench/rgbd --no-progress
 	$(VENV)/bin/flockmap compare results/bench/rgbd --out results/bench/compare_rgbd
