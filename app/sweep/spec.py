@@ -120,10 +120,10 @@ def _build(overrides: dict, source: str):
 
 
 def known_systems() -> tuple[str, ...]:
-    """Every system the sweep can run: those ``compare`` knows that have a runner."""
-    from flockmap.experiments.compare import BASELINE_RUNNERS, SYSTEMS
+    """Every system the sweep can run: flockmap and each baseline ``compare`` knows."""
+    from flockmap.baselines.registry import baseline_names
 
-    return tuple(s for s in SYSTEMS if s == "flockmap" or s in BASELINE_RUNNERS)
+    return ("flockmap", *baseline_names())
 
 
 def _problems(exc: ValidationError) -> str:

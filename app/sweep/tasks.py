@@ -137,7 +137,8 @@ def run_task(task: Task, out_dir: str) -> dict:
     import numpy as np
 
     from flockmap.datasets.registry import open_dataset
-    from flockmap.experiments.compare import BASELINE_RUNNERS, _system_entry
+    from flockmap.baselines.registry import run_baseline
+    from flockmap.experiments.compare import _system_entry, baseline_max_range
     from flockmap.io.atomic import atomic_write_json
     from flockmap.io.trajectory import Trajectory, write_tum
     from flockmap.pipeline import run_dataset, write_run
@@ -163,7 +164,9 @@ def run_task(task: Task, out_dir: str) -> dict:
                 entry["ate_unavailable"] = report["ate_unavailable"]
         else:
             tap = _GroundTruthTap(dataset)
-            traj, busy = BASELINE_RUNNERS[task.system](tap, cfg, frames)
+            run = run_baseline(task.system, tap, progress=False, max_frames=frames,
+                               max_range=baseline_max_range(tap, cfg))
+            traj, busy = run.trajectory, run.busy_s
             gt = Trajectory(np.array(tap.gt), traj.timestamps) if tap.gt and len(tap.gt) == len(traj) else None
             write_tum(folder / "trajectory_tum.txt", traj)
             from flockmap.config import dump_config
