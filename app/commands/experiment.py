@@ -74,15 +74,6 @@ def add_parser(subparsers) -> None:
     dy.add_argument("--frames", type=int_at_least(3), default=None, help="simulate only this many scans")
     dy.set_defaults(func=run_dynamic_command, results_folder=True)
 
-
-def _fractions(text: str) -> list[float]:
-    try:
-        values = [float(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a comma-separated list of numbers: {text!r}") from None
-    if not values or any(not 0.0 <= v <= 0.5 for v in values):
-        raise argparse.ArgumentTypeError(f"fractions must lie within [0, 0.5], got {text!r}")
-    return values
     f8 = sub.add_parser("fig8", help="Fig. 8: ATE and RPE of flockmap against kiss-icp and the other baselines "
                                      "(a dataset with ground truth, or --sizes 50,100,150 simulated worlds)")
     f8.add_argument("data", type=Path, nargs="?", default=None, metavar="DATA",
@@ -99,6 +90,16 @@ def _fractions(text: str) -> list[float]:
                     help="with --sizes: simulate only this many scans per world (short runs)")
     f8.add_argument("--no-progress", action="store_true", help="no progress bars")
     f8.set_defaults(func=run_fig8_command, results_folder=True)
+
+
+def _fractions(text: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a comma-separated list of numbers: {text!r}") from None
+    if not values or any(not 0.0 <= v <= 0.5 for v in values):
+        raise argparse.ArgumentTypeError(f"fractions must lie within [0, 0.5], got {text!r}")
+    return values
 
 
 def run_fig3_command(args: argparse.Namespace) -> int:
