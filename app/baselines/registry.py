@@ -74,14 +74,14 @@ def installed_baselines() -> tuple[str, ...]:
 
 
 def check_baseline(name: str, rgbd: bool = False) -> None:
-    """One line if ``name`` is unknown, not installed, or (``rgbd``) does not apply to depth data."""
+    """One line if ``name`` is unknown, (``rgbd``) does not apply to depth data, or is not installed."""
     if name not in BASELINES:
         raise BaselineError(f"unknown baseline {name!r} (known: {', '.join(BASELINES)})")
     b = BASELINES[name]
+    if rgbd and b.rgbd_refusal:  # the data's verdict first: installing the package would not help
+        raise BaselineError(b.rgbd_refusal)
     if not is_installed(name):
         raise BaselineError(f"baseline {name} needs the Python package {b.module}: pip install {b.pip}")
-    if rgbd and b.rgbd_refusal:
-        raise BaselineError(b.rgbd_refusal)
 
 
 def parse_baselines(text: str | list[str] | tuple[str, ...], rgbd: bool = False) -> tuple[str, ...]:
