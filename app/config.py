@@ -32,6 +32,7 @@ from flockmap.fusion.imu import ImuNoise
 from flockmap.geometry.camera import CameraIntrinsics
 from flockmap.io.atomic import atomic_write_text
 from flockmap.mapping.backend import BackendParams
+from flockmap.mapping.occupancy import OccupancyParams
 from flockmap.mapping.rgbd_backend import RgbdBackendParams
 from flockmap.mapping.tsdf import TsdfParams
 from flockmap.registration.odometry import OdometryParams
@@ -313,6 +314,10 @@ class RgbdFusionConfig(_Strict):
         return self
 
 
+class OccupancyConfig(_fields_of(OccupancyParams, checked=True)):
+    """2-D occupancy grids of LiDAR maps (mapping/occupancy.py ``OccupancyParams``) and A* planning on them."""
+
+
 class RgbdConfig(_Strict):
     """The RGB-D path: ORB visual odometry, EKF with the IMU, ORB loops, TSDF."""
 
@@ -332,6 +337,7 @@ class FlockmapConfig(_Strict):
     map: MapConfig = Field(default_factory=MapConfig)
     backend: BackendConfig = Field(default_factory=BackendConfig)
     rgbd: RgbdConfig = Field(default_factory=RgbdConfig)
+    occupancy: OccupancyConfig = Field(default_factory=OccupancyConfig)
     evaluation: EvaluationConfig = Field(default_factory=EvaluationConfig)
     simulator: SimulatorConfig = Field(default_factory=SimulatorConfig)
 

@@ -75,6 +75,7 @@ backend:  # The LiDAR back end (mapping/backend.py ``BackendParams``): keyframes
   loop_cooldown: 3  # (>= 0) keyframes without new loop search after an accepted loop
   loop_retry_after: 5  # (>= 0) keyframes before a rejected candidate's neighbourhood is tried again
   rmse_floor: 0.03  # (> 0) m, the smallest residual sigma a loop's information is scaled by
+  loop_pso: true  # false: loop candidates are verified by ICP alone (no PSO->ICP)
   map_rebuild_distance: 0.2  # (> 0) m, rebuild the map when optimisation moved a keyframe this far (one map voxel)
   enabled: true  # keyframes, loop closure (ICP / PSO->ICP verified), gtsam pose graph
 rgbd:  # The RGB-D path: ORB visual odometry, EKF with the IMU, ORB loops, TSDF.
@@ -168,6 +169,19 @@ rgbd:  # The RGB-D path: ORB visual odometry, EKF with the IMU, ORB loops, TSDF.
     min_observations: 1  # (>= 1) A voxel is part of the extracted surface when at least this many frames observed it.
     keyframe_codec: compressed
     jpeg_quality: 95  # (>= 1, <= 100)
+occupancy:  # 2-D occupancy grids of LiDAR maps (mapping/occupancy.py ``OccupancyParams``) and A* planning on them.
+  resolution: 0.1  # (> 0) m, cell side
+  height_min: 0.2  # (>= 0) m above the local ground: map points from this height ...
+  height_max: 2.0  # (> 0) m ... to this one occupy their cell (the robot's height band)
+  min_points: 1  # (>= 1) map points in the band that make a cell occupied
+  ground_tile: 1.0  # (> 0) m, tiles of the local ground estimate
+  ground_quantile: 0.05  # (>= 0, <= 1) the ground of a tile: this quantile of its points' z
+  free_range: 30.0  # (> 0) m, rays clear cells up to this horizontal range from their source
+  azimuth_bins: 720  # (>= 1) rays are traced per azimuth bin (720: 0.5 degrees)
+  ray_spacing: 2.0  # (> 0) m, trajectory-only input: one ray source per this much travel
+  robot_radius: 0.3  # (>= 0) m, planning inflates obstacles by this plus one cell
+  unknown_blocked: true  # planning: unknown cells are obstacles (inflated like occupied ones)
+  margin: 2.0  # (>= 0) m of grid around the map's extent
 evaluation:  # ATE/RPE as evo computes them.
   max_time_diff: 0.01  # (>= 0) s, TUM association (evo's default)
   rpe_delta: 1  # (>= 1) frames

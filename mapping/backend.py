@@ -69,6 +69,7 @@ class BackendParams:
     loop_cooldown: NonNegativeInt = 3  # keyframes without new loop search after an accepted loop
     loop_retry_after: NonNegativeInt = 5  # keyframes before a rejected candidate's neighbourhood is tried again
     rmse_floor: Positive = 0.03  # m, the smallest residual sigma a loop's information is scaled by
+    loop_pso: bool = True  # false: loop candidates are verified by ICP alone (no PSO->ICP)
     map_rebuild_distance: Positive = 0.2  # m, rebuild the map when optimisation moved a keyframe this far (one map voxel)
 
 
@@ -157,8 +158,11 @@ class LoopClosingBackend(KeyframeGraph):
         if origin == "proximity":
             res = register("icp", source, target, self.registration, T_init=T_init)
             check = self._verify(source, target, res.T_target_source)
-        if check is None or not self._passes(check):
+        if (check is None or not self._passes(check)) and self.params.loop_pso:
             res = register("pso-icp", source, target, self.registration, T_init=T_init, seed=kf.key)
+            check = self._verify(source, target, res.T_target_source)
+        if res is None:  # a descriptor candidate without PSO: ICP from its yaw
+            res = register("icp", source, target, self.registration, T_init=T_init)
             check = self._verify(source, target, res.T_target_source)
         if res.converged and self._passes(check):  # refine at the stored resolution before use
             dense = self._submap(cand, dense=True)

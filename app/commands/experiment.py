@@ -9,7 +9,7 @@ from flockmap.commands.common import int_at_least, seed
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("experiment", help="reproduce the paper's experiments (fig3, adaptive-noise, imu-fusion) and fault experiments (faults)",
+    p = subparsers.add_parser("experiment", help="reproduce the paper's experiments (fig3, table1, adaptive-noise, imu-fusion) and fault experiments (faults)",
                               description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="experiment", required=True, metavar="NAME")
     f3 = sub.add_parser("fig3", help="Fig. 3: PSO registration of a displaced cloud and its MSE curve")
@@ -36,6 +36,26 @@ def add_parser(subparsers) -> None:
     fa.add_argument("--frames", type=int_at_least(2), default=None, help="stop after this many frames")
     fa.add_argument("--seed", type=seed, default=0)
     fa.set_defaults(func=run_faults_command, results_folder=True)
+    t1 = sub.add_parser("table1", help="Table I and Fig. 7: A* on occupancy grids of maps of the 50, 100 and 150 m worlds")
+    t1.add_argument("--out", type=Path, required=True, metavar="DIR")
+    t1.add_argument("--sizes", type=_sizes, default=(50, 100, 150), metavar="S,S,...", help="world sizes (default 50,100,150)")
+    t1.add_argument("--seed", type=seed, default=0, help="world and start/goal seed")
+    t1.add_argument("--pairs", type=int_at_least(1, 50), default=3, help="start/goal pairs per size")
+    t1.add_argument("--repeats", type=int_at_least(1, 100), default=5, help="timed repeats per query")
+    t1.add_argument("--frames", type=int_at_least(20), default=None, help="simulate only this many scans per world")
+    t1.add_argument("--config", type=Path, help="YAML merged over the defaults")
+    t1.add_argument("--no-progress", action="store_true", help="no progress bars")
+    t1.set_defaults(func=run_table1_command, results_folder=True)
+
+
+def _sizes(text: str) -> tuple[int, ...]:
+    try:
+        sizes = tuple(int(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a comma-separated list of sizes: {text!r}") from None
+    if not sizes or any(s not in (50, 100, 150) for s in sizes):
+        raise argparse.ArgumentTypeError(f"sizes must be among 50, 100, 150, got {text!r}")
+    return sizes
 
 
 def run_fig3_command(args: argparse.Namespace) -> int:
@@ -52,6 +72,30 @@ def run_fig3_command(args: argparse.Namespace) -> int:
           f"pose's by iteration 5 (paper: 98%), 99% of the way to its final value at iteration "
           f"{summary['converged_iteration']} (paper: ~10); final error {1000 * summary['final_translation_error_m']:.1f} mm, "
           f"{summary['final_rotation_error_deg']:.2f} deg; PSO {1000 * summary['runtime_s']:.0f} ms -> {args.out}")
+    return 0
+
+
+def run_table1_command(args: argparse.Namespace) -> int:
+    from flockmap.config import load_config
+    from flockmap.experiments.table1 import run_table1
+
+    cfg = load_config(args.config)
+    r = run_table1(args.out, cfg, sizes=args.sizes, seed=args.seed, pairs=args.pairs, repeats=args.repeats,
+                   max_frames=args.frames, progress=not args.no_progress)
+    paper = {v["stand_in"]: (k, v) for k, v in r["paper"]["systems"].items()}
+    for row in r["rows"]:
+        length = "n/a" if row["path_length_m"] is None else f"{row['path_length_m']:.2f} m"
+        t = "n/a" if row["planning_time_s"] is None else f"{row['planning_time_s']:.3f} s"
+        excess = "n/a" if row["length_excess_pct"] is None else f"{row['length_excess_pct']:+.2f}%"
+        line = (f"{row['size_m']:>3} m {row['system']:<20} path {length:>9}  planning {t:>7}  "
+                f"{'collision-free' if row['collision_free_in_world'] else 'COLLIDES/FAILS'} "
+                f"({row['colliding_cells'] if row['colliding_cells'] is not None else 'n/a'} cells)  excess {excess}")
+        if row["system"] in paper and row["size_m"] in r["paper"]["sizes"]:
+            name, v = paper[row["system"]]
+            k = r["paper"]["sizes"].index(row["size_m"])
+            line += f"  [paper {name}: {v['path_length_m'][k]:.2f} m, {v['planning_time_s'][k]:.3f} s]"
+        print(line)
+    print(f"table1 in {r['runtime_s']:.0f} s -> {args.out}")
     return 0
 
 

@@ -13,6 +13,7 @@ from flockmap.errors import DatasetError, EvaluationError
 from flockmap.evaluation.loops import loop_audit
 from flockmap.evaluation.metrics import EvalResult, evaluate
 from flockmap.io.atomic import atomic_write_json, finite_or_none
+from flockmap.export.occupancy import write_run_occupancy
 from flockmap.export.render import camera_up_vector, render_map, render_mesh
 from flockmap.io.trajectory import Trajectory, write_kitti, write_log, write_tum
 from flockmap.mapping.voxel_map import VoxelMap
@@ -87,6 +88,7 @@ def write_lidar_run(out_dir: str | Path, result: RunResult, cfg: FlockmapConfig,
         "reanchors": result.stats.reanchors,
         "constant_velocity_predictions": result.stats.constant_velocity_predictions,
     }
+    report["occupancy"] = write_run_occupancy(out_dir, result, cfg)
     if snapshot:
         render_map(result.voxel_map.points, out_dir / "snapshot.png", result.trajectory.positions, view="top")
         report["snapshot"] = str(out_dir / "snapshot.png")
