@@ -23,7 +23,8 @@ from flockmap.errors import FlockmapError
 
 EXIT_INTERNAL = 70  # sysexits' EX_SOFTWARE
 
-COMMANDS = ["simulate", "inspect", "run", "compare", "evaluate", "render", "register", "demo", "experiment", "bench", "tune"]
+COMMANDS = ["simulate", "inspect", "run", "compare", "evaluate", "render", "register", "demo", "experiment", "bench", "tune",
+            "occupancy"]
 
 
 def build_parser() -> argparse.ArgumentParser:

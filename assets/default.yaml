@@ -178,6 +178,7 @@ occupancy:  # 2-D occupancy grids of LiDAR maps (mapping/occupancy.py ``Occupanc
   ground_quantile: 0.05  # (>= 0, <= 1) the ground of a tile: this quantile of its points' z
   free_range: 30.0  # (> 0) m, rays clear cells up to this horizontal range from their source
   azimuth_bins: 720  # (>= 1) rays are traced per azimuth bin (720: 0.5 degrees)
+  point_radius: 0.15  # (>= 0) m, a point in the band stops the rays passing this close (points are a voxel apart)
   ray_spacing: 2.0  # (> 0) m, trajectory-only input: one ray source per this much travel
   robot_radius: 0.3  # (>= 0) m, planning inflates obstacles by this plus one cell
   unknown_blocked: true  # planning: unknown cells are obstacles (inflated like occupied ones)

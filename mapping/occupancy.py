@@ -6,7 +6,8 @@ A cell is
   ``height_max`` above the *local* ground (the robot's height band);
 * **free** when a sensor ray crossed it: from each ray source (a keyframe pose with its scan, or a
   trajectory pose with the map points around it) the cells are cleared, per azimuth bin, up to the
-  nearest return in the height band, or up to the farthest return when the bin holds none (a ray
+  nearest return in the height band (each return widened to a patch ``point_radius`` across, so
+  that the gaps between a wall's points let no ray through), or up to the farthest return when the bin holds none (a ray
   that reached the ground or a high wall passed over everything nearer at the robot's height);
   never beyond ``free_range``; one cell short of the hit;
 * **unknown** otherwise. Occupied wins over free.
@@ -56,6 +57,7 @@ class OccupancyParams:
     ground_quantile: Fraction = 0.05  # the ground of a tile: this quantile of its points' z
     free_range: Positive = 30.0  # m, rays clear cells up to this horizontal range from their source
     azimuth_bins: Count = 720  # rays are traced per azimuth bin (720: 0.5 degrees)
+    point_radius: NonNegative = 0.15  # m, a point in the band stops the rays passing this close (points are a voxel apart)
     ray_spacing: Positive = 2.0  # m, trajectory-only input: one ray source per this much travel
     robot_radius: NonNegative = 0.3  # m, planning inflates obstacles by this plus one cell
     unknown_blocked: bool = True  # planning: unknown cells are obstacles (inflated like occupied ones)
@@ -218,7 +220,16 @@ class OccupancyBuilder:
         farthest = np.zeros(n)
         np.maximum.at(farthest, b, rng)
         nearest = np.full(n, np.inf)
-        np.minimum.at(nearest, b[in_band], rng[in_band])
+        rb, bb = rng[in_band], b[in_band]
+        if p.point_radius > 0 and len(rb):
+            # each band point stands for a patch point_radius wide: it shadows every bin it covers
+            half = np.ceil(np.arctan2(p.point_radius, np.maximum(rb, p.point_radius)) * (n / (2 * np.pi))).astype(np.int64)
+            reps = 2 * half + 1
+            start = np.repeat(np.cumsum(reps) - reps, reps)
+            offset = np.arange(reps.sum()) - start - np.repeat(half, reps)
+            bb = (np.repeat(bb, reps) + offset) % n
+            rb = np.repeat(rb, reps)
+        np.minimum.at(nearest, bb, rb)
         reach = np.minimum(np.where(np.isfinite(nearest), nearest, farthest), p.free_range) - p.resolution
         clear = self._win_dist < reach[self._win_bin]
         # paste the window, clipped at the grid's edges

@@ -77,11 +77,20 @@ def anchored(poses: np.ndarray, T_world_first: np.ndarray) -> np.ndarray:
     return (T_world_first @ se3.inv(poses[0])) @ poses
 
 
-def start_goal_pairs(world, count: int, seed: int, clearance_m: float) -> list[tuple[np.ndarray, np.ndarray]]:
-    """``count`` seeded pairs of street intersections, each pair at least 60% of the largest
-    intersection distance apart, both ends at least ``clearance_m`` from every real obstacle."""
+def start_goal_pairs(world, driven_xy: np.ndarray, count: int, seed: int, clearance_m: float
+                     ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``count`` seeded start/goal pairs at least 60% of the largest candidate distance apart.
+    Candidates: the street intersections that the drive passed (within 3 m of ``driven_xy``, the
+    true positions), at least ``clearance_m`` from every real obstacle; when the drive passed fewer
+    than two (a short simulation), points of the driven path every 5 m."""
     pts = np.array([world.intersection(i, j) for i in range(len(world.grid_x)) for j in range(len(world.grid_y))])
-    pts = pts[world.clearance(pts) >= clearance_m]
+    near = np.min(np.linalg.norm(pts[:, None] - driven_xy[None, ::5], axis=2), axis=1) <= 3.0
+    pts = pts[near & (world.clearance(pts) >= clearance_m)]
+    if len(pts) < 2:
+        pts = driven_xy[spaced_positions(np.c_[driven_xy, np.zeros(len(driven_xy))], 5.0)]
+        pts = pts[world.clearance(pts) >= clearance_m]
+    if len(pts) < 2:
+        return []
     d = np.linalg.norm(pts[:, None] - pts[None], axis=2)
     i, j = np.nonzero(np.triu(d >= 0.6 * d.max(), 1))
     rng = np.random.default_rng([seed, PAIR_STREAM, int(world.size_m)])
@@ -156,7 +165,7 @@ def _row(size: int, system: str, pairs: list[dict], gt_pairs: list[dict] | None)
     if len(ok) < len(pairs) or not ok:
         row.update(path_length_m=None, planning_time_s=None, collision_free_in_world=False,
                    colliding_cells=None, length_excess_pct=None,
-                   failure="; ".join(p["reason"] for p in pairs if not p["planned"]))
+                   failure="; ".join(p["reason"] for p in pairs if not p["planned"]) or "no start/goal pair")
         return row
     row.update(path_length_m=float(np.mean([p["path_length_m"] for p in ok])),
                planning_time_s=float(np.median([p["planning_time_s"] for p in ok])),
@@ -211,7 +220,7 @@ def run_table1(out_dir: str | Path, cfg: FlockmapConfig, sizes=SIZES, seed: int 
         half = size / 2.0 + params.margin
         grids = build_maps(sim_dir, cfg, poses, params, (-half, -half, half, half), progress=progress)
         shutil.rmtree(sim_dir, ignore_errors=True)
-        pair_list = start_goal_pairs(world, pairs, seed, params.robot_radius + 1.0)
+        pair_list = start_goal_pairs(world, gt.positions[:, :2], pairs, seed, params.robot_radius + 1.0)
         size_dir = out_dir / f"{size}m"
         planned = {n: _plan_pairs(grids[n][1], params, pair_list, world, repeats) for n in SYSTEMS}
         for n in SYSTEMS:

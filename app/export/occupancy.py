@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flockmap.config import FlockmapConfig
+from flockmap.config import FlockmapConfig, dump_config
 from flockmap.mapping.occupancy import (
     OccupancyGrid, OccupancyParams, build_occupancy, trajectory_ray_sources, write_map_server,
 )
@@ -46,3 +46,28 @@ def write_run_occupancy(out_dir: str | Path, result, cfg: FlockmapConfig) -> dic
     params = occupancy_params(cfg)
     grid, rays = run_occupancy(result, params)
     return write_occupancy(out_dir, grid, params, rays)
+
+
+def write_map_occupancy(out_dir: str | Path, map_path: str | Path, trajectory_path: str | Path, cfg: FlockmapConfig,
+                        trajectory_format: str = "auto") -> dict:
+    """``flockmap occupancy``: the grid of any map file and its trajectory, without scans: the rays
+    go from the trajectory's poses (every ``occupancy.ray_spacing`` m) to the map's own points
+    within ``occupancy.free_range``. Writes the map_server files and ``occupancy.json``."""
+    from flockmap.errors import DatasetError
+    from flockmap.io.atomic import atomic_write_json
+    from flockmap.io.clouds import read_points
+    from flockmap.io.trajectory import read_trajectory
+
+    points, _ = read_points(map_path)
+    traj = read_trajectory(trajectory_path, trajectory_format)
+    if len(points) == 0:
+        raise DatasetError(f"{map_path}: the map holds no point")
+    params = occupancy_params(cfg)
+    sources = list(trajectory_ray_sources(points, traj.positions, params))
+    grid = build_occupancy(points, sources, params)
+    out_dir = Path(out_dir)
+    dump_config(cfg, out_dir / "config.yaml")
+    entry = write_occupancy(out_dir, grid, params, "trajectory to map points")
+    entry.update(map=str(map_path), trajectory=str(trajectory_path), ray_sources=len(sources))
+    atomic_write_json(out_dir / "occupancy.json", entry)
+    return entry
