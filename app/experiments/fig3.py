@@ -117,13 +117,18 @@ def plot_fig3(res: Fig3Result, path: Path) -> Path:
     fig = plt.figure(figsize=(15, 4.8), dpi=110)
     step = max(1, len(res.target) // 1500)
     for k, (title, clouds) in enumerate([
-        ("(a) initial: source (red), target (blue)", [(res.source, "red"), (res.target, "blue")]),
-        ("(b) after PSO: transformed source (green) on target", [(aligned, "green"), (res.target, "blue")]),
+        ("(a) initial: source (red), target (blue)",
+         [(res.source, dict(s=1.5, c="red")), (res.target, dict(s=1.5, c="blue"))]),
+        # the target as faint grey, the aligned source on top of it: the alignment shows as green
+        # points lying on the grey surface (mplot3d would otherwise sort the target over it)
+        ("(b) after PSO: transformed source (green) on target (grey)",
+         [(res.target, dict(s=10.0, c="0.6", alpha=0.35)), (aligned, dict(s=1.5, c="green"))]),
     ]):
         ax = fig.add_subplot(1, 3, k + 1, projection="3d")
-        for pts, color in clouds:
+        ax.computed_zorder = False  # draw in the order given, not by mean depth
+        for z, (pts, style) in enumerate(clouds):
             p = pts[::step]
-            ax.scatter(p[:, 0], p[:, 1], p[:, 2], s=1.5, c=color, depthshade=False)
+            ax.scatter(p[:, 0], p[:, 1], p[:, 2], depthshade=False, zorder=z + 1, linewidths=0, **style)
         ax.set_title(title, fontsize=10)
         ax.set_xlabel("X")
         ax.set_ylabel("Y")
