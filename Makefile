@@ -55,12 +55,13 @@ fuzz: install
 defaults: install
 	$(PY) -m flockmap.config assets/default.yaml
 
-# Heavy comparisons, not part of the test suite: the 100 m world (plain and repetitive), the real
+# Heavy comparisons, not part of the test suite: Table I (A* on the 50, 100, 150 m worlds' maps), the 100 m world (plain and repetitive), the real
 # KITTI scans, the simulated RGB-D room (with and without the IMU) and the real ICL-NUIM frames.
 DATA ?= ../shared/data
 ICL  := $(DATA)/icl_nuim_livingroom1_clean_micro
 bench: install
 	$(VENV)/bin/flockmap experiment fig3 --out results/bench/fig3
+	$(VENV)/bin/flockmap experiment table1 --out results/bench/table1 --no-progress
 	$(VENV)/bin/flockmap bench registration --trials 30 --out results/bench/registration
 	$(VENV)/bin/flockmap bench pose-graph --out results/bench/pose_graph
 	$(VENV)/bin/flockmap simulate --size 100 --seed 1 --out results/bench/sim100
