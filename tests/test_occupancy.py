@@ -121,3 +121,30 @@ def test_planner_refuses_blocked_and_unreachable_ends():
         plan_path(grid, (2.0, 5.0), (25.0, 5.0))
     # unknown cells are free to cross when the caller says so
     assert plan_path(grid, (15.0, 15.0), (20.55, 5.55), unknown_blocked=False).length_m > 0
+
+
+def test_occupancy_cli_builds_a_grid_from_a_map_and_a_trajectory(tmp_path, capsys):
+    from flockmap.cli import main
+    from flockmap.io.clouds import write_points_ply
+    from flockmap.io.trajectory import Trajectory, write_tum
+
+    rng = np.random.default_rng(3)
+    ground, wall, _ = _wall_scene(rng)
+    write_points_ply(tmp_path / "map.ply", np.concatenate([ground, wall]))
+    positions = np.c_[np.linspace(-8, 3, 12), np.zeros(12), np.full(12, 2.3)]
+    poses = np.tile(np.eye(4), (12, 1, 1))
+    poses[:, :3, 3] = positions
+    write_tum(tmp_path / "traj.txt", Trajectory(poses, np.arange(12) * 0.5))
+    out = tmp_path / "occ"
+    assert main(["occupancy", str(tmp_path / "map.ply"), "--trajectory", str(tmp_path / "traj.txt"), "--out", str(out)]) == 0
+    assert "ray sources" in capsys.readouterr().out
+    grid = read_map_server(out / "occupancy.yaml")
+    wall_cells = grid.cell_of(np.c_[np.full(41, 5.0), np.linspace(-4, 4, 41)])
+    assert (grid.cells[wall_cells[:, 0], wall_cells[:, 1]] == OCCUPIED).mean() > 0.95
+    assert (out / "occupancy.png").is_file() and (out / "occupancy.json").is_file() and (out / "config.yaml").is_file()
+    # a missing trajectory is one line and exit 1, and nothing is left behind
+    assert main(["occupancy", str(tmp_path / "map.ply"), "--trajectory", str(tmp_path / "nope.txt"),
+                 "--out", str(tmp_path / "occ2")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "nope.txt" in err[0]
+    assert not (tmp_path / "occ2").exists()

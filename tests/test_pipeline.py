@@ -120,6 +120,13 @@ def test_cli_run_writes_every_output(sim_dir, tmp_path, capsys):
     assert report["frames"] == FRAMES and report["fps"] > 0
     assert report["map"]["points"] > 10_000 and report["ate"]["rmse"] < 0.05
     assert set(report["rpe"]) == {"trans_rmse", "rot_rmse_deg", "delta"}
+    # the occupancy grid of the map, in map_server's convention, as the report says
+    from flockmap.mapping.occupancy import read_map_server
+
+    grid = read_map_server(out / "occupancy.yaml")
+    assert report["occupancy"]["rays_from"] == "keyframe scans" and (out / "occupancy.png").is_file()
+    assert grid.counts() == {k: report["occupancy"][k] for k in ("occupied", "free", "unknown")}
+    assert report["occupancy"]["free"] > 10 * report["occupancy"]["occupied"] > 0
     # the resolved config loads back as it is
     assert load_config(out / "config.yaml") == load_config()
     # the written trajectory evaluates to the same ATE through the evaluate command
