@@ -182,6 +182,7 @@ occupancy:  # 2-D occupancy grids of LiDAR maps (mapping/occupancy.py ``Occupanc
   ray_spacing: 2.0  # (> 0) m, trajectory-only input: one ray source per this much travel
   robot_radius: 0.3  # (>= 0) m, planning inflates obstacles by this plus one cell
   unknown_blocked: true  # planning: unknown cells are obstacles (inflated like occupied ones)
+  goal_tolerance: 1.0  # (>= 0) m, experiment table1: a blocked start or goal moves to the nearest free cell within this
   margin: 2.0  # (>= 0) m of grid around the map's extent
 evaluation:  # ATE/RPE as evo computes them.
   max_time_diff: 0.01  # (>= 0) s, TUM association (evo's default)

@@ -61,6 +61,7 @@ class OccupancyParams:
     ray_spacing: Positive = 2.0  # m, trajectory-only input: one ray source per this much travel
     robot_radius: NonNegative = 0.3  # m, planning inflates obstacles by this plus one cell
     unknown_blocked: bool = True  # planning: unknown cells are obstacles (inflated like occupied ones)
+    goal_tolerance: NonNegative = 1.0  # m, experiment table1: a blocked start or goal moves to the nearest free cell within this
     margin: NonNegative = 2.0  # m of grid around the map's extent
 
     def __post_init__(self):

@@ -32,6 +32,8 @@ class PlannedPath:
     astar_length_m: float  # of the raw 8-connected path (diagonal steps sqrt(2) cells)
     time_s: float  # A* and shortcutting
     astar_time_s: float  # A* alone
+    start_snap_m: float = 0.0  # how far a blocked start was moved to the nearest free cell (0: not moved)
+    goal_snap_m: float = 0.0
 
 
 def _line_free(blocked: np.ndarray, a: np.ndarray, b: np.ndarray) -> bool:
@@ -69,29 +71,45 @@ def shortcut(blocked: np.ndarray, cells: np.ndarray) -> np.ndarray:
     return np.array(out, dtype=np.int64)
 
 
-def _cell(grid: OccupancyGrid, blocked: np.ndarray, xy, what: str) -> tuple[int, int]:
+def _cell(grid: OccupancyGrid, blocked: np.ndarray, xy, what: str, snap_m: float = 0.0) -> tuple[int, int]:
+    """The (row, col) of ``xy``; a blocked one moves to the nearest free cell within ``snap_m``."""
     rc = grid.cell_of(xy)
     if not grid.inside(rc)[0]:
         raise PlanningError(f"{what} ({xy[0]:.2f}, {xy[1]:.2f}) lies outside the grid")
     r, c = int(rc[0, 0]), int(rc[0, 1])
-    if blocked[r, c]:
-        kind = {100: "occupied", -1: "unknown", 0: "free"}[int(grid.cells[r, c])]
-        extra = "" if kind != "free" else ", within the robot's radius of an obstacle"
-        raise PlanningError(f"{what} ({xy[0]:.2f}, {xy[1]:.2f}) lies in a blocked cell ({kind}{extra})")
-    return r, c
+    if not blocked[r, c]:
+        return r, c
+    if snap_m > 0:
+        k = int(np.ceil(snap_m / grid.resolution))
+        r0, c0 = max(r - k, 0), max(c - k, 0)
+        free = np.argwhere(~blocked[r0:r + k + 1, c0:c + k + 1]) + (r0, c0)
+        if len(free):
+            d = np.hypot(free[:, 0] - r, free[:, 1] - c) * grid.resolution
+            best = int(np.argmin(d))
+            if d[best] <= snap_m:
+                return int(free[best, 0]), int(free[best, 1])
+    kind = {100: "occupied", -1: "unknown", 0: "free"}[int(grid.cells[r, c])]
+    extra = "" if kind != "free" else ", within the robot's radius of an obstacle"
+    near = f" and no free cell within {snap_m:g} m" if snap_m > 0 else ""
+    raise PlanningError(f"{what} ({xy[0]:.2f}, {xy[1]:.2f}) lies in a blocked cell ({kind}{extra}){near}")
 
 
 def plan_path(grid: OccupancyGrid, start_xy, goal_xy, robot_radius: float = 0.3, unknown_blocked: bool = True,
-              blocked: np.ndarray | None = None) -> PlannedPath:
+              blocked: np.ndarray | None = None, snap_m: float = 0.0) -> PlannedPath:
     """The shortest path from ``start_xy`` to ``goal_xy`` (world metres) among cells that are not
     ``blocked`` (default: ``grid.blocked(robot_radius, unknown_blocked)``; pass it to plan many
-    queries on one grid). Raises :class:`PlanningError` when there is none."""
+    queries on one grid). Raises :class:`PlanningError` when there is none.
+
+    ``snap_m`` > 0: a start or goal in a blocked cell moves to the nearest free cell within that
+    distance (a planner's goal tolerance); the straight step to it is part of the path and its
+    length, and ``start_snap_m``/``goal_snap_m`` say how far it was."""
     import pyastar2d
 
     if blocked is None:
         blocked = grid.blocked(robot_radius, unknown_blocked)
-    start = _cell(grid, blocked, np.asarray(start_xy, dtype=np.float64), "start")
-    goal = _cell(grid, blocked, np.asarray(goal_xy, dtype=np.float64), "goal")
+    start_xy, goal_xy = np.asarray(start_xy, dtype=np.float64), np.asarray(goal_xy, dtype=np.float64)
+    start = _cell(grid, blocked, start_xy, "start", snap_m)
+    goal = _cell(grid, blocked, goal_xy, "goal", snap_m)
     weights = np.where(blocked, np.inf, 1.0).astype(np.float32)
     t0 = time.perf_counter()
     cells = pyastar2d.astar_path(weights, start, goal, allow_diagonal=True)
@@ -102,10 +120,17 @@ def plan_path(grid: OccupancyGrid, start_xy, goal_xy, robot_radius: float = 0.3,
     keep = shortcut(blocked, cells)
     t2 = time.perf_counter()
     res = grid.resolution
-    taut = cells[keep].astype(np.float64)
-    length = float(np.linalg.norm(np.diff(taut, axis=0), axis=1).sum() * res)
-    raw = float(np.linalg.norm(np.diff(cells, axis=0), axis=1).sum() * res)
-    return PlannedPath(grid.center_of(cells[keep]), cells, length, raw, t2 - t0, t1 - t0)
+    xy = grid.center_of(cells[keep])
+    snaps = [0.0, 0.0]
+    if start != tuple(grid.cell_of(start_xy)[0]):
+        snaps[0] = float(np.linalg.norm(xy[0] - start_xy))
+        xy = np.vstack([start_xy, xy])
+    if goal != tuple(grid.cell_of(goal_xy)[0]):
+        snaps[1] = float(np.linalg.norm(xy[-1] - goal_xy))
+        xy = np.vstack([xy, goal_xy])
+    length = float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum())
+    raw = float(np.linalg.norm(np.diff(cells, axis=0), axis=1).sum() * res) + sum(snaps)
+    return PlannedPath(xy, cells, length, raw, t2 - t0, t1 - t0, *snaps)
 
 
 def sample_path(xy: np.ndarray, step: float) -> np.ndarray:

@@ -148,3 +148,15 @@ def test_occupancy_cli_builds_a_grid_from_a_map_and_a_trajectory(tmp_path, capsy
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "nope.txt" in err[0]
     assert not (tmp_path / "occ2").exists()
+
+
+def test_a_blocked_start_snaps_to_the_nearest_free_cell_within_the_tolerance():
+    grid = _open_grid()
+    grid.cells[:, 100] = OCCUPIED  # the wall's cell centres at x = 10.05
+    # 0.25 m from the wall: inside the inflation (0.3 m + one cell); free cells begin at x = 10.45
+    path = plan_path(grid, (10.3, 5.05), (25.05, 5.05), robot_radius=0.3, snap_m=0.5)
+    assert path.start_snap_m == pytest.approx(0.15, abs=0.06) and path.goal_snap_m == 0.0
+    np.testing.assert_allclose(path.xy[0], [10.3, 5.05])  # the step to the free cell is part of the path
+    assert path.length_m == pytest.approx(25.05 - 10.3, abs=0.06)
+    with pytest.raises(PlanningError, match="no free cell within 0.05 m"):
+        plan_path(grid, (10.3, 5.05), (25.05, 5.05), robot_radius=0.3, snap_m=0.05)

@@ -140,7 +140,7 @@ def _plan_pairs(grid: OccupancyGrid, params: OccupancyParams, pairs, world, repe
     for start, goal in pairs:
         entry = {"start_xy": start.tolist(), "goal_xy": goal.tolist()}
         try:
-            runs = [plan_path(grid, start, goal, blocked=blocked) for _ in range(repeats)]
+            runs = [plan_path(grid, start, goal, blocked=blocked, snap_m=params.goal_tolerance) for _ in range(repeats)]
         except PlanningError as exc:
             entry.update(planned=False, reason=str(exc))
             out.append(entry)
@@ -154,6 +154,7 @@ def _plan_pairs(grid: OccupancyGrid, params: OccupancyParams, pairs, world, repe
                      planning_time_s=float(np.median([r.time_s for r in runs])),
                      astar_time_s=float(np.median([r.astar_time_s for r in runs])),
                      min_clearance_m=float(clear.min()), colliding_cells=int(len(cells)),
+                     start_snap_m=path.start_snap_m, goal_snap_m=path.goal_snap_m,
                      collision_free_in_world=bool(len(cells) == 0), path_xy=path.xy.tolist())
         out.append(entry)
     return out
@@ -265,7 +266,6 @@ def _f(x, spec: str) -> str:
 def table1_markdown(result: dict) -> str:
     paper = result["paper"]["systems"]
     by_stand_in = {v["stand_in"]: (k, v) for k, v in paper.items()}
-    sizes = result["sizes"]
     lines = [
         "# Table I: A* path planning on the maps (ours beside the paper's)",
         "",
@@ -279,7 +279,6 @@ def table1_markdown(result: dict) -> str:
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in result["rows"]:
-        k = sizes.index(r["size_m"]) if r["size_m"] in sizes else None
         ps = by_stand_in.get(r["system"])
         pidx = result["paper"]["sizes"].index(r["size_m"]) if ps and r["size_m"] in result["paper"]["sizes"] else None
         pname, plen, ptime = ("", "", "") if ps is None or pidx is None else (
@@ -288,7 +287,6 @@ def table1_markdown(result: dict) -> str:
         lines.append(f"| {r['size_m']} m | {r['system']} | {_f(r['path_length_m'], '.2f')} | {_f(r['planning_time_s'], '.3f')} "
                      f"| {cf} | {_f(r['colliding_cells'], 'd')} | {_f(r['length_excess_pct'], '+.2f')} | {_f(r.get('ate_m'), '.3f')} "
                      f"| {pname} | {plen} | {ptime} |")
-        del k
     lines += ["", "Stand-ins: flockmap-no-ekf-pso (no IMU fusion, no PSO loop verification) for the paper's plain "
               "ORB-SLAM2; kiss-icp (LiDAR only) for PV-LIO; flockmap for the paper's improved system. The paper's "
               "lengths come from its own worlds and start/goal pairs, so only our rows compare with each other.",
