@@ -318,9 +318,12 @@ def plot_fig7(result: dict, path: str | Path) -> Path:
                     v = rows.get((z, name), {}).get(key)
                 else:
                     v = paper["systems"][name][key][paper["sizes"].index(z)] if z in paper["sizes"] else None
+                x = k + (b - (len(bars) - 1) / 2) * width
                 if v is not None:
-                    xs.append(k + (b - (len(bars) - 1) / 2) * width)
+                    xs.append(x)
                     vals.append(v)
+                elif src == "ours" and (z, name) in rows:  # the row ran but found no path
+                    ax.text(x, 0, " no path", rotation=90, ha="center", va="bottom", fontsize=7, color=colors.get(name))
             label = name if src == "ours" else f"paper: {name}"
             ax.bar(xs, vals, width, color=colors.get(name), label=label, hatch="//" if src == "paper" else None,
                    edgecolor="k" if src == "paper" else None, linewidth=0.5)
