@@ -55,8 +55,9 @@ fuzz: install
 defaults: install
 	$(PY) -m flockmap.config assets/default.yaml
 
-# Heavy comparisons, not part of the test suite: the 100 m world (plain and repetitive), deskewing on
-# the motion-distorted 100 and 150 m worlds, the real EuRoC IMU fused with noisy poses, the real
+# Heavy comparisons, not part of the test suite: Table I (A* on the 50, 100, 150 m worlds' maps), the
+# 100 m world (plain and repetitive), deskewing on the motion-distorted 100 and 150 m worlds, the
+# real EuRoC IMU fused with noisy poses, the real
 # KITTI scans, the simulated RGB-D room (with and without the IMU) and the real ICL-NUIM frames.
 DATA ?= ../shared/data
 ICL  := $(DATA)/icl_nuim_livingroom1_clean_micro
@@ -64,6 +65,7 @@ ICL  := $(DATA)/icl_nuim_livingroom1_clean_micro
 BASELINES ?= $(shell $(PY) -c "from flockmap.baselines import installed_baselines as i; print(','.join(i()))")
 bench: install
 	$(VENV)/bin/flockmap experiment fig3 --out results/bench/fig3
+	$(VENV)/bin/flockmap experiment table1 --out results/bench/table1 --no-progress
 	$(VENV)/bin/flockmap bench registration --trials 30 --out results/bench/registration
 	$(VENV)/bin/flockmap bench registration --indoor --trials 8 --out results/bench/registration_indoor
 	$(VENV)/bin/flockmap bench pose-graph --out results/bench/pose_graph

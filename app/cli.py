@@ -24,7 +24,7 @@ from flockmap.errors import FlockmapError
 EXIT_INTERNAL = 70  # sysexits' EX_SOFTWARE
 
 COMMANDS = ["simulate", "inspect", "run", "compare", "evaluate", "render", "register", "demo", "experiment", "bench", "tune",
-            "export-bag", "sweep"]
+            "export-bag", "sweep", "occupancy"]
 
 
 def build_parser() -> argparse.ArgumentParser:
