@@ -56,6 +56,8 @@ class RegistrationParams:
     voxel: float = 0.0  # metres: the data's resolution, the finest ICP level (0: the global stage's voxel only)
     overlap_trim: float = 1.0  # the swarm scores this fraction of its best-fitting source points (partial overlap)
     fine_candidates: int = 4  # coarse ICP answers (distinct poses) refined to ``voxel`` and ranked there
+    translation_votes: bool = False  # start each screened rotation at the translation its FPFH matches vote for
+    icp_narrow_too: bool = False  # refine each swarm answer without the wide first pass too (it can slide off a partial overlap)
 
 
 AUTO_VOXEL_BOUNDS = (1.0 / 300, 1.0 / 50)  # the automatic voxel, as fractions of the target's diagonal
@@ -74,7 +76,8 @@ def sensor_params(source: np.ndarray, target: np.ndarray, voxel: float | None = 
     """
     v = auto_voxel(source, target) if voxel is None else float(voxel)
     return replace(params, voxel=v, overlap_trim=0.5, icp_candidates=max(params.icp_candidates, 12),
-                   fine_candidates=max(params.fine_candidates, 6))
+                   fine_candidates=max(params.fine_candidates, 6), translation_votes=True,
+                   icp_narrow_too=True)
 
 
 def point_spacing(points: np.ndarray) -> float:
@@ -169,8 +172,14 @@ def _result(src: _Prepared, tgt: _Prepared, res, params: RegistrationParams, **e
 
 
 def pso_search(source: np.ndarray, target: np.ndarray, params: RegistrationParams, seed: int,
-               T_init: np.ndarray | None = None, offset: np.ndarray | None = None):
-    """The swarm search alone: returns (objective, SwarmResult)."""
+               T_init: np.ndarray | None = None, offset: np.ndarray | None = None,
+               matches: tuple[np.ndarray, np.ndarray] | None = None):
+    """The swarm search alone: returns (objective, SwarmResult).
+
+    ``matches`` (source points, target points), FPFH correspondences: each screened starting
+    rotation then starts at the translation they vote for (:func:`vote_translations`) instead
+    of the centroid-aligned one.
+    """
     diag = diagonal(target)
     rng = np.random.default_rng(seed)
     n = min(params.source_samples, len(source))
@@ -187,30 +196,86 @@ def pso_search(source: np.ndarray, target: np.ndarray, params: RegistrationParam
         rv = se3.so3_log(T_init[:3, :3])
         dt = T_init[:3, 3] - (pivot + objective.offset - T_init[:3, :3] @ pivot)
         init = np.r_[rv, dt][None]
-    sampler = _uniform_rotations(half, objective, params.init_oversample) if params.rotation_bound >= np.pi else None
+    sampler = (_uniform_rotations(half, objective, params.init_oversample, matches, params.icp_voxel * diag)
+               if params.rotation_bound >= np.pi else None)
     result = minimize(objective, -half, half, swarm, seed=rng, init=init, sampler=sampler)
     return objective, result
 
 
-def _uniform_rotations(half: np.ndarray, objective: RigidObjective, oversample: int):
+def _uniform_rotations(half: np.ndarray, objective: RigidObjective, oversample: int,
+                       matches: tuple[np.ndarray, np.ndarray] | None = None, bin_size: float = 0.0):
     """Start positions: the best of ``oversample`` x P rotations drawn uniformly on SO(3).
 
     A uniform box over rotation vectors over-samples large angles, and a swarm started at P
     random rotations falls into one of the shape's symmetric local minima more often than not;
     scoring a larger uniform draw once (one batched evaluation) and keeping the best P starts
-    the swarm in the right basins. Translations start at the centroid-aligned pose, jittered.
+    the swarm in the right basins. Translations start at the centroid-aligned pose, jittered, or
+    (``matches``) at the translation the FPFH correspondences vote for under each rotation: with
+    partial overlap the two clouds' centroids do not coincide at the true pose.
     """
     screen = replace(objective, source=objective.source[:SCREEN_POINTS])  # a random subset already
 
     def sample(rng: np.random.Generator, n: int) -> np.ndarray:
         m = n * max(1, oversample)
         rv = se3.random_rotvecs(rng, m)
-        x = np.c_[rv, rng.uniform(-0.25 * half[3:], 0.25 * half[3:], size=(m, 3))]
+        dt = rng.uniform(-0.25 * half[3:], 0.25 * half[3:], size=(m, 3))
+        if matches is not None:
+            R = se3.so3_exp_batch(rv)
+            t = vote_translations(R, matches[0], matches[1], bin_size)
+            base = objective.pivot + objective.offset - R @ objective.pivot  # the translation at dt = 0
+            dt = np.clip(t - base + 0.1 * dt, -half[3:], half[3:])
+        x = np.c_[rv, dt]
         if m == n:
             return x
         return x[np.argsort(screen(x))[:n]]
 
     return sample
+
+
+def vote_translations(R: np.ndarray, p: np.ndarray, q: np.ndarray, bin_size: float, chunk: int = 256) -> np.ndarray:
+    """(M, 3) translations: for each rotation ``R[i]``, the densest cluster of ``q - R[i] @ p``.
+
+    ``p``, ``q`` (K, 3) are matched points (FPFH correspondences, most of them wrong). Under the
+    right rotation the right matches all vote for the same translation, the wrong ones scatter: a
+    Hough vote on a grid of ``bin_size`` cells (a histogram per rotation, by sorting cell keys),
+    the winner refined to the mean of the votes within one cell of it.
+    """
+    out = np.empty((len(R), 3))
+    for a in range(0, len(R), chunk):
+        t = q[None] - np.einsum("mij,kj->mki", R[a:a + chunk], p)  # (m, K, 3)
+        cell = np.floor(t / bin_size).astype(np.int64)
+        cell -= cell.min(axis=1, keepdims=True)
+        span = cell.max(axis=(0, 1)) + 1
+        key = np.sort((cell[..., 0] * span[1] + cell[..., 1]) * span[2] + cell[..., 2], axis=1)
+        m, K = key.shape
+        # run lengths of equal keys along each sorted row: the longest run is the mode
+        new = np.ones((m, K), dtype=bool)
+        new[:, 1:] = key[:, 1:] != key[:, :-1]
+        start = np.maximum.accumulate(np.where(new, np.arange(K)[None], 0), axis=1)
+        run = np.arange(K)[None] - start + 1
+        mode = key[np.arange(m), np.argmax(run, axis=1)]
+        # the mean of the votes in the mode cell, then of those within one cell of that
+        hit = ((cell[..., 0] * span[1] + cell[..., 1]) * span[2] + cell[..., 2]) == mode[:, None]
+        ti = (t * hit[..., None]).sum(axis=1) / hit.sum(axis=1)[:, None]
+        near = np.linalg.norm(t - ti[:, None], axis=2) < bin_size
+        out[a:a + chunk] = (t * near[..., None]).sum(axis=1) / np.maximum(near.sum(axis=1), 1)[:, None]
+    return out
+
+
+def feature_matches(src: "_Prepared", tgt: "_Prepared", mutual: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """(source points, target points) matched by their FPFH features' nearest neighbours (mutual ones)."""
+    from scipy.spatial import cKDTree
+
+    f_src = np.asarray(src.fpfh().data).T
+    f_tgt = np.asarray(tgt.fpfh().data).T
+    _, j = cKDTree(f_tgt).query(f_src)
+    i = np.arange(len(f_src))
+    if mutual:
+        _, back = cKDTree(f_src).query(f_tgt)
+        keep = back[j] == i
+        if keep.sum() >= 30:
+            i, j = i[keep], j[keep]
+    return np.asarray(src.cloud.points)[i], np.asarray(tgt.cloud.points)[j]
 
 
 def _distinct_candidates(objective: RigidObjective, result, k: int, min_angle_deg: float = 20.0,
@@ -260,7 +325,9 @@ def register(method: str, source: np.ndarray, target: np.ndarray, params: Regist
         # The swarm scores points drawn from the voxel-downsampled source: an even spread over
         # the structure, not the sensor's density (a LiDAR scan is mostly nearby ground).
         src, tgt = clouds.at(voxel, target_normals=method == "pso-icp")
-        objective, result = pso_search(np.asarray(src.cloud.points), np.asarray(tgt.cloud.points), params, seed, T_init)
+        matches = feature_matches(*clouds.at(voxel, source_normals=True)) if params.translation_votes else None
+        objective, result = pso_search(np.asarray(src.cloud.points), np.asarray(tgt.cloud.points), params, seed, T_init,
+                                       matches=matches)
         if method == "pso":
             T = objective.transform(result.x)
             overlap = _overlap(objective, result.x)
@@ -273,14 +340,15 @@ def register(method: str, source: np.ndarray, target: np.ndarray, params: Regist
         for attempt in range(1 + params.unsure_restarts):
             if attempt:  # no candidate was clearly right: a fresh swarm, a fresh screen
                 objective, result = pso_search(np.asarray(src.cloud.points), np.asarray(tgt.cloud.points), params,
-                                               seed + 7919 * attempt, T_init)
+                                               seed + 7919 * attempt, T_init, matches=matches)
                 history += result.history
                 iterations += result.iterations
             for T in _distinct_candidates(objective, result, params.icp_candidates):
-                r = _icp(src, tgt, T, params, coarse_first=True)
-                coarse.append(r)
-                if best is None or (r.fitness, -r.inlier_rmse) > (best.fitness, -best.inlier_rmse):
-                    best = r
+                for wide in (True, False) if params.icp_narrow_too else (True,):
+                    r = _icp(src, tgt, T, params, coarse_first=wide)
+                    coarse.append(r)
+                    if best is None or (r.fitness, -r.inlier_rmse) > (best.fitness, -best.inlier_rmse):
+                        best = r
                 if best.fitness >= params.icp_accept_fitness:  # clearly right: skip the other candidates
                     break
             if best.fitness >= params.icp_accept_fitness:
