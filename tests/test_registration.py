@@ -459,16 +459,18 @@ def test_cli_register_records_the_voxel(tmp_path, capsys, tiny_pair):
     assert "voxel 0.004 m" in capsys.readouterr().out
 
 
-def test_pso_icp_recovers_a_real_partial_overlap_fragment_pair(shared_data):
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_pso_icp_recovers_a_real_partial_overlap_fragment_pair(shared_data, seed):
     """A real indoor fragment (every second point of Redwood's cloud_bin_0) cut into two parts that
     share 57% of each, the source turned by 120 deg about a random axis and shifted (the indoor
-    benchmark's pair and trial, seed 2): pso-icp with the automatic voxel lands within 5 deg and
-    10 cm of the exact ground truth (measured 0.27 deg, 1.2 cm)."""
+    benchmark's pair and trial): pso-icp with the automatic voxel lands within 5 deg and 10 cm of
+    the exact ground truth (measured 0.10-0.27 deg, 0.4-1.3 cm for seeds 0-3; before the
+    translation vote seed 2 passed, others did not)."""
     from flockmap.bench.indoor_registration import IndoorPair, crop_pair, make_trial
     from flockmap.registration.registrars import sensor_params
 
     frag = read_points(require(shared_data / FRAGMENT))[0][::2]
-    rng = np.random.default_rng(2)
+    rng = np.random.default_rng(seed)
     src, tgt = crop_pair(frag, rng)
     source, T = make_trial(IndoorPair("crop", src, tgt, np.eye(4), ""), 120.0, rng)
     params = sensor_params(source, tgt)
@@ -476,3 +478,21 @@ def test_pso_icp_recovers_a_real_partial_overlap_fragment_pair(shared_data):
     res = register("pso-icp", source, tgt, params, seed=0)
     trans, rot_deg = se3.pose_error(T, res.T_target_source)
     assert res.converged and rot_deg < 5.0 and trans < 0.10, (rot_deg, trans)
+
+
+def test_translation_vote_finds_the_translation_among_wrong_matches():
+    """Under the right rotation the right matches vote for one translation; 80% wrong matches
+    scatter. The vote recovers it (to the right matches' noise), the centroids do not."""
+    from flockmap.registration.registrars import vote_translations
+
+    rng = np.random.default_rng(0)
+    p = rng.uniform(-1.0, 1.0, size=(400, 3))
+    R = se3.so3_exp(np.array([0.3, -1.2, 0.8]))
+    t = np.array([0.7, -0.4, 1.1])
+    q = p @ R.T + t + rng.normal(0.0, 0.005, p.shape)
+    wrong = rng.random(len(p)) < 0.8
+    q[wrong] = rng.uniform(-2.0, 2.0, size=(wrong.sum(), 3))
+    R_other = se3.so3_exp(np.array([2.0, 0.1, -0.5]))
+    votes = vote_translations(np.stack([R, R_other]), p, q, 0.05)
+    assert np.linalg.norm(votes[0] - t) < 0.01
+    assert np.linalg.norm((q.mean(axis=0) - R @ p.mean(axis=0)) - t) > 0.2  # the centroid guess is off
