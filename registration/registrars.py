@@ -11,6 +11,11 @@ Two scales. The global stage (the swarm's sampling, FPFH features, the first ICP
 ``voxel`` (metres; ``auto_voxel`` picks it from the point spacing) the answer is refined
 coarse-to-fine, halving the voxel down to ``voxel`` (point-to-plane ICP at each level), and the
 swarm's candidates are ranked at that fine scale, not at the coarse one.
+
+Partial overlap (``sensor_params``): the swarm's starting translations come from the data, not
+from the centroids: for each screened rotation R, the densest cluster of ``q - R p`` over the
+FPFH matches (p, q) (:func:`vote_translations`, a Hough vote). The swarm then optimises the whole
+pose; the features only seed where its particles start.
 """
 
 from __future__ import annotations
@@ -73,6 +78,14 @@ def sensor_params(source: np.ndarray, target: np.ndarray, voxel: float | None = 
     scale). On a real indoor fragment cut in two parts sharing 57% of each, turned by 120 and
     170 deg (16 seeded trials, under load), pso-icp succeeded 12/16 with this, 9/16 with the
     fine voxel alone and 8/16 with more candidates but no trimming.
+
+    Partial overlap also moves the answer away from the centroid-aligned pose the swarm starts
+    around (about 0.5 m on those pairs), so each screened starting rotation starts at the
+    translation its FPFH matches vote for (``translation_votes``; the swarm still optimises all
+    six coordinates), and each swarm answer is refined by ICP with and without the wide first
+    pass (``icp_narrow_too``: the wide pass slid a true pose 34 deg off on a 57% overlap). On the
+    two cropped Redwood pairs, 60-170 deg, 4 trials each (40 runs, under load): both 40/40, the
+    vote alone 20/40, the narrow ICP alone 19/40, neither (before) about 24/40.
     """
     v = auto_voxel(source, target) if voxel is None else float(voxel)
     return replace(params, voxel=v, overlap_trim=0.5, icp_candidates=max(params.icp_candidates, 12),

@@ -20,7 +20,9 @@ ground truth (or reference). Every method runs on the same trials, in two settin
 the global stage's voxel alone (1/50 of the diagonal, how ``register`` worked before the
 coarse-to-fine refinement), and ``after``, ``sensor_params``: the automatic fine voxel (the point
 spacing) with the coarse-to-fine refinement, pso-icp's swarm scoring the best-fitting half of
-its points and its candidates ranked at the fine scale (what ``flockmap register`` now does). Times include each method's preprocessing.
+its points, starting each screened rotation at the translation its FPFH matches vote for, and
+its candidates refined by narrow and wide ICP and ranked at the fine scale (what ``flockmap
+register`` now does). Times include each method's preprocessing.
 """
 
 from __future__ import annotations
