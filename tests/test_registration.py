@@ -464,8 +464,8 @@ def test_pso_icp_recovers_a_real_partial_overlap_fragment_pair(shared_data, seed
     """A real indoor fragment (every second point of Redwood's cloud_bin_0) cut into two parts that
     share 57% of each, the source turned by 120 deg about a random axis and shifted (the indoor
     benchmark's pair and trial): pso-icp with the automatic voxel lands within 5 deg and 10 cm of
-    the exact ground truth (measured 0.10-0.27 deg, 0.4-1.3 cm for seeds 0-3; before the
-    translation vote seed 2 passed, others did not)."""
+    the exact ground truth (measured 0.10-0.27 deg, 0.4-1.3 cm for seeds 0-3; without the voted
+    translations and the narrow ICP seed 3 ended 23 deg, 62 cm off)."""
     from flockmap.bench.indoor_registration import IndoorPair, crop_pair, make_trial
     from flockmap.registration.registrars import sensor_params
 
