@@ -67,6 +67,13 @@ map:  # The exported voxel map (LiDAR).
     margin_frac: 0.0025  # (>= 0) ... plus this fraction of its range
     min_range: 1.0  # (>= 0) m, nearer map points are not judged (the vehicle)
     max_range: 40.0  # (> 0) m, farther map points are not judged (a pixel spans too much there)
+    ground_test: true  # also remove low points standing on ground that a keyframe saw bare (ERASOR-style bins)
+    bin_range_m: 1.0  # (> 0) m, radial size of the ground test's polar bins (sensor frame, horizontal)
+    bin_azimuth_deg: 2.0  # (> 0) deg, angular size of the bins
+    bin_min_points: 3  # (>= 1) returns a bin needs before it says anything
+    flat_height_m: 0.15  # (> 0) m, a bin whose returns span at most this height saw bare ground
+    ground_margin_m: 0.1  # (>= 0) m, map points this far above such a bin's highest return are removed ...
+    low_height_m: 0.6  # (> 0) m, ... up to this height above its lowest (higher ones: the range test's job)
 backend:  # The LiDAR back end (mapping/backend.py ``BackendParams``): keyframes, loop closure, gtsam graph.
   keyframe_distance: 2.0  # (> 0) m
   keyframe_angle_deg: 15.0  # (> 0, <= 180)

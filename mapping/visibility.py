@@ -19,6 +19,15 @@ wall). So, for each keyframe:
 Every keyframe judges every map point near it, before and after it in time, so a parked car that
 drives off is removed by the later scans and a car that parks later by the earlier ones; what
 stays is what no scan ever saw through. Everything is vectorised per keyframe.
+
+The range test is blind right above the ground: the eroded image holds the ground's nearer
+return from the row below, so the lowest part of a car or a pedestrian that has gone survives.
+A second, ERASOR-style test covers that layer (``ground_test``): the keyframe's returns are
+binned on a horizontal polar grid in its sensor frame (``bin_range_m`` x ``bin_azimuth_deg``);
+a bin whose returns span at most ``flat_height_m`` in height saw bare ground, and map points in
+it that stand more than ``ground_margin_m`` above its highest return and less than
+``low_height_m`` above its lowest are removed. It assumes a sensor mounted level (its z axis
+along gravity, as on a car): the bins are in the sensor frame.
 """
 
 from __future__ import annotations
@@ -26,7 +35,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.ndimage import minimum_filter
+from scipy.ndimage import maximum_filter, minimum_filter
 
 from flockmap.geometry import se3
 from flockmap.ranges import Count, NonNegative, Positive
@@ -45,6 +54,13 @@ class VisibilityParams:
     margin_frac: NonNegative = 0.0025  # ... plus this fraction of its range
     min_range: NonNegative = 1.0  # m, nearer map points are not judged (the vehicle)
     max_range: Positive = 40.0  # m, farther map points are not judged (a pixel spans too much there)
+    ground_test: bool = True  # also remove low points standing on ground that a keyframe saw bare (ERASOR-style bins)
+    bin_range_m: Positive = 1.0  # m, radial size of the ground test's polar bins (sensor frame, horizontal)
+    bin_azimuth_deg: Positive = 2.0  # deg, angular size of the bins
+    bin_min_points: Count = 3  # returns a bin needs before it says anything
+    flat_height_m: Positive = 0.15  # m, a bin whose returns span at most this height saw bare ground
+    ground_margin_m: NonNegative = 0.1  # m, map points this far above such a bin's highest return are removed ...
+    low_height_m: Positive = 0.6  # m, ... up to this height above its lowest (higher ones: the range test's job)
 
 
 @dataclass(frozen=True)
@@ -55,6 +71,7 @@ class RangeImage:
     el0: float  # rad, elevation of the lower edge of row 0
     az_res: float  # rad
     el_res: float  # rad
+    ground: np.ndarray | None = None  # (2, rings, sectors) float16 lowest / highest z per bare-ground bin, nan: no say
 
     @staticmethod
     def from_points(points_sensor: np.ndarray, params: VisibilityParams) -> "RangeImage":
@@ -74,7 +91,8 @@ class RangeImage:
         w = int(params.window) | 1
         if w > 1:  # wrap in azimuth, not in elevation (infinite rows beyond the ends)
             img = minimum_filter(img, size=(w, w), mode=("constant", "wrap"), cval=np.inf)
-        return RangeImage(img.astype(np.float16), el0, az_res, el_res)
+        ground = _ground_bins(points_sensor[ok], params) if params.ground_test else None
+        return RangeImage(img.astype(np.float16), el0, az_res, el_res, ground)
 
     def seen_through(self, points_sensor: np.ndarray, params: VisibilityParams) -> np.ndarray:
         """(N,) bool: the scan saw past each point (sensor-frame points)."""
@@ -89,7 +107,59 @@ class RangeImage:
         measured = self.ranges.reshape(-1)[idx].astype(np.float64)
         rp = r[inside]
         out[inside] = np.isfinite(measured) & (measured > rp + params.margin_m + params.margin_frac * rp)
+        if self.ground is not None:
+            out |= _above_bare_ground(points_sensor, self.ground, params)
         return out
+
+
+def _bin_index(points: np.ndarray, params: VisibilityParams, rings: int, sectors: int):
+    """(flat bin index, inside) of sensor-frame points in the horizontal polar grid."""
+    rho = np.hypot(points[:, 0], points[:, 1])
+    ring = np.floor(rho / params.bin_range_m).astype(np.int64)
+    az = np.mod(np.arctan2(points[:, 1], points[:, 0]), 2.0 * np.pi)
+    sector = np.floor(az / np.radians(params.bin_azimuth_deg)).astype(np.int64) % sectors
+    inside = (rho >= params.min_range) & (ring < rings)
+    return np.where(inside, ring * sectors + sector, 0), inside
+
+
+def _grid_shape(params: VisibilityParams) -> tuple[int, int]:
+    return int(np.ceil(params.max_range / params.bin_range_m)), int(np.ceil(360.0 / params.bin_azimuth_deg))
+
+
+def _ground_bins(points_sensor: np.ndarray, params: VisibilityParams) -> np.ndarray:
+    """ERASOR's region-wise height test, reduced to what the range image cannot do: per polar bin
+    the lowest and highest z of the scan's returns, kept (else nan) only where they span at most
+    ``flat_height_m``: there the scan saw bare ground and nothing standing on it."""
+    rings, sectors = _grid_shape(params)
+    p = np.asarray(points_sensor, dtype=np.float64)
+    idx, inside = _bin_index(p, params, rings, sectors)
+    idx, z = idx[inside], p[inside, 2]
+    lo = np.full(rings * sectors, np.inf)
+    hi = np.full(rings * sectors, -np.inf)
+    np.minimum.at(lo, idx, z)
+    np.maximum.at(hi, idx, z)
+    count = np.bincount(idx, minlength=rings * sectors)
+    bare = (count >= params.bin_min_points) & (hi - lo <= params.flat_height_m)
+    # a bin next to one with something standing in it says nothing (a wall's foot seen at grazing
+    # incidence, an object straddling the bin edge): like the range image's erosion
+    standing = ((count > 0) & ~bare).reshape(rings, sectors)
+    near_standing = maximum_filter(standing, size=(3, 3), mode=("constant", "wrap"), cval=False).reshape(-1)
+    bare &= ~near_standing
+    out = np.full((2, rings * sectors), np.nan)
+    out[0, bare], out[1, bare] = lo[bare], hi[bare]
+    return out.reshape(2, rings, sectors).astype(np.float16)
+
+
+def _above_bare_ground(points_sensor: np.ndarray, ground: np.ndarray, params: VisibilityParams) -> np.ndarray:
+    """(N,) bool: points standing in a bin where the scan saw bare ground (low, above its returns)."""
+    _, rings, sectors = ground.shape
+    p = np.asarray(points_sensor, dtype=np.float64)
+    idx, inside = _bin_index(p, params, rings, sectors)
+    lo = ground[0].reshape(-1)[idx].astype(np.float64)
+    hi = ground[1].reshape(-1)[idx].astype(np.float64)
+    z = p[:, 2]
+    with np.errstate(invalid="ignore"):
+        return inside & (z > hi + params.ground_margin_m) & (z < lo + params.low_height_m)
 
 
 def _spherical(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

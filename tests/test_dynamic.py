@@ -152,3 +152,26 @@ def test_cli_run_on_a_dynamic_simulation_reports_ghost_fraction(dyn_dir, tmp_pat
     assert 0.0 <= m["ghost_fraction"] < 1.0  # some trails were seen through in 4 s
     assert m["surviving_voxels"] == round(m["ghost_fraction"] * m["integrated_voxels"])
     assert m["seen_through_removed"] > 0
+
+
+def test_ground_test_removes_a_low_trail_over_bare_ground_and_keeps_a_wall_foot():
+    """The low part (0.15-0.5 m) of a pedestrian that has walked away sit right above the ground, where the
+    eroded range image reads the ground's nearer return: only the bare-ground bins remove them.
+    The foot of a wall (seen by the later scan too) and the ground itself stay."""
+    p = VisibilityParams()
+    gx, gy = np.meshgrid(np.arange(2.0, 25.0, 0.2), np.arange(-8.0, 8.0, 0.2))
+    ground = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, -1.8)])
+    wall = _plane(25.0, np.arange(-8.0, 8.0, 0.1), np.arange(-1.8, 1.0, 0.1))
+    a = np.linspace(0.0, 2.0 * np.pi, 24, endpoint=False)
+    ped = np.concatenate([np.column_stack([10.0 + 0.3 * np.cos(a), 3.0 + 0.3 * np.sin(a), np.full(24, z)])
+                          for z in np.arange(-1.65, -1.3, 0.05)])  # 0.15-0.5 m up
+    later = [(np.eye(4), RangeImage.from_points(np.concatenate([ground, wall]), p))]
+    pts = np.concatenate([ground[::5], wall[wall[:, 2] < -1.2], ped])
+    n_static = len(ground[::5]) + int((wall[:, 2] < -1.2).sum())
+    removed = seen_through_mask(pts, later, p)
+    assert not removed[:n_static].any()
+    assert removed[n_static:].mean() > 0.9
+    off = VisibilityParams(ground_test=False)
+    later_off = [(np.eye(4), RangeImage.from_points(np.concatenate([ground, wall]), off))]
+    # the range test alone misses much of it (the lowest layers most)
+    assert seen_through_mask(pts, later_off, off)[n_static:].mean() < removed[n_static:].mean() - 0.3
