@@ -24,8 +24,10 @@ The range test is blind right above the ground: the eroded image holds the groun
 return from the row below, so the lowest part of a car or a pedestrian that has gone survives.
 A second, ERASOR-style test covers that layer (``ground_test``): the keyframe's returns are
 binned on a horizontal polar grid in its sensor frame (``bin_range_m`` x ``bin_azimuth_deg``);
-a bin whose returns span at most ``flat_height_m`` in height saw bare ground, and map points in
-it that stand more than ``ground_margin_m`` above its highest return and less than
+a bin whose returns span at most ``flat_height_m`` in height saw bare ground (unless one of its
+eight neighbours holds something standing: a wall's foot seen at grazing incidence, an object
+across the bin edge), and map points in it that stand more than ``ground_margin_m`` above its
+highest return and less than
 ``low_height_m`` above its lowest are removed. It assumes a sensor mounted level (its z axis
 along gravity, as on a car): the bins are in the sensor frame.
 """
