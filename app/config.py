@@ -286,6 +286,7 @@ class SimulatorConfig(_Strict):
     speed_m_s: Positive | None = None  # null: 5, 7 or 9 m/s for the 50, 100 and 150 m worlds
     motion_distortion: bool = False  # true: rolling sweeps (each column from its own time's pose) and per-point times
     dynamic: Fraction = 0.0  # about this fraction of LiDAR returns hit moving cars and pedestrians (0: none)
+    laps: Count = 1  # drive the closed tour this many times without stopping (the map stays, the distance grows)
     lidar: SimLidarConfig = Field(default_factory=SimLidarConfig)
     imu: SimImuConfig = Field(default_factory=SimImuConfig)
     rgbd: SimRgbdConfig = Field(default_factory=SimRgbdConfig)

@@ -222,6 +222,7 @@ simulator:  # flockmap simulate: seeded worlds with ground truth.
   speed_m_s: null  # (> 0) null: 5, 7 or 9 m/s for the 50, 100 and 150 m worlds
   motion_distortion: false  # true: rolling sweeps (each column from its own time's pose) and per-point times
   dynamic: 0.0  # (>= 0, <= 1) about this fraction of LiDAR returns hit moving cars and pedestrians (0: none)
+  laps: 1  # (>= 1) drive the closed tour this many times without stopping (the map stays, the distance grows)
   lidar:  # The simulated spinning LiDAR.
     beams: 32  # (>= 1)
     columns: 1024  # (>= 1)

@@ -118,6 +118,10 @@ def test_cli_run_writes_every_output(sim_dir, tmp_path, capsys):
         assert (out / name).is_file(), name
     report = json.loads((out / "report.json").read_text())
     assert report["frames"] == FRAMES and report["fps"] > 0
+    # the process's peak RSS (getrusage, MiB): Open3D alone is > 100 MiB; never above the peak now
+    from flockmap.export.results import peak_rss_mib
+
+    assert 100 < report["peak_rss_mib"] <= peak_rss_mib()
     assert report["map"]["points"] > 10_000 and report["ate"]["rmse"] < 0.05
     assert set(report["rpe"]) == {"trans_rmse", "rot_rmse_deg", "delta"}
     # the occupancy grid of the map, in map_server's convention, as the report says

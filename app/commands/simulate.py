@@ -51,6 +51,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--dynamic", type=fraction, metavar="F",
                    help="lidar: moving cars and pedestrians on the streets, so that about F of the returns hit "
                    "them; writes dynamic/labels and dynamic/tracks.csv (config: simulator.dynamic)")
+    p.add_argument("--laps", type=int_at_least(1),
+                   help="lidar: drive the closed tour this many times without stopping (config: simulator.laps)")
     p.add_argument("--config", type=Path, help="YAML merged over the defaults")
     p.add_argument("--frames", type=int_at_least(1), help="stop after this many frames (short runs, tests)")
     p.add_argument("--duration", type=positive_float, metavar="S",
@@ -77,13 +79,14 @@ def _rgbd_overrides(args: argparse.Namespace, base) -> dict:
 
 def run(args: argparse.Namespace) -> int:
     rgbd = args.sensor == "rgbd"
-    wrong = [f"--{k.replace('_', '-')}" for k in (("size", "repetitive", "motion_distortion", "dynamic") if rgbd
+    wrong = [f"--{k.replace('_', '-')}" for k in (("size", "repetitive", "motion_distortion", "dynamic", "laps") if rgbd
                                                   else _RGBD_ONLY)
              if getattr(args, k) is not None]
     if wrong:
         raise SimulationError(f"{' and '.join(wrong)} do{'es' if len(wrong) == 1 else ''} not apply to --sensor {args.sensor}")
     sim: dict = {k: v for k, v in (("size", args.size), ("seed", args.seed), ("repetitive", args.repetitive),
-                                   ("motion_distortion", args.motion_distortion), ("dynamic", args.dynamic))
+                                   ("motion_distortion", args.motion_distortion), ("dynamic", args.dynamic),
+                                   ("laps", args.laps))
                  if v is not None}
     cfg = load_config(args.config, overrides={"simulator": sim} if sim else None, overrides_source="command-line options")
     if rgbd:

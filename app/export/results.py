@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import logging
+import resource
+import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -46,6 +48,13 @@ def evaluate_against_gt(gt: Trajectory | None, est: Trajectory, cfg: FlockmapCon
     return evaluation_against_gt(gt, est, cfg)[0]
 
 
+def peak_rss_mib() -> float:
+    """The process's peak resident set size so far, MiB: ``getrusage(RUSAGE_SELF).ru_maxrss``
+    (KiB on Linux, bytes on macOS), a high-water mark kept by the kernel, not a sampled value."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return round(peak / (1024.0 * 1024.0 if sys.platform == "darwin" else 1024.0), 1)
+
+
 def _run_report(out_dir: Path, result, cfg: FlockmapConfig, dataset_name: str, map_voxel_m: float) -> dict:
     """What every run writes: the resolved config, the trajectories, accuracy and loop closure
     (loops judged against the map's resolution, ``map_voxel_m``)."""
@@ -54,7 +63,9 @@ def _run_report(out_dir: Path, result, cfg: FlockmapConfig, dataset_name: str, m
     write_tum(out_dir / "trajectory_tum.txt", result.trajectory)
     write_kitti(out_dir / "trajectory_kitti.txt", result.trajectory)
     report: dict = {"dataset": dataset_name, "frames": result.frames, "runtime_s": result.runtime_s,
-                    "fps": finite_or_none(result.fps)}
+                    "fps": finite_or_none(result.fps),
+                    # the whole process so far (loading and the run; before map files and snapshots)
+                    "peak_rss_mib": peak_rss_mib()}
     ev, why_not = evaluation_against_gt(result.gt, result.trajectory, cfg)
     if ev is not None:
         j = ev.to_json()

@@ -114,7 +114,7 @@ def build_scenario(cfg: SimulatorConfig) -> Scenario:
         )
     speed = cfg.speed_m_s if cfg.speed_m_s is not None else default_speed(cfg.size)
     world = generate_world(cfg.size, cfg.seed, repetitive=cfg.repetitive)
-    trajectory = Trajectory(world, speed, cfg.stationary_s, body_height)
+    trajectory = Trajectory(world, speed, cfg.stationary_s, body_height, laps=cfg.laps)
     clearance = float(world.clearance(trajectory.path_xy()).min())
     if clearance < MIN_CLEARANCE_M:  # a generator bug, not a user error
         raise RuntimeError(f"tour passes {clearance:.2f} m from an obstacle (< {MIN_CLEARANCE_M} m)")
@@ -137,6 +137,7 @@ def _meta(sc: Scenario, frames: int, times: np.ndarray, imu_samples: int,
         ("version", writer.VERSION),
         ("seed", cfg.seed),
         *([("repetitive", True, "identical blocks and street furniture, no grid jitter")] if cfg.repetitive else []),
+        *([("laps", cfg.laps, "the closed tour driven this many times without stopping")] if cfg.laps > 1 else []),
         ("size_m", cfg.size, "world side, metres"),
         ("rate_hz", cfg.rate_hz, "LiDAR scan rate; scan k at t = k / rate_hz, t0 = 0"),
         ("frames", frames),

@@ -303,9 +303,15 @@ class TrajectoryState(MotionState):
 
 
 class Trajectory:
-    """The tour of one world: ``state(t)`` for any times, analytic derivatives throughout."""
+    """The tour of one world: ``state(t)`` for any times, analytic derivatives throughout.
 
-    def __init__(self, world: World, cruise_speed: float, stationary_s: float, body_height: float) -> None:
+    ``laps`` > 1 drives the closed tour that many times without stopping: the time law runs over
+    ``laps * length`` (every lap's corner holds repeated), and the path is read at the arc length
+    modulo one lap (the spline is periodic, so the start straight joins the end smoothly).
+    ``length`` stays one lap's; ``driven_length`` is all of them."""
+
+    def __init__(self, world: World, cruise_speed: float, stationary_s: float, body_height: float,
+                 laps: int = 1) -> None:
         layout = world.layout
         corners = [world.intersection(i, j) for i, j in serpentine_corners(layout.lines)]
         start = np.array([world.grid_x[0], 0.5 * (world.grid_y[0] + world.grid_y[-1])])
@@ -323,12 +329,19 @@ class Trajectory:
             s_a, s_b = max(s_a - CORNER_PAD, 0.0), min(s_b + CORNER_PAD, self.length)
             kappa = np.max(np.abs(self.path.curvature(s_a + probe * (s_b - s_a))))
             holds.append((s_a, s_b, min(cruise_speed, np.sqrt(A_LAT_MAX / kappa))))
-        self.law = build_time_law(holds, self.length, cruise_speed, stationary_s)
+        self.laps = int(laps)
+        if self.laps < 1:
+            raise ValueError(f"laps must be >= 1, got {laps}")
+        self.driven_length = self.laps * self.length
+        holds = [(a + k * self.length, b + k * self.length, v) for k in range(self.laps) for a, b, v in holds]
+        self.law = build_time_law(holds, self.driven_length, cruise_speed, stationary_s)
         self.duration = self.law.t_end
 
     def state(self, t: np.ndarray) -> TrajectoryState:
         t = np.atleast_1d(np.asarray(t, dtype=np.float64))
         s, sd, sdd = self.law(t)
+        if self.laps > 1:  # the lap's own arc length (the end of the last lap is the start point)
+            s = np.where(s >= self.driven_length, self.length, np.mod(s, self.length))
         u = self.path.u_of_s(s)
         p, d1, d2 = self.path.derivatives(u)
         n1 = np.linalg.norm(d1, axis=1)
