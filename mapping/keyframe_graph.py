@@ -185,6 +185,19 @@ class KeyframeGraph:
         T = self.graph.pose(key) if optimized else kf.T_world_kf_odom
         return se3.transform_points(T, kf.points.astype(np.float64))
 
+    def map_chunks(self, optimized: bool = True, max_points: int = 500_000):
+        """The points of :meth:`map_points` a few keyframes at a time (each chunk at most about
+        ``max_points``), so a map rebuild never holds every keyframe's points at once."""
+        parts, n = [], 0
+        for kf in self.keyframes:
+            parts.append(self.keyframe_points_world(kf.key, optimized))
+            n += len(parts[-1])
+            if n >= max_points:
+                yield np.concatenate(parts)
+                parts, n = [], 0
+        if parts:
+            yield np.concatenate(parts)
+
     def map_points(self, optimized: bool = True) -> np.ndarray:
         """Every keyframe's points in the world, at the graph's current poses or (``optimized=False``)
         at the front end's poses, i.e. the map before loop closure."""

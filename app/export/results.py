@@ -111,7 +111,8 @@ def write_lidar_run(out_dir: str | Path, result: RunResult, cfg: FlockmapConfig,
         if result.backend is not None and result.odometry is not None and result.backend.keyframes:
             # The same map before loop closure: every keyframe at the front end's pose.
             before = VoxelMap(cfg.map.voxel_size)
-            before.integrate(result.backend.map_points(optimized=False))
+            for chunk in result.backend.map_chunks(optimized=False):
+                before.integrate(chunk)
             path = out_dir / "snapshot_before_loop_closure.png"
             render_map(before.points, path, result.odometry.positions, view="top")
             report["snapshot_before_loop_closure"] = str(path)

@@ -298,7 +298,8 @@ class LidarMapper(FrameLog):
     def _rebuild_map(self) -> None:
         """The voxel map from every keyframe at the graph's current poses, without what was seen through."""
         self._vmap = VoxelMap(self.config.map.voxel_size)
-        self._vmap.integrate(self._backend.map_points())
+        for chunk in self._backend.map_chunks():  # a few keyframes at a time: the peak stays the map's
+            self._vmap.integrate(chunk)
         self._remove_seen_through()
         self._backend.mark_map_rebuilt()
 
