@@ -95,6 +95,24 @@ bench: install
 	  $(VENV)/bin/flockmap bench rgbd --data $(ICL) --out results/bench/rgbd_odometry; \
 	else echo "skipping ICL-NUIM: $(ICL) not found"; fi
 	$(VENV)/bin/flockmap experiment dynamic --fractions 0,0.1,0.3 --out results/bench/dynamic
+	# LiDAR throughput (issue 11): flockmap vs kiss-icp, one process, warmed up, median of 3
+	$(VENV)/bin/flockmap simulate --size 100 --seed 7 --out results/bench/sim100_s7 --no-progress
+	$(VENV)/bin/flockmap bench lidar results/bench/sim100_s7 --out results/bench/lidar100
+	$(VENV)/bin/flockmap simulate --size 150 --seed 7 --out results/bench/sim150_s7 --no-progress
+	$(VENV)/bin/flockmap bench lidar results/bench/sim150_s7 --out results/bench/lidar150
+	@if [ -d $(DATA)/kitti_odometry_00_scans_1-10 ]; then \
+	  $(VENV)/bin/flockmap bench lidar $(DATA)/kitti_odometry_00_scans_1-10 --format kitti --repeats 5 --warmup 3 --out results/bench/lidar_kitti; \
+	else echo "skipping KITTI: not found"; fi
+	@if [ -d $(DATA)/nuscenes_scene_39frames ]; then \
+	  printf 'dataset:\n  default_rate_hz: 2.0\n' > results/bench/nuscenes_2hz.yaml; \
+	  $(VENV)/bin/flockmap bench lidar $(DATA)/nuscenes_scene_39frames/clouds --format generic --config results/bench/nuscenes_2hz.yaml \
+	    --reference $(DATA)/nuscenes_scene_39frames/poses_kitti_format.txt --repeats 3 --warmup 5 --out results/bench/lidar_nuscenes; \
+	else echo "skipping nuScenes: not found"; fi
+	# memory (issue 11): peak RSS of one lap against three laps of the same tour
+	$(VENV)/bin/flockmap simulate --size 150 --seed 7 --laps 3 --out results/bench/sim150_s7_3laps --no-progress
+	$(VENV)/bin/flockmap run results/bench/sim150_s7 --out results/bench/run150_1lap --no-progress
+	$(VENV)/bin/flockmap run results/bench/sim150_s7_3laps --out results/bench/run150_3laps --no-progress
+	$(VENV)/bin/python -c "import json; a, b = (json.load(open(f'results/bench/run150_{n}/report.json'))['peak_rss_mib'] for n in ('1lap', '3laps')); print(f'peak RSS: 1 lap {a:.0f} MiB, 3 laps {b:.0f} MiB, ratio {b / a:.2f} (target <= 1.3)')"
 	$(MAKE) bench-bag
 
 # Issue 11's ROS bag target: the 50 m world read as a folder and as ROS1 / ROS2 mcap bags, mapped,

@@ -1,4 +1,4 @@
-"""``flockmap simulate --laps N``: the same closed tour driven N times without stopping."""
+"""``flockmap simulate --laps N`` (the same closed tour driven N times without stopping) and ``flockmap bench lidar``."""
 
 from __future__ import annotations
 
@@ -48,3 +48,20 @@ def test_cli_laps_are_recorded_and_refused_for_rgbd(tmp_path, capsys):
     assert meta["laps"] == 2 and meta["frames"] == 3
     assert main(["simulate", "--sensor", "rgbd", "--laps", "2", "--out", str(tmp_path / "room")]) == 1
     assert "--laps" in capsys.readouterr().err
+
+
+def test_bench_lidar_runs_both_systems_on_the_same_frames(tmp_path, capsys):
+    import json
+
+    from flockmap.simulator import simulate
+
+    sim = tmp_path / "sim"
+    simulate(load_config().simulator, sim, max_frames=40, progress=False)
+    out = tmp_path / "bench"
+    assert main(["bench", "lidar", str(sim), "--frames", "40", "--repeats", "2", "--warmup", "3", "--out", str(out)]) == 0
+    result = json.loads((out / "bench_lidar.json").read_text())
+    fl, kiss = result["systems"]["flockmap"], result["systems"]["kiss-icp"]
+    assert result["frames"] == 40 and len(fl["fps"]) == len(kiss["fps"]) == 2
+    assert np.isclose(result["fps_ratio_flockmap_over_kiss"], fl["fps_median"] / kiss["fps_median"])
+    assert fl["ate_rmse_m"] < 0.05 and kiss["ate_rmse_m"] is not None  # both against the simulator's truth
+    assert "fps ratio flockmap/kiss-icp" in capsys.readouterr().out

@@ -1,5 +1,5 @@
-"""``flockmap bench registration|pose-graph|rgbd|sweep``: registration methods side by side; pose-graph speed;
-RGB-D odometry against Open3D's; the sweep engines."""
+"""``flockmap bench registration|pose-graph|rgbd|sweep|lidar``: registration methods side by side;
+pose-graph speed; RGB-D odometry against Open3D's; the sweep engines; LiDAR throughput against kiss-icp."""
 
 from __future__ import annotations
 
@@ -45,12 +45,39 @@ def add_parser(subparsers) -> None:
     w.add_argument("--noops", type=int_at_least(1), default=500, help="no-op tasks for the overhead (default 500)")
     w.add_argument("--out", type=Path, required=True, metavar="DIR")
     w.set_defaults(func=run_sweep_bench, results_folder=True)
+    li = sub.add_parser("lidar", help="flockmap's LiDAR system beside kiss-icp: frames/s (warmed up, median of repeats), ATE, RPE")
+    li.add_argument("data", type=Path, help="a LiDAR dataset (any format `flockmap run` reads)")
+    li.add_argument("--format", default="auto", help="dataset format (default: auto)")
+    li.add_argument("--config", type=Path, default=None, help="YAML merged over the defaults")
+    li.add_argument("--reference", type=Path, default=None, help="a reference trajectory when the data has no ground truth")
+    li.add_argument("--frames", type=int_at_least(3), default=None, help="only the first N frames")
+    li.add_argument("--repeats", type=int_at_least(1), default=3)
+    li.add_argument("--warmup", type=int_at_least(2), default=20, help="frames of each system's warm-up run")
+    li.add_argument("--out", type=Path, required=True, metavar="DIR")
+    li.set_defaults(func=run_lidar_bench, results_folder=True)
 
 
 def run_sweep_bench(args: argparse.Namespace) -> int:
     from flockmap.sweep.bench import bench_markdown, bench_sweep
 
     print(bench_markdown(bench_sweep(args.out, args.frames, args.repeats, args.noops)), end="")
+    return 0
+
+
+def run_lidar_bench(args: argparse.Namespace) -> int:
+    from flockmap.bench.lidar import bench_lidar, bench_table
+    from flockmap.config import load_config
+    from flockmap.datasets.registry import open_dataset
+    from flockmap.io.atomic import atomic_write_json, atomic_write_text
+    from flockmap.io.trajectory import read_trajectory
+
+    cfg = load_config(args.config, overrides={"dataset": {"format": args.format}}, overrides_source="--format")
+    reference = read_trajectory(args.reference) if args.reference is not None else None
+    result = bench_lidar(open_dataset(args.data, cfg.dataset), cfg, args.frames, args.repeats, args.warmup, reference)
+    args.out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(args.out / "bench_lidar.json", result)
+    atomic_write_text(args.out / "bench_lidar.md", bench_table(result) + "\n")
+    print(bench_table(result))
     return 0
 
 
