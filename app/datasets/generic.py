@@ -38,6 +38,7 @@ from flockmap.errors import DatasetError
 from flockmap.fusion.imu import ImuSamples
 from flockmap.geometry import se3
 from flockmap.io.clouds import CLOUD_EXTENSIONS, check_cloud_file, read_points
+from flockmap.io.extrinsics import parse_floats, read_extrinsics
 from flockmap.errors import CloudFileError
 
 log = logging.getLogger(__name__)
@@ -62,16 +63,7 @@ def _data_lines(path: Path) -> list[tuple[int, str]]:
 
 
 def _floats(path: Path, lineno: int, line: str, ncols: int, what: str) -> list[float]:
-    cols = line.replace(",", " ").split()
-    if len(cols) != ncols:
-        raise DatasetError(f"{path} line {lineno}: {len(cols)} values, expected {ncols} ({what})")
-    try:
-        vals = [float(c) for c in cols]
-    except ValueError:
-        raise DatasetError(f"{path} line {lineno}: non-numeric value in '{line[:60]}'") from None
-    if not all(math.isfinite(v) for v in vals):
-        raise DatasetError(f"{path} line {lineno}: non-finite value (NaN or inf)")
-    return vals
+    return parse_floats(path, lineno, line, ncols, what, DatasetError)
 
 
 def check_increasing(t: np.ndarray, path: Path, lines: list[int] | None = None, what: str = "timestamp") -> None:
@@ -105,15 +97,9 @@ def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def read_matrix4(path: str | Path) -> np.ndarray:
-    """A rigid 4x4 transform as 4 lines of 4 numbers (or 3 lines: the top 3x4 block)."""
-    path = Path(path)
-    rows = _data_lines(path)
-    if len(rows) not in (3, 4):
-        raise DatasetError(f"{path}: {len(rows)} rows, expected a 4x4 (or 3x4) rigid transform")
-    T = np.eye(4)
-    for r, (n, line) in enumerate(rows):
-        T[r] = _floats(path, n, line, 4, "a row of a 4x4 transform")
-    return check_rigid(T, path)
+    """A rigid 4x4 transform as 4 lines of 4 numbers (or 3 lines: the top 3x4 block): the reader
+    of ``--extrinsics`` (:func:`flockmap.io.extrinsics.read_extrinsics`), with 3x4 allowed."""
+    return read_extrinsics(path, allow_3x4=True)
 
 
 def read_kitti_poses(path: Path, n_scans: int, folder: Path) -> np.ndarray:

@@ -23,8 +23,26 @@ class ExtrinsicsError(FlockmapError):
     """An extrinsics file is missing, malformed or not a rigid transform."""
 
 
-def read_extrinsics(path: str | Path) -> np.ndarray:
-    """The rigid 4x4 float64 transform in ``path``; raises :class:`ExtrinsicsError` naming it."""
+def parse_floats(path: Path, lineno: int, line: str, ncols: int, what: str,
+                 error: type[FlockmapError] = FlockmapError) -> list[float]:
+    """The ``ncols`` finite numbers of one text line (whitespace or commas), or one-line ``error``
+    naming the file and line."""
+    cols = line.replace(",", " ").split()
+    if len(cols) != ncols:
+        raise error(f"{path} line {lineno}: {len(cols)} values, expected {ncols} ({what})")
+    try:
+        vals = [float(c) for c in cols]
+    except ValueError:
+        raise error(f"{path} line {lineno}: non-numeric value in '{line[:60]}'") from None
+    if not all(math.isfinite(v) for v in vals):
+        raise error(f"{path} line {lineno}: non-finite value (NaN or inf)")
+    return vals
+
+
+def read_extrinsics(path: str | Path, allow_3x4: bool = False) -> np.ndarray:
+    """The rigid 4x4 float64 transform in ``path``; raises :class:`ExtrinsicsError` naming it.
+    ``allow_3x4``: three lines (the top 3x4 block) are accepted too, as a folder's
+    ``T_imu_sensor.txt`` may hold."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8-sig")
@@ -35,18 +53,10 @@ def read_extrinsics(path: str | Path) -> np.ndarray:
     rows = []
     for lineno, raw in enumerate(text.splitlines(), start=1):
         line = raw.split("#", 1)[0].strip()
-        if not line:
-            continue
-        cols = line.replace(",", " ").split()
-        if len(cols) != 4:
-            raise ExtrinsicsError(f"{path} line {lineno}: {len(cols)} values, expected 4 (a row of a 4x4 matrix)")
-        try:
-            vals = [float(c) for c in cols]
-        except ValueError:
-            raise ExtrinsicsError(f"{path} line {lineno}: non-numeric value in '{line[:60]}'") from None
-        if not all(math.isfinite(v) for v in vals):
-            raise ExtrinsicsError(f"{path} line {lineno}: non-finite value (NaN or inf)")
-        rows.append(vals)
+        if line:
+            rows.append(parse_floats(path, lineno, line, 4, "a row of a 4x4 matrix", ExtrinsicsError))
+    if allow_3x4 and len(rows) == 3:
+        rows.append([0.0, 0.0, 0.0, 1.0])
     if len(rows) != 4:
         raise ExtrinsicsError(f"{path}: {len(rows)} rows, expected 4 (a 4x4 T_imu_sensor matrix)")
     T = np.array(rows, dtype=np.float64)
