@@ -174,14 +174,20 @@ def header_stamp_ns(raw: bytes | memoryview, ros1: bool) -> int:
     return sec * 1_000_000_000 + nsec
 
 
-def _imu_samples(path: Path, topic: str, stamps_ns: list[int], rows: list[list[float]], cfg: DatasetConfig
-                 ) -> tuple[ImuSamples, list[tuple[float, float]]]:
+def _increasing(path: Path, topic: str, stamps_ns, what: str, rule: str) -> np.ndarray:
+    """``stamps_ns`` as int64, or one line naming the first message whose stamp does not increase."""
     t_ns = np.asarray(stamps_ns, dtype=np.int64)
     bad = np.flatnonzero(np.diff(t_ns) <= 0)
     if bad.size:
         i = int(bad[0]) + 1
-        raise DatasetError(f"{path}: {topic} message {i}: IMU stamp {t_ns[i] * 1e-9:.9f} s is not after the "
-                           f"previous {t_ns[i - 1] * 1e-9:.9f} s; IMU stamps must be strictly increasing")
+        raise DatasetError(f"{path}: {topic} message {i}: {what} {t_ns[i] * 1e-9:.9f} s is not after the "
+                           f"previous {t_ns[i - 1] * 1e-9:.9f} s; {rule}")
+    return t_ns
+
+
+def _imu_samples(path: Path, topic: str, stamps_ns: list[int], rows: list[list[float]], cfg: DatasetConfig
+                 ) -> tuple[ImuSamples, list[tuple[float, float]]]:
+    t_ns = _increasing(path, topic, stamps_ns, "IMU stamp", "IMU stamps must be strictly increasing")
     v = np.asarray(rows, dtype=np.float64).reshape(-1, 6)
     v[:, 3:] *= cfg.imu_accel_scale
     g = float(np.median(np.linalg.norm(v[:, 3:], axis=1))) if len(v) else math.nan
@@ -291,12 +297,7 @@ class RosbagDataset:
                     imu_rows.append([w.x, w.y, w.z, a.x, a.y, a.z])
         if not cloud_ns:
             raise DatasetError(f"{path}: topic {self.lidar_topic} holds no message")
-        stamps = np.asarray(cloud_ns, dtype=np.int64)
-        bad = np.flatnonzero(np.diff(stamps) <= 0)
-        if bad.size:
-            i = int(bad[0]) + 1
-            raise DatasetError(f"{path}: {self.lidar_topic} message {i}: header stamp {stamps[i] * 1e-9:.9f} s is not "
-                               f"after the previous {stamps[i - 1] * 1e-9:.9f} s; frames must be in time order")
+        stamps = _increasing(path, self.lidar_topic, cloud_ns, "header stamp", "frames must be in time order")
         t = stamps / 1e9
         imu, gaps = None, []
         if self.imu_topic is not None and imu_ns:
