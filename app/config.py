@@ -390,6 +390,20 @@ def build_config(overrides: dict[str, Any] | None = None, source: str = "<overri
         raise ConfigError(f"{source}: invalid config: " + "; ".join(problems)) from None
 
 
+def read_yaml(path: Path, kind: str, error: type[FlockmapError]) -> tuple[Any, str]:
+    """``(document, text)`` of the YAML file ``path`` (a ``kind``, e.g. "config file"); a missing
+    file, bytes that are not UTF-8 or text that is not YAML is one line of ``error`` naming it."""
+    if not path.is_file():
+        raise error(f"{path}: {kind} not found")
+    try:
+        text = path.read_text(encoding="utf-8")
+        return yaml.safe_load(text), text
+    except UnicodeDecodeError as exc:
+        raise error(f"{path}: not UTF-8 text (byte {exc.start}); a {kind} is YAML in UTF-8") from None
+    except yaml.YAMLError as exc:
+        raise error(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+
+
 def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None,
                 overrides_source: str = "overrides") -> FlockmapConfig:
     """The defaults, then the YAML file at ``path`` (if any), then ``overrides`` (from CLI flags,
@@ -399,14 +413,7 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
     if path is not None:
         path = Path(path)
         source = str(path)
-        if not path.is_file():
-            raise ConfigError(f"{path}: config file not found")
-        try:
-            user = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
-        except UnicodeDecodeError as exc:
-            raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start}); a config file is YAML in UTF-8") from None
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+        user = read_yaml(path, "config file", ConfigError)[0] or {}
         if not isinstance(user, dict):
             raise ConfigError(f"{path}: a config file must hold a mapping at the top level")
     if overrides:

@@ -27,10 +27,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-import yaml
 from pydantic import BaseModel, ConfigDict, ValidationError, model_validator
 
-from flockmap.config import build_config, merge
+from flockmap.config import build_config, merge, read_yaml
 from flockmap.datasets.registry import FORMATS
 from flockmap.errors import ConfigError
 from flockmap.ranges import Count, NonNegativeInt
@@ -140,15 +139,7 @@ def _problems(exc: ValidationError) -> str:
 def load_sweep(path: str | Path) -> Sweep:
     """Read and validate a sweep file; a problem is a :class:`SweepError` naming the file and key."""
     path = Path(path)
-    if not path.is_file():
-        raise SweepError(f"{path}: sweep file not found")
-    try:
-        text = path.read_text(encoding="utf-8")
-        raw = yaml.safe_load(text)
-    except UnicodeDecodeError as exc:
-        raise SweepError(f"{path}: not UTF-8 text (byte {exc.start}); a sweep file is YAML in UTF-8") from None
-    except yaml.YAMLError as exc:
-        raise SweepError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+    raw, text = read_yaml(path, "sweep file", SweepError)
     if not isinstance(raw, dict):
         raise SweepError(f"{path}: a sweep file holds a mapping with datasets:, systems: and configs:")
     try:
