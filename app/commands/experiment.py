@@ -46,6 +46,7 @@ def add_parser(subparsers) -> None:
     dk.add_argument("--config", type=Path, help="YAML merged over the defaults")
     dk.add_argument("--format", default=None, help="dataset format (default: config, auto)")
     dk.add_argument("--frames", type=int_at_least(2), default=None, help="stop after this many frames")
+    add_dataset_source_args(dk)
     dk.set_defaults(func=run_deskew_command, results_folder=True)
     ri = sub.add_parser("real-imu", help="the EKF fusing a real IMU (EuRoC csv) with noisy ground-truth poses: RPE "
                                          "of the measurements and of the fused poses, the bias estimates over time")
@@ -113,6 +114,11 @@ def _fractions(text: str) -> list[float]:
     return values
 
 
+def _fmt(v, spec: str, unit: str = "") -> str:
+    """``v`` formatted with ``spec`` and ``unit``, or ``n/a`` when it is None (not computable)."""
+    return "n/a" if v is None else f"{v:{spec}}{unit}"
+
+
 def run_fig3_command(args: argparse.Namespace) -> int:
     from flockmap.datasets.paths import shared_data_root
     from flockmap.experiments.fig3 import plot_fig3, run_fig3
@@ -139,9 +145,9 @@ def run_table1_command(args: argparse.Namespace) -> int:
                    max_frames=args.frames, progress=not args.no_progress)
     paper = {v["stand_in"]: (k, v) for k, v in r["paper"]["systems"].items()}
     for row in r["rows"]:
-        length = "n/a" if row["path_length_m"] is None else f"{row['path_length_m']:.2f} m"
-        t = "n/a" if row["planning_time_s"] is None else f"{row['planning_time_s']:.3f} s"
-        excess = "n/a" if row["length_excess_pct"] is None else f"{row['length_excess_pct']:+.2f}%"
+        length = _fmt(row["path_length_m"], ".2f", " m")
+        t = _fmt(row["planning_time_s"], ".3f", " s")
+        excess = _fmt(row["length_excess_pct"], "+.2f", "%")
         line = (f"{row['size_m']:>3} m {row['system']:<20} path {length:>9}  planning {t:>7}  "
                 f"{'collision-free' if row['collision_free_in_world'] else 'COLLIDES/FAILS'} "
                 f"({row['colliding_cells'] if row['colliding_cells'] is not None else 'n/a'} cells)  excess {excess}")
@@ -164,9 +170,9 @@ def run_ablation_command(args: argparse.Namespace) -> int:
                      progress=not getattr(args, "quiet", False))
     key = s["switch"].split(".")[1]
     for r in s["runs"]:
-        ate = "n/a" if r["ate_m"] is None else f"{r['ate_m']:.4f} m"
-        rpe = "n/a" if r["rpe_trans_m"] is None else f"{r['rpe_trans_m']:.4f} m"
-        nis = "n/a" if r["nis_median"] is None else f"{r['nis_median']:.2f}"
+        ate = _fmt(r["ate_m"], ".4f", " m")
+        rpe = _fmt(r["rpe_trans_m"], ".4f", " m")
+        nis = _fmt(r["nis_median"], ".2f")
         print(f"{s['label']} {'on ' if r[key] else 'off'}: ATE {ate}, RPE {rpe}, NIS median {nis}, {r['fps']:.1f} fps")
     if "rpe_ratio_on_off" in s:
         print(f"RPE on / off: {s['rpe_ratio_on_off']:.3f} -> {args.out}")
@@ -182,10 +188,10 @@ def run_faults_command(args: argparse.Namespace) -> int:
     s = run_faults(args.data, cfg, args.out, seed=args.seed, max_frames=args.frames,
                    progress=not getattr(args, "quiet", False))
     clean = s["clean"]["ate_rmse_m"]
-    print(f"clean run: ATE {'n/a' if clean is None else f'{clean:.4f} m'}")
+    print(f"clean run: ATE {_fmt(clean, '.4f', ' m')}")
     for r in s["faults"]:
-        ate = "n/a" if r["ate_rmse_m"] is None else f"{r['ate_rmse_m']:.4f} m"
-        growth = "n/a" if r["growth"] is None else f"{r['growth']:.2f}x"
+        ate = _fmt(r["ate_rmse_m"], ".4f", " m")
+        growth = _fmt(r["growth"], ".2f", "x")
         print(f"{r['name']:<22} ATE {ate}  growth {growth}")
     print(f"-> {args.out}")
     return 0
@@ -220,12 +226,12 @@ def run_deskew_command(args: argparse.Namespace) -> int:
     from flockmap.config import load_config
     from flockmap.experiments.deskew import run_deskew
 
-    overrides = {"dataset": {"format": args.format}} if args.format else None
+    overrides = dataset_overrides(args) or None
     cfg = load_config(args.config, overrides, overrides_source="command-line options")
     s = run_deskew(args.data, cfg, args.out, max_frames=args.frames, progress=not getattr(args, "quiet", False))
     for r in s["runs"]:
-        ate = "n/a" if r["ate_rmse_m"] is None else f"{r['ate_rmse_m']:.4f} m"
-        rpe = "n/a" if r["rpe_trans_rmse_m"] is None else f"{r['rpe_trans_rmse_m']:.4f} m"
+        ate = _fmt(r["ate_rmse_m"], ".4f", " m")
+        rpe = _fmt(r["rpe_trans_rmse_m"], ".4f", " m")
         print(f"{r['system']:<9} deskew {r['deskew']:<18} ATE {ate}, RPE {rpe}, {r['fps'] or float('nan'):.1f} fps")
     print(f"-> {args.out}")
     return 0
@@ -240,13 +246,13 @@ def run_dynamic_command(args: argparse.Namespace) -> int:
                     progress=not getattr(args, "quiet", False))
 
     def m(v):
-        return "n/a" if v is None else f"{v:.4f} m"
+        return _fmt(v, ".4f", " m")
 
     def x(v):
-        return "n/a" if v is None else f"{v:.2f}x"
+        return _fmt(v, ".2f", "x")
 
     def pct(v):
-        return "n/a" if v is None else f"{100 * v:.1f}%"
+        return _fmt(None if v is None else 100 * v, ".1f", "%")
 
     for r in s["rows"]:
         line = (f"F={r['fraction_target']:<4g} (measured {100 * r['fraction_measured']:.1f}%) {r['system']:<9} "
@@ -293,7 +299,7 @@ def run_fig8_command(args: argparse.Namespace) -> int:
         for name in s["baselines"]:
             b = s["systems"][name]
             print(f"  {name:<10} ATE {b['ate_rmse_m']:.4f} m, RPE {b['rpe_trans_rmse_m']:.4f} m")
-        fmt = lambda x: "n/a" if x is None else f"{x:.1f}%"  # noqa: E731
+        fmt = lambda x: _fmt(x, ".1f", "%")  # noqa: E731
         print(f"  reduction vs kiss-icp: ATE {fmt(s['ate_reduction_pct'])}, RPE {fmt(s['rpe_reduction_pct'])} "
               f"(paper 32.7% / 33.3%); vs the best baseline: ATE {fmt(s['ate_reduction_vs_best_pct'])} "
               f"({s['best_baseline']}), RPE {fmt(s['rpe_reduction_vs_best_pct'])} ({s['best_baseline_rpe']})")
