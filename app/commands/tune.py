@@ -36,7 +36,7 @@ def add_parser(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from flockmap.config import build_config, dump_config
-    from flockmap.io.atomic import atomic_path, atomic_write_json
+    from flockmap.io.atomic import atomic_write_figure, atomic_write_json
     from flockmap.datasets.registry import open_dataset
     from flockmap.pipeline import is_rgbd
     from flockmap.experiments.tune import DEFAULT_PARAMS, RGBD_DEFAULT_PARAMS, tune
@@ -51,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     dump_config(build_config(out["config"], "tuned"), args.out / "tuned.yaml")
     atomic_write_json(args.out / "tune.json", {k: v for k, v in out.items() if k != "config"})
-    _plot(out, args.out / "convergence.png", atomic_path)
+    _plot(out, args.out / "convergence.png", atomic_write_figure)
     params = ", ".join(f"{k}={v:.4g}" for k, v in out["params"].items())
     print(f"{out['objective']}: default {out['default_cost']:.4f} -> tuned {out['cost']:.4f} "
           f"({out['runs']} runs on {out['executor']}); {params}")
@@ -59,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _plot(out: dict, path: Path, atomic_path) -> None:
+def _plot(out: dict, path: Path, atomic_write_figure) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -73,7 +73,4 @@ def _plot(out: dict, path: Path, atomic_path) -> None:
     ax.set_title("flockmap tune: PSO over back-end and EKF parameters")
     ax.grid(alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp)
-    plt.close(fig)
+    atomic_write_figure(fig, path)

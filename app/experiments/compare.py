@@ -24,7 +24,7 @@ from flockmap.config import FlockmapConfig
 from flockmap.datasets.registry import open_dataset
 from flockmap.errors import EvaluationError
 from flockmap.evaluation.metrics import evaluate
-from flockmap.io.atomic import atomic_path, atomic_write_json, atomic_write_text
+from flockmap.io.atomic import atomic_write_figure, atomic_write_json, atomic_write_text
 from flockmap.export.results import evaluate_against_gt
 from flockmap.pipeline import is_rgbd, run_dataset, write_run
 from flockmap.io.trajectory import Trajectory, read_trajectory, write_tum
@@ -252,8 +252,5 @@ def plot_trajectories(path: Path, estimates: dict[str, Trajectory], gt: Trajecto
     ax.grid(alpha=0.3)
     ax.legend(loc="best")
     ax.set_title("Trajectories, top view" + (" (aligned to ground truth)" if gt is not None else ""))
-    fig.tight_layout()
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp)
-    plt.close(fig)
+    atomic_write_figure(fig, path)
     return path

@@ -24,7 +24,7 @@ from flockmap.datasets.registry import open_dataset
 from flockmap.errors import ConfigError
 from flockmap.export.results import evaluate_against_gt
 from flockmap.geometry import se3
-from flockmap.io.atomic import atomic_path, atomic_write_json, finite_or_none
+from flockmap.io.atomic import atomic_write_figure, atomic_write_json, finite_or_none
 from flockmap.mapping.voxel_map import VoxelMap
 from flockmap.pipeline import run_dataset
 from flockmap.simulator import simulate
@@ -134,7 +134,4 @@ def _plot(summary: dict, path: Path) -> None:
     b.set_ylabel("%")
     b.set_title("(b) flockmap's map")
     b.legend(fontsize=7)
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp)
-    plt.close(fig)
+    atomic_write_figure(fig, path)

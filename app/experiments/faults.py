@@ -20,7 +20,7 @@ from flockmap.datasets.registry import open_dataset
 from flockmap.errors import ConfigError
 from flockmap.export.results import evaluate_against_gt
 from flockmap.fusion.imu import ImuSamples
-from flockmap.io.atomic import atomic_path, atomic_write_json, finite_or_none
+from flockmap.io.atomic import atomic_write_figure, atomic_write_json, finite_or_none
 from flockmap.pipeline import run_dataset
 
 BURST_FRACTION = 0.30  # of the IMU samples dropped
@@ -155,7 +155,4 @@ def _plot(summary: dict, path: Path) -> None:
     ax.axvline(summary["target_growth"], color="tab:red", ls="--", lw=1, label="target 1.5x")
     ax.set_xlabel(f"ATE / clean ATE ({1000 * summary['clean']['ate_rmse_m']:.1f} mm)")
     ax.legend(loc="lower right")
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp)
-    plt.close(fig)
+    atomic_write_figure(fig, path)

@@ -111,7 +111,7 @@ def plot_fig3(res: Fig3Result, path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from flockmap.io.atomic import atomic_path
+    from flockmap.io.atomic import atomic_write_figure
 
     aligned = se3.transform_points(res.T_target_source, res.source)
     fig = plt.figure(figsize=(15, 4.8), dpi=110)
@@ -146,8 +146,5 @@ def plot_fig3(res: Fig3Result, path: Path) -> Path:
     ax.legend(fontsize=8, loc="upper right")
     ax.set_title("(c) PSO convergence", fontsize=10)
     ax.grid(alpha=0.3, which="both")
-    fig.tight_layout()
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp)
-    plt.close(fig)
+    atomic_write_figure(fig, path)
     return path

@@ -29,7 +29,7 @@ from flockmap.config import FlockmapConfig, dump_config
 from flockmap.datasets.registry import open_dataset
 from flockmap.errors import EvaluationError
 from flockmap.export.results import evaluate_against_gt
-from flockmap.io.atomic import atomic_path, atomic_write_json, atomic_write_text
+from flockmap.io.atomic import atomic_write_figure, atomic_write_json, atomic_write_text
 from flockmap.io.trajectory import write_tum
 from flockmap.pipeline import is_rgbd
 from flockmap.experiments.compare import FLOCKMAP, SYSTEM_COLORS, WARMUP_FRAMES, run_system
@@ -221,8 +221,5 @@ def plot_fig8(path: Path, summary: dict, gt, runs: dict, evals: dict, title: str
                 bbox={"facecolor": "white", "alpha": 0.85, "edgecolor": "0.7"})
         if row == 0:
             bx.set_title("(b) accuracy; +x% = flockmap's error x% lower")
-    fig.tight_layout()
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp)
-    plt.close(fig)
+    atomic_write_figure(fig, path)
     return path

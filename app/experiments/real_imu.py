@@ -37,7 +37,7 @@ from flockmap.errors import ConfigError, DatasetError
 from flockmap.evaluation.metrics import evaluate
 from flockmap.fusion.imu import ImuNoise
 from flockmap.geometry import se3
-from flockmap.io.atomic import atomic_path, atomic_write_json
+from flockmap.io.atomic import atomic_write_figure, atomic_write_json
 from flockmap.io.trajectory import Trajectory, read_euroc_biases, read_trajectory
 from flockmap.mappers.common import ImuClock, make_filter
 
@@ -191,7 +191,4 @@ def _plot(t: np.ndarray, bg: np.ndarray, ba: np.ndarray, sig_bg: np.ndarray, ref
     axes[0].set_title("IMU bias estimates (shaded: the gyro bias' 1-sigma)")
     if ref_bias is not None:
         axes[0].set_xlim(t[0], t[-1])
-    fig.tight_layout()
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp)
-    plt.close(fig)
+    atomic_write_figure(fig, path)

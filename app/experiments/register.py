@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flockmap.io.atomic import atomic_path, atomic_write_json, finite_or_none
+from flockmap.io.atomic import atomic_path, atomic_write_figure, atomic_write_json, finite_or_none
 from flockmap.geometry import se3
 from flockmap.io.clouds import read_points, write_points_ply
 from flockmap.errors import CloudFileError, FlockmapError
@@ -187,9 +187,7 @@ def plot_convergence(result: RegistrationResult, method: str, out_png: str | Pat
         ax.text(0.5, 0.5, f"no iterative history for {method}", transform=ax.transAxes, ha="center",
                 va="center", fontsize=13)
         ax.set_axis_off()
-    fig.tight_layout()
-    with atomic_path(out_png, suffix=".png") as tmp:
-        fig.savefig(tmp, format="png")
+    atomic_write_figure(fig, out_png)
     return Path(out_png)
 
 

@@ -31,7 +31,7 @@ from flockmap.config import FlockmapConfig, build_config, config_to_dict, dump_c
 from flockmap.datasets.registry import open_dataset
 from flockmap.export.occupancy import occupancy_params
 from flockmap.geometry import se3
-from flockmap.io.atomic import atomic_path, atomic_write_json, atomic_write_text
+from flockmap.io.atomic import atomic_write_figure, atomic_write_json, atomic_write_text
 from flockmap.io.trajectory import Trajectory, write_tum
 from flockmap.mapping.keyframes import KeyframeSelector
 from flockmap.mapping.occupancy import OccupancyBuilder, OccupancyGrid, OccupancyParams, spaced_positions, write_map_server, write_preview
@@ -338,8 +338,5 @@ def plot_fig7(result: dict, path: str | Path) -> Path:
     axes[0].set_title("path length (x: collides with the real world)")
     axes[1].set_title("planning time per query")
     axes[1].legend(fontsize=7, loc="upper left")
-    fig.tight_layout()
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp)
-    plt.close(fig)
+    atomic_write_figure(fig, path)
     return Path(path)

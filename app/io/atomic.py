@@ -68,3 +68,14 @@ def _json_default(value):
 def finite_or_none(x: float) -> float | None:
     """``x`` as a float, or None when it is NaN or infinite (JSON has neither)."""
     return float(x) if math.isfinite(x) else None
+
+
+def atomic_write_figure(fig, path: str | Path) -> Path:
+    """A matplotlib figure laid out tight and saved as PNG at ``path`` atomically, then closed."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+    return Path(path)

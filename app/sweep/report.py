@@ -9,7 +9,7 @@ import json
 import statistics
 from pathlib import Path
 
-from flockmap.io.atomic import atomic_path, atomic_write_json, atomic_write_text
+from flockmap.io.atomic import atomic_write_figure, atomic_write_json, atomic_write_text
 from flockmap.sweep.tasks import COLUMNS, NOT_APPLICABLE
 
 METRICS = (("ate_rmse_m", "ATE RMSE [m]", ".4f"), ("rpe_trans_rmse_m", "RPE trans [m]", ".4f"),
@@ -81,10 +81,7 @@ def plot_sweep(path: Path, rows: list[dict]) -> Path:
     ax.set_ylabel("ATE RMSE [m]")
     ax.set_title(f"flockmap sweep: ATE per system and config ({sum(map(len, data))} runs)")
     ax.grid(alpha=0.3, axis="y")
-    fig.tight_layout()
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp)
-    plt.close(fig)
+    atomic_write_figure(fig, path)
     return path
 
 
