@@ -1,12 +1,32 @@
-"""A* on an occupancy grid: pyastar2d's 8-connected search, then any-angle shortcutting.
+"""A* on an occupancy grid: a coarse-to-fine corridor search, then any-angle shortcutting.
 
-pyastar2d (C++) charges a diagonal step the same as a straight one (its cost is the weight of the
-cell entered), so among its shortest paths in *steps* it may return one that zig-zags: measured
-on an empty 50 x 50 grid, (0, 0) to (10, 40), 54.1 cells long against the octile 44.1. Its path
-is therefore pulled taut: from each vertex, the farthest later vertex in straight line of sight
-(the segment sampled every half cell, never crossing a blocked cell) becomes the next one. The
-result is the any-angle path in the homotopy class A* found; its length is what is reported (in
-open space the Euclidean distance, around a corner the taut string's).
+**Search.** Planning on the full 0.1 m grid expands most of the free cells between start and goal
+(1540 x 1540 cells on the 150 m world). So the search is hierarchical:
+
+1. The grid is coarsened conservatively (``COARSE_CELLS`` = 4: 0.4 m cells): a coarse cell is
+   blocked if any of its fine cells is (the start's and goal's coarse cells are opened). A path
+   of free coarse cells is therefore always realisable on the fine grid inside them.
+2. libtcod's A* (``tcod.path``, C) finds the coarse route with octile costs (straight 2,
+   diagonal 3) and the exact octile heuristic, so the route is short in metres, not only in
+   steps: that decides which side of each obstacle the path takes.
+3. pyastar2d's 8-connected A* (C++) searches the fine grid restricted to a corridor of
+   ``CORRIDOR_CELLS`` = 2 coarse cells either side of the route, in the corridor's bounding window.
+4. Completeness is kept: when the coarse grid has no route (a passage narrower than a coarse cell
+   closes on it) or the corridor holds no fine path, the full fine grid is searched.
+   ``PlannedPath.search`` says which search gave the path.
+
+Measured (``flockmap bench planning``, the 150 m table1 grids, every map, under load, same
+process): see README.md's Table I section; tcod or pyastar2d alone on the full grid were both
+slower than the corridor search, and the taut paths' lengths stay within 0.5% of the full search's.
+
+**Shortcutting.** pyastar2d charges a diagonal step the same as a straight one (its cost is the
+weight of the cell entered), so among its shortest paths in *steps* it may return one that
+zig-zags: measured on an empty 50 x 50 grid, (0, 0) to (10, 40), 54.1 cells long against the
+octile 44.1. Its path is therefore pulled taut: from each vertex, the farthest later vertex in
+straight line of sight (the segment may cross no blocked cell of the full grid: every cell it passes
+through is checked) becomes the next one. The result is the any-angle path in the homotopy class the search
+found; its length is what is reported (in open space the Euclidean distance, around a corner the
+taut string's).
 """
 
 from __future__ import annotations
@@ -15,9 +35,13 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import ndimage
 
 from flockmap.mapping.errors import MappingError
 from flockmap.mapping.occupancy import OccupancyGrid
+
+COARSE_CELLS = 4  # fine cells per side of a coarse cell (1: no coarse search, the full grid at once)
+CORRIDOR_CELLS = 2  # coarse cells either side of the coarse route that the fine search may use
 
 
 class PlanningError(MappingError):
@@ -30,17 +54,43 @@ class PlannedPath:
     cells: np.ndarray  # (M, 2) (row, col) of the 8-connected A* path
     length_m: float  # of the taut path
     astar_length_m: float  # of the raw 8-connected path (diagonal steps sqrt(2) cells)
-    time_s: float  # A* and shortcutting
-    astar_time_s: float  # A* alone
+    time_s: float  # the search and shortcutting
+    astar_time_s: float  # the search alone (coarse route, corridor and fine A*; the full search if it fell back)
     start_snap_m: float = 0.0  # how far a blocked start was moved to the nearest free cell (0: not moved)
     goal_snap_m: float = 0.0
+    search: str = "corridor"  # "corridor": coarse route then the fine corridor; "full": the whole fine grid
+
+
+def segment_cells(a, b) -> np.ndarray:
+    """(N, 2) int (row, col) of every cell the straight segment from a to b passes through, a
+    and b in cell units (row, col; cell centres at integers). Along the segment's major axis each
+    cell's span holds at most two cells of the minor axis: those at the span's two ends, taken a
+    hair inside it. A segment through a cell corner only touches the two other cells there (as an
+    8-connected diagonal step does): they are not included."""
+    a0, a1, b0, b1 = float(a[0]), float(a[1]), float(b[0]), float(b[1])
+    if abs(b0 - a0) >= abs(b1 - a1):
+        major, minor, am, an, dm, dn = 0, 1, a0, a1, b0 - a0, b1 - a1
+    else:
+        major, minor, am, an, dm, dn = 1, 0, a1, a0, b1 - a1, b0 - a0
+    if dm == 0.0:
+        return np.array([[round(a0), round(a1)]], dtype=np.int64)
+    lo, hi = min(am, am + dm), max(am, am + dm)
+    c = np.arange(np.rint(lo), np.rint(hi) + 1.0)
+    slope = dn / dm
+    first = np.rint(an + (np.maximum(c - (0.5 - 1e-9), lo) - am) * slope)
+    last = np.rint(an + (np.minimum(c + (0.5 - 1e-9), hi) - am) * slope)
+    second = last != first
+    n, m = len(c), int(np.count_nonzero(second))
+    rc = np.empty((n + m, 2), dtype=np.int64)
+    rc[:n, major], rc[:n, minor] = c, first
+    rc[n:, major], rc[n:, minor] = c[second], last[second]
+    return rc
 
 
 def _line_free(blocked: np.ndarray, a: np.ndarray, b: np.ndarray) -> bool:
-    """Whether the straight segment between cell centres a and b (row, col) avoids blocked cells."""
-    n = int(np.ceil(2.0 * np.abs(b - a).max())) + 1
-    t = np.linspace(0.0, 1.0, n)[:, None]
-    rc = np.rint(a + t * (b - a)).astype(np.int64)
+    """Whether the straight segment between cell centres a and b (row, col) passes through no
+    blocked cell (:func:`segment_cells`)."""
+    rc = segment_cells(a, b)
     return not blocked[rc[:, 0], rc[:, 1]].any()
 
 
@@ -71,6 +121,56 @@ def shortcut(blocked: np.ndarray, cells: np.ndarray) -> np.ndarray:
     return np.array(out, dtype=np.int64)
 
 
+def coarsen(blocked: np.ndarray, k: int) -> np.ndarray:
+    """(ceil(H/k), ceil(W/k)) bool: a coarse cell is blocked if any of its k x k fine cells is
+    (cells beyond the grid's edge count as blocked)."""
+    h, w = blocked.shape
+    hc, wc = -(-h // k), -(-w // k)
+    if (h, w) != (hc * k, wc * k):
+        padded = np.ones((hc * k, wc * k), dtype=bool)
+        padded[:h, :w] = blocked
+        blocked = padded
+    rows = blocked[0::k].copy()
+    for i in range(1, k):
+        rows |= blocked[i::k]
+    out = rows[:, 0::k].copy()
+    for j in range(1, k):
+        out |= rows[:, j::k]
+    return out
+
+
+def _astar(blocked: np.ndarray, start: tuple[int, int], goal: tuple[int, int]) -> np.ndarray | None:
+    """pyastar2d's 8-connected A* over the cells that are not ``blocked``: (M, 2) (row, col) or None."""
+    import pyastar2d
+
+    weights = np.where(blocked, np.float32(np.inf), np.float32(1.0))
+    return pyastar2d.astar_path(weights, start, goal, allow_diagonal=True)
+
+
+def _corridor_search(blocked: np.ndarray, start: tuple[int, int], goal: tuple[int, int], k: int,
+                     r: int) -> np.ndarray | None:
+    """The fine A* path inside ``r`` coarse cells of the octile-shortest route on the conservative
+    ``k``-coarsened grid; None when there is no route or the corridor holds no fine path."""
+    import tcod.path
+
+    coarse = coarsen(blocked, k)
+    cs, cg = (start[0] // k, start[1] // k), (goal[0] // k, goal[1] // k)
+    coarse[cs] = coarse[cg] = False
+    route = tcod.path.path2d((~coarse).view(np.int8), start_points=[cs], end_points=[cg], cardinal=2, diagonal=3)
+    if not len(route):
+        return None
+    lo = np.maximum(route.min(axis=0) - r, 0)
+    hi = np.minimum(route.max(axis=0) + r + 1, coarse.shape)
+    near = np.zeros(hi - lo, dtype=bool)
+    near[route[:, 0] - lo[0], route[:, 1] - lo[1]] = True
+    near = ndimage.maximum_filter(near, size=2 * r + 1, mode="constant")
+    r0, c0 = (int(v) for v in lo * k)
+    window = blocked[r0:r0 + near.shape[0] * k, c0:c0 + near.shape[1] * k]
+    outside = ~np.repeat(np.repeat(near, k, axis=0), k, axis=1)[:window.shape[0], :window.shape[1]]
+    cells = _astar(window | outside, (start[0] - r0, start[1] - c0), (goal[0] - r0, goal[1] - c0))
+    return None if cells is None else cells.astype(np.int64) + (r0, c0)
+
+
 def _cell(grid: OccupancyGrid, blocked: np.ndarray, xy, what: str, snap_m: float = 0.0) -> tuple[int, int]:
     """The (row, col) of ``xy``; a blocked one moves to the nearest free cell within ``snap_m``."""
     rc = grid.cell_of(xy)
@@ -95,24 +195,31 @@ def _cell(grid: OccupancyGrid, blocked: np.ndarray, xy, what: str, snap_m: float
 
 
 def plan_path(grid: OccupancyGrid, start_xy, goal_xy, robot_radius: float = 0.3, unknown_blocked: bool = True,
-              blocked: np.ndarray | None = None, snap_m: float = 0.0) -> PlannedPath:
+              blocked: np.ndarray | None = None, snap_m: float = 0.0, coarse: int = COARSE_CELLS,
+              corridor: int = CORRIDOR_CELLS) -> PlannedPath:
     """The shortest path from ``start_xy`` to ``goal_xy`` (world metres) among cells that are not
     ``blocked`` (default: ``grid.blocked(robot_radius, unknown_blocked)``; pass it to plan many
     queries on one grid). Raises :class:`PlanningError` when there is none.
 
+    The search runs on a corridor around a route on the ``coarse``-times coarser grid, ``corridor``
+    coarse cells wide on either side, and on the full grid when that fails (the module's
+    docstring); ``coarse`` = 1 searches the full grid at once.
+
     ``snap_m`` > 0: a start or goal in a blocked cell moves to the nearest free cell within that
     distance (a planner's goal tolerance); the straight step to it is part of the path and its
     length, and ``start_snap_m``/``goal_snap_m`` say how far it was."""
-    import pyastar2d
-
     if blocked is None:
         blocked = grid.blocked(robot_radius, unknown_blocked)
     start_xy, goal_xy = np.asarray(start_xy, dtype=np.float64), np.asarray(goal_xy, dtype=np.float64)
     start = _cell(grid, blocked, start_xy, "start", snap_m)
     goal = _cell(grid, blocked, goal_xy, "goal", snap_m)
-    weights = np.where(blocked, np.inf, 1.0).astype(np.float32)
     t0 = time.perf_counter()
-    cells = pyastar2d.astar_path(weights, start, goal, allow_diagonal=True)
+    cells, search = None, "full"
+    if coarse > 1:
+        cells = _corridor_search(blocked, start, goal, int(coarse), int(corridor))
+        search = "corridor"
+    if cells is None:
+        cells, search = _astar(blocked, start, goal), "full"
     t1 = time.perf_counter()
     if cells is None:
         raise PlanningError(f"no path from ({start_xy[0]:.2f}, {start_xy[1]:.2f}) to ({goal_xy[0]:.2f}, "
@@ -130,7 +237,7 @@ def plan_path(grid: OccupancyGrid, start_xy, goal_xy, robot_radius: float = 0.3,
         xy = np.vstack([xy, goal_xy])
     length = float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum())
     raw = float(np.linalg.norm(np.diff(cells, axis=0), axis=1).sum() * res) + sum(snaps)
-    return PlannedPath(xy, cells, length, raw, t2 - t0, t1 - t0, *snaps)
+    return PlannedPath(xy, cells, length, raw, t2 - t0, t1 - t0, *snaps, search=search)
 
 
 def sample_path(xy: np.ndarray, step: float) -> np.ndarray:
