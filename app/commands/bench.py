@@ -1,5 +1,6 @@
-"""``flockmap bench registration|pose-graph|rgbd|sweep|lidar``: registration methods side by side;
-pose-graph speed; RGB-D odometry against Open3D's; the sweep engines; LiDAR throughput against kiss-icp."""
+"""``flockmap bench registration|pose-graph|rgbd|sweep|lidar|planning``: registration methods side by side;
+pose-graph speed; RGB-D odometry against Open3D's; the sweep engines; LiDAR throughput against kiss-icp;
+path planning on saved occupancy grids."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from flockmap.commands.common import int_at_least, seed
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("bench", help="benchmarks (registration, pose-graph, rgbd, sweep)", description=__doc__.splitlines()[0])
+    p = subparsers.add_parser("bench", help="benchmarks (registration, pose-graph, rgbd, sweep, lidar, planning)", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="bench", required=True, metavar="NAME")
     r = sub.add_parser("registration", help="ICP, RANSAC, FGR and PSO->ICP on the bunny, Redwood and LiDAR pairs")
     r.add_argument("--trials", type=int, default=30, help="trials per dataset and rotation bin (default 30)")
@@ -55,6 +56,33 @@ def add_parser(subparsers) -> None:
     li.add_argument("--warmup", type=int_at_least(2), default=20, help="frames of each system's warm-up run")
     li.add_argument("--out", type=Path, required=True, metavar="DIR")
     li.set_defaults(func=run_lidar_bench, results_folder=True)
+    pl = sub.add_parser("planning", help="the corridor A* beside the full-grid A* on saved occupancy grids: time per query, path lengths")
+    pl.add_argument("maps", type=Path, nargs="+", metavar="MAP.yaml", help="occupancy grids in ROS map_server format")
+    pl.add_argument("--pairs", type=Path, required=True, metavar="FILE",
+                    help="start/goal pairs: 'start_x start_y goal_x goal_y' lines, or an experiment table1 table1.json")
+    pl.add_argument("--size", type=int, default=None, help="with a table1.json: the world size whose pairs to use (default: the largest)")
+    pl.add_argument("--repeats", type=int_at_least(1), default=5, help="timed runs per search and pair (default 5)")
+    pl.add_argument("--config", type=Path, default=None, metavar="C.yaml",
+                    help="config merged over the defaults (its occupancy section: robot radius, unknown cells, goal tolerance)")
+    pl.add_argument("--out", type=Path, required=True, metavar="DIR")
+    pl.set_defaults(func=run_planning_bench, results_folder=True)
+
+
+def run_planning_bench(args: argparse.Namespace) -> int:
+    from flockmap.bench.planning import bench_planning, bench_table, read_pairs
+    from flockmap.config import load_config
+    from flockmap.export.occupancy import occupancy_params
+    from flockmap.io.atomic import atomic_write_json, atomic_write_text
+
+    cfg = load_config(args.config)
+    pairs = read_pairs(args.pairs, args.size)
+    result = bench_planning(args.maps, pairs, occupancy_params(cfg), args.repeats)
+    args.out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(args.out / "bench_planning.json", result)
+    table = bench_table(result)
+    atomic_write_text(args.out / "bench_planning.md", table + "\n")
+    print(table)
+    return 0
 
 
 def run_sweep_bench(args: argparse.Namespace) -> int:
