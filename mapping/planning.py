@@ -1,32 +1,34 @@
 """A* on an occupancy grid: a coarse-to-fine corridor search, then any-angle shortcutting.
 
-**Search.** Planning on the full 0.1 m grid expands most of the free cells between start and goal
-(1540 x 1540 cells on the 150 m world). So the search is hierarchical:
+**Search.** An A* over the whole 0.1 m grid expands most of the free cells between start and goal
+(1540 x 1540 cells on the 150 m world: 60 ms a query, quiet). So the search is hierarchical:
 
-1. The grid is coarsened conservatively (``COARSE_CELLS`` = 4: 0.4 m cells): a coarse cell is
-   blocked if any of its fine cells is (the start's and goal's coarse cells are opened). A path
-   of free coarse cells is therefore always realisable on the fine grid inside them.
-2. libtcod's A* (``tcod.path``, C) finds the coarse route with octile costs (straight 2,
+1. The grid is coarsened by ``COARSE_CELLS`` = 4 (0.4 m cells), optimistically: a coarse cell is
+   blocked only if all its fine cells are (:func:`coarsen`), so no passage closes on it.
+2. libtcod's A* (``tcod.path.path2d``, C) finds the coarse route with octile costs (straight 2,
    diagonal 3) and the exact octile heuristic, so the route is short in metres, not only in
    steps: that decides which side of each obstacle the path takes.
 3. pyastar2d's 8-connected A* (C++) searches the fine grid restricted to a corridor of
    ``CORRIDOR_CELLS`` = 2 coarse cells either side of the route, in the corridor's bounding window.
-4. Completeness is kept: when the coarse grid has no route (a passage narrower than a coarse cell
-   closes on it) or the corridor holds no fine path, the full fine grid is searched.
-   ``PlannedPath.search`` says which search gave the path.
+4. When the corridor holds no fine path (the route crossed coarse cells whose free fine cells do
+   not connect) or there is no route at all, the full fine grid is searched: the planner finds a
+   path whenever one exists. ``PlannedPath.search`` says which search gave the path.
 
-Measured (``flockmap bench planning``, the 150 m table1 grids, every map, under load, same
-process): see README.md's Table I section; tcod or pyastar2d alone on the full grid were both
-slower than the corridor search, and the taut paths' lengths stay within 0.5% of the full search's.
+Measured (``flockmap bench planning``; README.md, Table I) on the 150 m table1 grids, every map,
+the corridor search takes about a third of the full search's time, with taut paths within about
+0.5% of its lengths or shorter. Measured and not kept: tcod's A* on the full grid (1.1-3x
+pyastar2d's time); a conservative coarse grid (a coarse cell blocked if any fine cell is), which
+closes narrow passages: twice the full search's length on one of 100 random grids; pyastar2d on
+the coarse grid (steps, not metres): taut paths up to 2% longer on the 150 m grids.
 
 **Shortcutting.** pyastar2d charges a diagonal step the same as a straight one (its cost is the
 weight of the cell entered), so among its shortest paths in *steps* it may return one that
 zig-zags: measured on an empty 50 x 50 grid, (0, 0) to (10, 40), 54.1 cells long against the
 octile 44.1. Its path is therefore pulled taut: from each vertex, the farthest later vertex in
-straight line of sight (the segment may cross no blocked cell of the full grid: every cell it passes
-through is checked) becomes the next one. The result is the any-angle path in the homotopy class the search
-found; its length is what is reported (in open space the Euclidean distance, around a corner the
-taut string's).
+straight line of sight becomes the next one; a segment is in sight when no cell it passes through
+is blocked on the full grid (:func:`segment_cells`: every such cell, not samples along it). The
+result is the any-angle path in the homotopy class the search found; its length is what is
+reported (in open space the Euclidean distance, around a corner the taut string's).
 """
 
 from __future__ import annotations
@@ -122,8 +124,9 @@ def shortcut(blocked: np.ndarray, cells: np.ndarray) -> np.ndarray:
 
 
 def coarsen(blocked: np.ndarray, k: int) -> np.ndarray:
-    """(ceil(H/k), ceil(W/k)) bool: a coarse cell is blocked if any of its k x k fine cells is
-    (cells beyond the grid's edge count as blocked)."""
+    """(ceil(H/k), ceil(W/k)) bool: a coarse cell is blocked only if all of its k x k fine cells
+    are (cells beyond the grid's edge count as blocked). An optimistic coarsening: every fine
+    path runs through free coarse cells, so no passage, however narrow, is closed on it."""
     h, w = blocked.shape
     hc, wc = -(-h // k), -(-w // k)
     if (h, w) != (hc * k, wc * k):
@@ -132,10 +135,10 @@ def coarsen(blocked: np.ndarray, k: int) -> np.ndarray:
         blocked = padded
     rows = blocked[0::k].copy()
     for i in range(1, k):
-        rows |= blocked[i::k]
+        rows &= blocked[i::k]
     out = rows[:, 0::k].copy()
     for j in range(1, k):
-        out |= rows[:, j::k]
+        out &= rows[:, j::k]
     return out
 
 
@@ -149,13 +152,13 @@ def _astar(blocked: np.ndarray, start: tuple[int, int], goal: tuple[int, int]) -
 
 def _corridor_search(blocked: np.ndarray, start: tuple[int, int], goal: tuple[int, int], k: int,
                      r: int) -> np.ndarray | None:
-    """The fine A* path inside ``r`` coarse cells of the octile-shortest route on the conservative
-    ``k``-coarsened grid; None when there is no route or the corridor holds no fine path."""
+    """The fine A* path inside ``r`` coarse cells of the octile-shortest route on the
+    ``k``-coarsened grid (:func:`coarsen`); None when there is no route or the corridor holds no
+    fine path."""
     import tcod.path
 
     coarse = coarsen(blocked, k)
     cs, cg = (start[0] // k, start[1] // k), (goal[0] // k, goal[1] // k)
-    coarse[cs] = coarse[cg] = False
     route = tcod.path.path2d((~coarse).view(np.int8), start_points=[cs], end_points=[cg], cardinal=2, diagonal=3)
     if not len(route):
         return None
