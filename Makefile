@@ -66,6 +66,8 @@ BASELINES ?= $(shell $(PY) -c "from flockmap.baselines import installed_baseline
 bench: install
 	$(VENV)/bin/flockmap experiment fig3 --out results/bench/fig3
 	$(VENV)/bin/flockmap experiment table1 --out results/bench/table1 --no-progress
+	$(VENV)/bin/flockmap bench planning results/bench/table1/150m/occupancy_*.yaml --pairs results/bench/table1/table1.json \
+	  --size 150 --repeats 7 --config results/bench/table1/config.yaml --out results/bench/planning150
 	$(VENV)/bin/flockmap bench registration --trials 30 --out results/bench/registration
 	$(VENV)/bin/flockmap bench registration --indoor --trials 8 --out results/bench/registration_indoor
 	$(VENV)/bin/flockmap bench pose-graph --out results/bench/pose_graph

@@ -154,7 +154,7 @@ def _plan_pairs(grid: OccupancyGrid, params: OccupancyParams, pairs, world, repe
                      planning_time_s=float(np.median([r.time_s for r in runs])),
                      astar_time_s=float(np.median([r.astar_time_s for r in runs])),
                      min_clearance_m=float(clear.min()), colliding_cells=int(len(cells)),
-                     start_snap_m=path.start_snap_m, goal_snap_m=path.goal_snap_m,
+                     start_snap_m=path.start_snap_m, goal_snap_m=path.goal_snap_m, search=path.search,
                      collision_free_in_world=bool(len(cells) == 0), path_xy=path.xy.tolist())
         out.append(entry)
     return out
