@@ -16,7 +16,7 @@
 
 Measured (``flockmap bench planning``; README.md, Table I) on the 150 m table1 grids, every map,
 the corridor search takes about a third of the full search's time, with taut paths within about
-0.5% of its lengths or shorter. Measured and not kept: tcod's A* on the full grid (1.1-3x
+0.5% of its lengths or shorter. Measured and not kept: tcod's A* on the full grid (1.1-4x
 pyastar2d's time); a conservative coarse grid (a coarse cell blocked if any fine cell is), which
 closes narrow passages: twice the full search's length on one of 100 random grids; pyastar2d on
 the coarse grid (steps, not metres): taut paths up to 2% longer on the 150 m grids.
