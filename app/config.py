@@ -128,19 +128,19 @@ class PreprocessConfig(_fields_of(OdometryParams, only=("min_range", "max_range"
 
 
 class OdometryConfig(_fields_of(OdometryParams, exclude=("min_range", "max_range"))):
-    """LiDAR scan-to-map ICP odometry (registration/odometry.py ``OdometryParams``, less the range crop)."""
+    """LiDAR scan-to-map VGICP odometry (registration/odometry.py ``OdometryParams``, less the range crop)."""
 
     @model_validator(mode="after")
     def _checks(self):
-        if min(self.voxel_size, self.map_voxel_size, self.normal_radius) <= 0:
-            raise ValueError("voxel_size, map_voxel_size and normal_radius must be > 0")
+        if min(self.voxel_size, self.map_voxel_size, self.coarse_voxel_size) <= 0:
+            raise ValueError("voxel_size, map_voxel_size and coarse_voxel_size must be > 0")
         if not self.threshold_min <= self.threshold_initial <= self.threshold_max:
             raise ValueError(
                 "need threshold_min <= threshold_initial <= threshold_max, got "
                 f"{self.threshold_min}, {self.threshold_initial}, {self.threshold_max}"
             )
-        if self.normal_radius < self.map_voxel_size:
-            raise ValueError("normal_radius must be at least map_voxel_size, or map normals are noise")
+        if self.coarse_voxel_size < self.map_voxel_size:
+            raise ValueError("coarse_voxel_size must be at least map_voxel_size (the coarse pass reaches farther)")
         if not 0.0 <= self.min_fitness <= 1.0:
             raise ValueError("min_fitness is a fraction in [0, 1]")
         return self
@@ -360,8 +360,9 @@ class FlockmapConfig(_Strict):
 
     @model_validator(mode="after")
     def _cross(self):
-        if self.odometry.local_map_radius < self.odometry.threshold_max:
-            raise ValueError("odometry.local_map_radius must exceed odometry.threshold_max")
+        if self.odometry.voxel_size > self.odometry.map_voxel_size:
+            raise ValueError("odometry.voxel_size must not exceed odometry.map_voxel_size (a map voxel needs "
+                             "several scan points for its Gaussian)")
         return self
 
 

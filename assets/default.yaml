@@ -22,19 +22,20 @@ preprocess:  # The range crop of every LiDAR scan (``OdometryParams.min_range``/
   min_range: 1.0  # (>= 0) m, drop returns closer than this (the vehicle itself)
   max_range: 80.0  # (> 0) m
   deskew: imu  # scans with per-point times: imu (constant velocity without an IMU) | constant-velocity | none
-odometry:  # LiDAR scan-to-map ICP odometry (registration/odometry.py ``OdometryParams``, less the range crop).
-  voxel_size: 1.0  # (> 0) m, downsampling of the scan that is registered
-  map_voxel_size: 0.8  # (> 0) m, one point per voxel in the local map
-  local_map_radius: 80.0  # (> 0) m, map points kept around the sensor
-  normal_radius: 1.6  # (> 0) m, normals of map points come from the scan they were added with
-  normal_max_nn: 20  # (>= 1)
+odometry:  # LiDAR scan-to-map VGICP odometry (registration/odometry.py ``OdometryParams``, less the range crop).
+  voxel_size: 0.5  # (> 0) m, downsampling of the scan that is registered and mapped
+  map_voxel_size: 1.0  # (> 0) m, one Gaussian per voxel in the local map (VGICP correspondences)
+  coarse_voxel_size: 4.0  # (> 0) m, voxels of the coarse map of the first pass when the prediction is uncertain
+  map_horizon_scans: 100  # (>= 1) a voxel no scan has added to in this many scans leaves the local map
+  covariance_neighbours: 10  # (>= 1) neighbours of each scan point's covariance (GICP)
   icp_max_iterations: 30  # (>= 1)
-  icp_relative_rmse: 0.0001  # (> 0)
   threshold_initial: 2.0  # (> 0) m, correspondence distance before motion statistics exist
   threshold_min: 0.3  # (> 0) m
   threshold_max: 5.0  # (> 0) m
   threshold_sigma_scale: 3.0  # (> 0) threshold = scale * sigma of recent prediction errors
   min_fitness: 0.3  # (>= 0, <= 1) below this fraction of matched points a registration is a failure
+  min_conditioning: 0.003  # (>= 0, <= 1) below this (unit-free) conditioning a registration is degenerate
+  num_threads: 0  # (>= 0) registration and covariance threads; 0: every core
 ekf:  # The EKF (fusion/ekf.py ``EkfParams``), its IMU noise and the odometry updates' R.
   q_scale: 5.0  # (> 0) multiplies the IMU noise densities in the filter (unmodelled effects)
   cv_accel_sigma: 3.0  # (> 0) m/s^2/sqrt(Hz), process noise of the constant-velocity model
@@ -57,7 +58,6 @@ map:  # The exported voxel map (LiDAR).
   keyframe_angle_deg: 10.0  # (> 0, <= 180) ... or this much rotation since the last scan that joined it
   visibility:  # Removal of moving objects' trails (mapping/visibility.py ``VisibilityParams``): map points a keyframe sees through.
     enabled: true  # remove map points that a keyframe's scan sees through (moving objects' trails)
-    local_map: false  # also drop the odometry's local-map points that each new scan sees through
     odometry_filter: false  # register and map only the scan points in space that the scan lag_s earlier saw free
     lag_s: 0.5  # (> 0) s, the age of the earlier scan that odometry_filter compares with
     azimuth_res_deg: 0.5  # (> 0) deg, range image columns

@@ -46,7 +46,6 @@ from flockmap.ranges import Count, NonNegative, Positive
 @dataclass(frozen=True)
 class VisibilityParams:
     enabled: bool = True  # remove map points that a keyframe's scan sees through (moving objects' trails)
-    local_map: bool = False  # also drop the odometry's local-map points that each new scan sees through
     odometry_filter: bool = False  # register and map only the scan points in space that the scan lag_s earlier saw free
     lag_s: Positive = 0.5  # s, the age of the earlier scan that odometry_filter compares with
     azimuth_res_deg: Positive = 0.5  # deg, range image columns

@@ -1,119 +1,168 @@
-"""LiDAR scan-to-map odometry on Open3D point-to-plane ICP.
+"""LiDAR scan-to-map odometry on small_gicp's incremental Gaussian voxel map (VGICP).
 
 Three calls per frame, so a filter can sit between registration and mapping::
 
-    scan = odom.prepare(points_sensor)                 # range crop + voxel downsampling
-    result = odom.register(scan, T_world_sensor_guess)  # ICP against the local map
+    scan = odom.prepare(points_sensor)                 # range crop, downsampling, covariances
+    result = odom.register(scan, T_world_sensor_guess)  # VGICP against the local map
     odom.update_map(scan, T_world_sensor)               # with the pose the caller settled on
 
 ``register_frame`` chains them for callers without a filter.
+
+The local map is small_gicp's ``GaussianVoxelMap``: one Gaussian (mean and covariance of every
+point inserted into it) per ``map_voxel_size`` voxel, grown in place by each scan and forgetting
+voxels that no scan has touched for ``map_horizon_scans`` scans (its LRU), so nothing is rebuilt
+per call and the nearest-neighbour search is a native hash lookup. Registration is small_gicp's
+voxelized GICP from the caller's guess (the EKF's prediction).
+
+Large motion: when the adaptive threshold (kiss-icp's, :mod:`flockmap.registration.threshold`)
+says the prediction has recently been off by more than a fine voxel, a first pass registers
+onto a coarse voxel map (``coarse_voxel_size``, fed the same scans) with a gate that wide; the
+fine pass starts from its result. At 10 Hz with an IMU that never happens; at 2 Hz (nuScenes,
+metres between frames) it does every frame.
+
+Information: small_gicp's final Hessian ``H = sum J^T M J`` is over a right perturbation
+``[rotation, translation]`` of ``T_world_sensor`` (``T * exp(delta)``, small_gicp's own update),
+the convention of :mod:`flockmap.registration.information`; ``M`` whitens each residual by the
+GICP covariances. ``inlier_rmse`` is the whitened residual's RMS per dimension,
+``sqrt(2 * error / (3 * inliers))`` (unitless), so that ``inlier_rmse^2 * inv(information)`` is
+the least-squares covariance estimate, the same estimator as ``rmse^2 * inv(J^T J)`` of the
+point-to-plane form. A registration is refused when its information leaves a motion nearly
+unconstrained (:func:`flockmap.registration.information.conditioning` below
+``min_conditioning``: a corridor, an open field) or too few points matched (``min_fitness``).
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
-import open3d as o3d
+
+# small_gicp's OpenMP threads spin 300,000 times (libgomp's default) before they sleep; on a machine
+# whose cores are busy with other work, those spins fight over the cores (measured: 5.5 instead of
+# 15 frames/s at two threads). A short spin keeps the hand-off fast on a quiet machine. Set before
+# small_gicp loads its bundled libgomp; a value the user set wins.
+os.environ.setdefault("GOMP_SPINCOUNT", "10000")
+import small_gicp  # noqa: E402
 
 from flockmap.geometry import se3
-from flockmap.registration.information import point_to_plane_information
-from flockmap.registration.local_map import LocalMap
-from flockmap.registration.normals import knn_normals
+from flockmap.registration.information import conditioning
 from flockmap.registration.result import RegistrationResult
 from flockmap.registration.threshold import AdaptiveThreshold
-from flockmap.registration.voxel import crop_range, downsample, to_o3d
-from flockmap.ranges import Count, Fraction, NonNegative, Positive
-
-reg = o3d.pipelines.registration
+from flockmap.registration.voxel import crop_range, downsample
+from flockmap.ranges import Count, Fraction, NonNegative, NonNegativeInt, Positive
 
 
 @dataclass(frozen=True)
 class OdometryParams:
-    """LiDAR scan-to-map ICP odometry; lengths in metres."""
+    """LiDAR scan-to-map VGICP odometry (small_gicp); lengths in metres."""
 
     min_range: NonNegative = 1.0  # m, drop returns closer than this (the vehicle itself)
     max_range: Positive = 80.0  # m
-    voxel_size: Positive = 1.0  # m, downsampling of the scan that is registered
-    map_voxel_size: Positive = 0.8  # m, one point per voxel in the local map
-    local_map_radius: Positive = 80.0  # m, map points kept around the sensor
-    normal_radius: Positive = 1.6  # m, normals of map points come from the scan they were added with
-    normal_max_nn: Count = 20
+    voxel_size: Positive = 0.5  # m, downsampling of the scan that is registered and mapped
+    map_voxel_size: Positive = 1.0  # m, one Gaussian per voxel in the local map (VGICP correspondences)
+    coarse_voxel_size: Positive = 4.0  # m, voxels of the coarse map of the first pass when the prediction is uncertain
+    map_horizon_scans: Count = 100  # a voxel no scan has added to in this many scans leaves the local map
+    covariance_neighbours: Count = 10  # neighbours of each scan point's covariance (GICP)
     icp_max_iterations: Count = 30
-    icp_relative_rmse: Positive = 1.0e-4
     threshold_initial: Positive = 2.0  # m, correspondence distance before motion statistics exist
     threshold_min: Positive = 0.3  # m
     threshold_max: Positive = 5.0  # m
     threshold_sigma_scale: Positive = 3.0  # threshold = scale * sigma of recent prediction errors
     min_fitness: Fraction = 0.3  # below this fraction of matched points a registration is a failure
+    min_conditioning: Fraction = 0.003  # below this (unit-free) conditioning a registration is degenerate
+    num_threads: NonNegativeInt = 0  # registration and covariance threads; 0: every core
 
 
 @dataclass(frozen=True)
 class PreparedScan:
+    """A scan ready for registration. Its covariances are computed on first use, so a caller may
+    drop points first (``dataclasses.replace(scan, source_points=...)``: the new scan computes them
+    from the points it keeps, never from the dropped ones)."""
+
     points: np.ndarray  # Kx3 sensor frame, range-cropped, full resolution
-    source_points: np.ndarray  # Nx3 sensor frame, ICP resolution
-    map_points: np.ndarray  # Mx3 sensor frame, map resolution
+    source_points: np.ndarray  # Nx3 sensor frame, at voxel_size: what is registered and mapped
+    covariance_neighbours: int = 10
+    num_threads: int = 1
 
     @property
     def empty(self) -> bool:
         return len(self.source_points) == 0
 
+    @cached_property
+    def cloud(self) -> small_gicp.PointCloud | None:
+        """The source points with their GICP covariances (None: too few points for covariances)."""
+        if len(self.source_points) <= self.covariance_neighbours:  # small_gicp would print warnings
+            return None
+        cloud = small_gicp.PointCloud(np.ascontiguousarray(self.source_points, dtype=np.float64))
+        small_gicp.estimate_covariances(cloud, small_gicp.KdTree(cloud, num_threads=self.num_threads),
+                                        num_neighbors=self.covariance_neighbours, num_threads=self.num_threads)
+        return cloud
+
 
 class LidarOdometry:
     def __init__(self, params: OdometryParams):
         self.params = params
-        self.map = LocalMap(params.map_voxel_size, params.local_map_radius)
+        self.threads = params.num_threads or os.cpu_count() or 1
+        self.map = _voxel_map(params.map_voxel_size, params.map_horizon_scans)
+        self._coarse = _voxel_map(params.coarse_voxel_size, params.map_horizon_scans)
         self.threshold = AdaptiveThreshold(
             params.threshold_initial, params.threshold_min, params.threshold_max,
             params.threshold_sigma_scale, params.max_range,
         )
-        self._criteria = reg.ICPConvergenceCriteria(
-            relative_fitness=1e-6, relative_rmse=params.icp_relative_rmse, max_iteration=params.icp_max_iterations
-        )
         self._T_last: np.ndarray | None = None
+        self.coarse_passes = 0  # registrations that needed the coarse first pass
 
     def prepare(self, points_sensor: np.ndarray) -> PreparedScan:
+        """Range crop and downsampling; the covariances follow on first use (:class:`PreparedScan`)."""
         p = self.params
-        cropped = crop_range(points_sensor, p.min_range, p.max_range)
-        map_points = downsample(cropped, p.map_voxel_size)
-        return PreparedScan(cropped, downsample(map_points, p.voxel_size), map_points)
+        cropped = crop_range(np.asarray(points_sensor, dtype=np.float64), p.min_range, p.max_range)
+        source = downsample(cropped, p.voxel_size) if len(cropped) else np.zeros((0, 3))
+        return PreparedScan(cropped, source, p.covariance_neighbours, self.threads)
 
     def register(self, scan: PreparedScan, T_world_sensor_guess: np.ndarray) -> RegistrationResult:
-        """Point-to-plane ICP of the scan onto the local map, from the guess."""
+        """VGICP of the scan onto the local map, from the guess (coarse first when it is uncertain)."""
         p = self.params
-        if len(self.map) == 0:
+        if self.map.size() == 0:
             return _failure(T_world_sensor_guess, "the local map is empty")
         if scan.empty:
             return _failure(T_world_sensor_guess, "no points left after range cropping")
+        if scan.cloud is None:
+            return _failure(T_world_sensor_guess, f"only {len(scan.source_points)} points after downsampling")
         thr = self.threshold.value
-        estimation = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=thr))
-        source = to_o3d(scan.source_points)
-        res = reg.registration_icp(source, self.map.cloud, thr, T_world_sensor_guess, estimation, self._criteria)
-        T = np.asarray(res.transformation).copy()
-        corr = np.asarray(res.correspondence_set)
-        if len(corr) < 6 or res.fitness < p.min_fitness:
-            return _failure(T_world_sensor_guess, f"fitness {res.fitness:.2f} below {p.min_fitness:.2f}",
-                            fitness=res.fitness)
-        info, rmse = point_to_plane_information(
-            scan.source_points[corr[:, 0]], self.map.points[corr[:, 1]], self.map.normals[corr[:, 1]], T
-        )
+        T_start = np.asarray(T_world_sensor_guess, dtype=np.float64)
+        if thr > p.map_voxel_size:
+            coarse = self._align(self._coarse, scan.cloud, T_start, max(thr, p.coarse_voxel_size))
+            if coarse.num_inliers >= p.min_fitness * len(scan.source_points):
+                T_start = coarse.T_target_source
+                self.coarse_passes += 1
+        res = self._align(self.map, scan.cloud, T_start, p.map_voxel_size)
+        fitness = res.num_inliers / len(scan.source_points)
+        if fitness < p.min_fitness:
+            return _failure(T_world_sensor_guess, f"fitness {fitness:.2f} below {p.min_fitness:.2f}", fitness=fitness)
+        T = np.array(res.T_target_source)
+        info = 0.5 * (res.H + res.H.T)
+        cond = conditioning(info, scan.source_points)
+        if cond < p.min_conditioning:
+            return _failure(T_world_sensor_guess, f"degenerate: conditioning {cond:.1e} below {p.min_conditioning:.1e} "
+                            "(some motion is unconstrained)", fitness=fitness)
+        rmse = float(np.sqrt(2.0 * res.error / (3.0 * max(res.num_inliers, 1))))
         motion = 0.0 if self._T_last is None else float(np.linalg.norm(se3.relative(self._T_last, T)[:3, 3]))
         self.threshold.update(se3.relative(T_world_sensor_guess, T), motion)
-        return RegistrationResult(T, float(res.fitness), rmse, info, -1, True)
+        return RegistrationResult(T, fitness, rmse, info, int(res.iterations), True)
+
+    def _align(self, voxel_map, cloud, T_init: np.ndarray, max_distance: float):
+        return small_gicp.align(voxel_map, cloud, T_init, max_correspondence_distance=max_distance,
+                                num_threads=self.threads, max_iterations=self.params.icp_max_iterations)
 
     def update_map(self, scan: PreparedScan, T_world_sensor: np.ndarray) -> None:
-        """Insert the scan's points that fall in new voxels, with normals from the scan itself."""
-        p = self.params
-        self._T_last = T_world_sensor.copy()
-        pts_world = se3.transform_points(T_world_sensor, scan.map_points)
-        new, keys = self.map.new_points(pts_world)
-        if len(new):
-            normals_sensor, ok = knn_normals(scan.map_points[new], scan.map_points, p.normal_max_nn,
-                                             p.normal_radius, viewpoint=np.zeros(3))
-            # a point without a plane around it waits for a later scan that sees more of it
-            new, keys = new[ok], keys[ok]
-            self.map.add(pts_world[new], normals_sensor[ok] @ T_world_sensor[:3, :3].T, keys)
-        self.map.remove_far(T_world_sensor[:3, 3])
+        """Insert the scan into the local (and coarse) voxel maps at ``T_world_sensor``."""
+        self._T_last = np.array(T_world_sensor, dtype=np.float64)
+        if scan.cloud is None:
+            return
+        self.map.insert(scan.cloud, self._T_last)
+        self._coarse.insert(scan.cloud, self._T_last)
 
     def register_frame(self, points_sensor: np.ndarray, T_world_sensor_guess: np.ndarray) -> RegistrationResult:
         """prepare + register + update_map with the registered pose (or the guess on failure)."""
@@ -123,5 +172,12 @@ class LidarOdometry:
         return result
 
 
+def _voxel_map(leaf: float, horizon: int) -> small_gicp.GaussianVoxelMap:
+    m = small_gicp.GaussianVoxelMap(leaf)
+    m.set_lru(horizon=horizon, clear_cycle=max(1, min(10, horizon // 10)))
+    return m
+
+
 def _failure(T_guess: np.ndarray, reason: str, fitness: float = 0.0) -> RegistrationResult:
-    return RegistrationResult(T_guess.copy(), fitness, float("inf"), np.zeros((6, 6)), 0, False, reason=reason)
+    return RegistrationResult(np.array(T_guess, dtype=np.float64), fitness, float("inf"), np.zeros((6, 6)), 0, False,
+                              reason=reason)

@@ -84,7 +84,7 @@ def test_a_partial_user_config_keeps_every_other_default(tmp_path):
     ({"map": {"voxel_size": 0}}, r"map.voxel_size: Input should be greater than 0 \(got 0\)"),
     ({"map": {"voxel_size": -0.2}}, r"map.voxel_size: Input should be greater than 0 \(got -0.2\)"),
     ({"ekf": {"q_scale": -5.0}}, r"ekf.q_scale: Input should be greater than 0 \(got -5.0\)"),
-    ({"odometry": {"normal_max_nn": 0}}, r"odometry.normal_max_nn: Input should be greater than or equal to 1 \(got 0\)"),
+    ({"odometry": {"covariance_neighbours": 0}}, r"odometry.covariance_neighbours: Input should be greater than or equal to 1 \(got 0\)"),
     ({"dataset": {"imu_gap_factor": -1}}, r"dataset.imu_gap_factor: Input should be greater than 1 \(got -1\)"),
     ({"evaluation": {"rpe_delta": 0}}, r"evaluation.rpe_delta: Input should be greater than or equal to 1 \(got 0\)"),
     ({"evaluation": {"max_time_diff": -0.01}}, r"evaluation.max_time_diff: Input should be greater than or equal to 0"),

@@ -66,7 +66,6 @@ class FrameStats:
     deskewed_imu: int = 0  # of which with the IMU's motion inside the sweep (the rest: constant velocity)
     empty_scans: int = 0  # frames with no point left after the range crop
     moving_points_dropped: int = 0  # ICP points left out as moving (map.visibility.odometry_filter)
-    local_map_removed: int = 0  # local-map points dropped as seen through by a later scan
     seen_through_removed: int = 0  # map points the last map build removed as seen through (moving objects)
     nis: list[float] = field(default_factory=list)
 
@@ -162,7 +161,6 @@ class LidarMapper(FrameLog):
         self._sensor_stamps.append(t_sensor)
         T_world_sensor = self._ekf.T_world_imu @ self._T_imu_sensor
         self._odom.update_map(scan, T_world_sensor)
-        self._clear_local_map(scan, T_world_sensor)
         self._map(scan, T_world_sensor)
         return self._log(t, T_world_sensor, t_start)
 
@@ -205,9 +203,10 @@ class LidarMapper(FrameLog):
         return scan
 
     def _without_moving(self, scan, T_world_sensor_guess: np.ndarray, t: float):
-        """``scan`` without the ICP and local-map points that lie where the scan ``lag_s`` earlier
-        saw through (something arrived there since: a moving object); the full-resolution points
-        stay for the keyframes. Also remembers this scan for later frames."""
+        """``scan`` without the registered (and mapped) points that lie where the scan ``lag_s``
+        earlier saw through (something arrived there since: a moving object); their covariances are
+        computed from the points kept. The full-resolution points stay for the keyframes. Also
+        remembers this scan for later frames."""
         v = self._visibility
         if not (v.enabled and v.odometry_filter) or scan.empty:
             return scan
@@ -219,10 +218,8 @@ class LidarMapper(FrameLog):
             return scan
         views = [(T_old, image)]
         keep_src = ~seen_through_mask(se3.transform_points(T_world_sensor_guess, scan.source_points), views, v)
-        keep_map = ~seen_through_mask(se3.transform_points(T_world_sensor_guess, scan.map_points), views, v)
         self.stats.moving_points_dropped += int((~keep_src).sum())
-        return dataclasses.replace(scan, source_points=scan.source_points[keep_src],
-                                   map_points=scan.map_points[keep_map])
+        return dataclasses.replace(scan, source_points=scan.source_points[keep_src])
 
     def _map(self, scan, T_world_sensor: np.ndarray) -> None:
         backend = self._backend
@@ -272,16 +269,6 @@ class LidarMapper(FrameLog):
             self._views.append(RangeImage.from_points(points_sensor, self._visibility))
             if T_world_sensor is not None:
                 self._view_poses.append(T_world_sensor.copy())
-
-    def _clear_local_map(self, scan, T_world_sensor: np.ndarray) -> None:
-        """The odometry's local map without what this scan sees through (moving objects left behind)."""
-        v = self._visibility
-        if not (v.enabled and v.local_map) or scan.empty:
-            return
-        local = self._odom.map
-        removed = seen_through_mask(local.points, [(T_world_sensor, RangeImage.from_points(scan.points, v))], v)
-        self.stats.local_map_removed += int(removed.sum())
-        local.remove(removed)
 
     def _remove_seen_through(self) -> None:
         """Drop the map points some keyframe's scan saw through (:mod:`flockmap.mapping.visibility`)."""
