@@ -35,7 +35,7 @@ odometry:  # LiDAR scan-to-map VGICP odometry (registration/odometry.py ``Odomet
   threshold_sigma_scale: 3.0  # (> 0) threshold = scale * sigma of recent prediction errors
   min_fitness: 0.3  # (>= 0, <= 1) below this fraction of matched points a registration is a failure
   min_conditioning: 0.003  # (>= 0, <= 1) below this (unit-free) conditioning a registration is degenerate
-  num_threads: 0  # (>= 0) registration and covariance threads; 0: every core
+  num_threads: 0  # (>= 0) registration and covariance threads; 0: OMP_NUM_THREADS, else the CPUs the process may use
 ekf:  # The EKF (fusion/ekf.py ``EkfParams``), its IMU noise and the odometry updates' R.
   q_scale: 5.0  # (> 0) multiplies the IMU noise densities in the filter (unmodelled effects)
   cv_accel_sigma: 3.0  # (> 0) m/s^2/sqrt(Hz), process noise of the constant-velocity model

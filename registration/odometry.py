@@ -72,7 +72,7 @@ class OdometryParams:
     threshold_sigma_scale: Positive = 3.0  # threshold = scale * sigma of recent prediction errors
     min_fitness: Fraction = 0.3  # below this fraction of matched points a registration is a failure
     min_conditioning: Fraction = 0.003  # below this (unit-free) conditioning a registration is degenerate
-    num_threads: NonNegativeInt = 0  # registration and covariance threads; 0: every core
+    num_threads: NonNegativeInt = 0  # registration and covariance threads; 0: OMP_NUM_THREADS, else the CPUs the process may use
 
 
 @dataclass(frozen=True)
@@ -104,7 +104,7 @@ class PreparedScan:
 class LidarOdometry:
     def __init__(self, params: OdometryParams):
         self.params = params
-        self.threads = params.num_threads or os.cpu_count() or 1
+        self.threads = params.num_threads or available_threads()
         self.map = _voxel_map(params.map_voxel_size, params.map_horizon_scans)
         self._coarse = _voxel_map(params.coarse_voxel_size, params.map_horizon_scans)
         self.threshold = AdaptiveThreshold(
@@ -170,6 +170,18 @@ class LidarOdometry:
         result = self.register(scan, T_world_sensor_guess)
         self.update_map(scan, result.T_target_source if result.converged else T_world_sensor_guess)
         return result
+
+
+def available_threads() -> int:
+    """The threads ``num_threads = 0`` means: ``OMP_NUM_THREADS`` when set, else the CPUs this
+    process may run on (its affinity, not the machine's count: a sweep worker pinned to one CPU
+    runs one thread, so its sums are the same bit for bit on every executor)."""
+    env = os.environ.get("OMP_NUM_THREADS", "").strip()
+    if env.isdigit() and int(env) > 0:
+        return int(env)
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return os.cpu_count() or 1
 
 
 def _voxel_map(leaf: float, horizon: int) -> small_gicp.GaussianVoxelMap:
