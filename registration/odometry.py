@@ -16,8 +16,10 @@ voxelized GICP from the caller's guess (the EKF's prediction).
 
 Large motion: when the adaptive threshold (kiss-icp's, :mod:`flockmap.registration.threshold`)
 says the prediction has recently been off by more than a fine voxel, a first pass registers
-onto a coarse voxel map (``coarse_voxel_size``, fed the same scans) with a gate that wide; the
-fine pass starts from its result. At 10 Hz with an IMU that never happens; at 2 Hz (nuScenes,
+onto a coarse voxel map (``coarse_voxel_size``, fed the same scans) with a gate that wide, and a
+second fine pass starts from its result; the fine pass from the guess and the one through the
+coarse map compete (more inliers, else the lower mean residual), so a coarse pass that settled
+off cannot pull a good guess away. At 10 Hz with an IMU that never happens; at 2 Hz (nuScenes,
 metres between frames) it does every frame.
 
 Information: small_gicp's final Hessian ``H = sum J^T M J`` is over a right perturbation
@@ -112,7 +114,8 @@ class LidarOdometry:
             params.threshold_sigma_scale, params.max_range,
         )
         self._T_last: np.ndarray | None = None
-        self.coarse_passes = 0  # registrations that needed the coarse first pass
+        self.coarse_passes = 0  # registrations that ran the coarse pass (the prediction was uncertain)
+        self.coarse_chosen = 0  # ... and whose result came through it
 
     def prepare(self, points_sensor: np.ndarray) -> PreparedScan:
         """Range crop and downsampling; the covariances follow on first use (:class:`PreparedScan`)."""
@@ -131,13 +134,19 @@ class LidarOdometry:
         if scan.cloud is None:
             return _failure(T_world_sensor_guess, f"only {len(scan.source_points)} points after downsampling")
         thr = self.threshold.value
-        T_start = np.asarray(T_world_sensor_guess, dtype=np.float64)
+        T_guess = np.asarray(T_world_sensor_guess, dtype=np.float64)
+        res = self._align(self.map, scan.cloud, T_guess, p.map_voxel_size)
         if thr > p.map_voxel_size:
-            coarse = self._align(self._coarse, scan.cloud, T_start, max(thr, p.coarse_voxel_size))
+            # the coarse pass is a second candidate, not a replacement: on a shallow 4 m voxel map it
+            # can settle a few degrees off, and a fine pass from there then finds a wrong minimum
+            # (measured: 2.4 degrees, 74% inliers) while the fine pass from the guess was right
+            coarse = self._align(self._coarse, scan.cloud, T_guess, max(thr, p.coarse_voxel_size))
             if coarse.num_inliers >= p.min_fitness * len(scan.source_points):
-                T_start = coarse.T_target_source
                 self.coarse_passes += 1
-        res = self._align(self.map, scan.cloud, T_start, p.map_voxel_size)
+                via_coarse = self._align(self.map, scan.cloud, coarse.T_target_source, p.map_voxel_size)
+                if _better(via_coarse, res):
+                    res = via_coarse
+                    self.coarse_chosen += 1
         fitness = res.num_inliers / len(scan.source_points)
         if fitness < p.min_fitness:
             return _failure(T_world_sensor_guess, f"fitness {fitness:.2f} below {p.min_fitness:.2f}", fitness=fitness)
@@ -188,6 +197,16 @@ def _voxel_map(leaf: float, horizon: int) -> small_gicp.GaussianVoxelMap:
     m = small_gicp.GaussianVoxelMap(leaf)
     m.set_lru(horizon=horizon, clear_cycle=max(1, min(10, horizon // 10)))
     return m
+
+
+def _better(a, b) -> bool:
+    """Whether alignment ``a`` beats ``b`` (two fine alignments of the same scan onto the same map):
+    clearly more inliers (2% of them), else at about the same count the lower mean residual."""
+    if a.num_inliers > 1.02 * b.num_inliers:
+        return True
+    if a.num_inliers < 0.98 * b.num_inliers:
+        return False
+    return a.error / max(a.num_inliers, 1) < b.error / max(b.num_inliers, 1)
 
 
 def _failure(T_guess: np.ndarray, reason: str, fitness: float = 0.0) -> RegistrationResult:

@@ -170,3 +170,23 @@ def test_points_dropped_before_registration_take_no_part_in_the_covariances():
     before = np.asarray(scan.cloud.covs())[:, :3, :3][keep]
     assert normal_is_y(covs).all()
     assert (~normal_is_y(before)).sum() >= 10, (~normal_is_y(before)).sum()  # measured 23 of 970
+
+
+def test_a_coarse_pass_that_settles_off_cannot_pull_a_good_guess_away():
+    """The coarse pass competes with the fine pass from the guess: here the coarse map holds the
+    first scan 12 degrees and 1.6 m off, so the coarse pass settles off. A fine pass started
+    from there ends 1.1 m and 6 degrees off with 27% inliers (measured), the refusal the old
+    coarse-then-fine chain gave; the fine pass from the guess wins and is right."""
+    cfg = load_config()
+    scen = build_scenario(cfg.simulator)
+    T0, T1 = scen.T_world_lidar(np.array([60, 63]) / cfg.simulator.rate_hz)
+    odom = LidarOdometry(odometry_params(cfg))
+    first = odom.prepare(scen.scan(60).points)
+    odom.map.insert(first.cloud, T0)
+    odom._coarse.insert(first.cloud, T0 @ se3.from_rotvec_translation([0, 0, np.radians(12.0)], [1.5, 0.5, 0]))
+    assert odom.threshold.value > odom.params.map_voxel_size  # no motion statistics yet: the coarse pass runs
+    result = odom.register(odom.prepare(scen.scan(63).points), T1 @ se3.make_T(t=[0.1, -0.05, 0.0]))
+    assert result.converged, result.reason
+    trans, rot = se3.pose_error(T1, result.T_target_source)
+    assert trans < 0.03 and rot < 0.2, (trans, rot)
+    assert (odom.coarse_passes, odom.coarse_chosen) == (1, 0)
