@@ -154,13 +154,18 @@ class LidarMapper(FrameLog):
             pts = self._deskew(pts, point_times, t_sensor, samples)
         scan = self._odom.prepare(pts)
         self.stats.empty_scans += int(scan.empty)
+        T_registered = None
         if self._ekf is None:
             self._start(t_sensor, samples)
         else:
-            scan = self._predict_and_update(scan, t_sensor, samples)
+            scan, T_registered = self._predict_and_update(scan, t_sensor, samples)
         self._sensor_stamps.append(t_sensor)
         T_world_sensor = self._ekf.T_world_imu @ self._T_imu_sensor
-        self._odom.update_map(scan, T_world_sensor)
+        # The odometry's local map takes the scan where the registration put it (when the filter
+        # accepted it), not at the fused pose: a map built at the fused poses inherits the IMU's
+        # errors (a gyro bias the filter has not learnt yet turns it), and later registrations,
+        # aligned to that map, then measure only the newest increment of the error, never the whole.
+        self._odom.update_map(scan, T_world_sensor if T_registered is None else T_registered)
         self._map(scan, T_world_sensor)
         return self._log(t, T_world_sensor, t_start)
 
@@ -177,7 +182,8 @@ class LidarMapper(FrameLog):
 
     def _predict_and_update(self, scan, t: float, samples):
         """Predict, register, update; returns the scan as registered (without moving points when
-        ``map.visibility.odometry_filter``)."""
+        ``map.visibility.odometry_filter``) and the registered ``T_world_sensor`` when the filter
+        accepted it (else None)."""
         cfg, ekf, st = self.config, self._ekf, self.stats
         if self.use_imu and samples is not None:
             self._clock.observe(samples)
@@ -190,7 +196,7 @@ class LidarMapper(FrameLog):
             st.registration_failures += 1
             log.warning("frame %d (t=%.3f s): registration failed (%s); keeping the prediction",
                         len(self._poses), t, result.reason)
-            return scan
+            return scan, None
         st.registered += 1
         R_meas = pose_measurement_covariance(
             result.information, result.inlier_rmse, ekf.T_world_imu, self._T_imu_sensor,
@@ -200,7 +206,7 @@ class LidarMapper(FrameLog):
         st.nis.append(outcome.nis)
         st.nis_rejections += int(not outcome.accepted)
         st.reanchors += int(outcome.reanchored)
-        return scan
+        return scan, (result.T_target_source if outcome.accepted else None)
 
     def _without_moving(self, scan, T_world_sensor_guess: np.ndarray, t: float):
         """``scan`` without the registered (and mapped) points that lie where the scan ``lag_s``
