@@ -36,6 +36,7 @@ from flockmap.mapping.occupancy import OccupancyParams
 from flockmap.mapping.rgbd_backend import RgbdBackendParams
 from flockmap.mapping.tsdf import TsdfParams
 from flockmap.mapping.visibility import VisibilityParams
+from flockmap.registration.ground import GroundParams
 from flockmap.registration.odometry import OdometryParams
 from flockmap.registration.vo_params import VoParams
 from flockmap.ranges import AboveOne, Count, Degrees, Elevation, Fraction, NonNegative, NonNegativeInt, Positive, describe
@@ -168,6 +169,16 @@ class EkfConfig(_fields_of(EkfParams, exclude=("imu_noise", "gravity_m_s2"))):
             raise ValueError("nis_gate_probability must be in (0.5, 1)")
         if self.r_trans_floor <= 0 or self.r_rot_floor_deg <= 0:
             raise ValueError("r_trans_floor and r_rot_floor_deg must be > 0")
+        return self
+
+
+class GroundConfig(_fields_of(GroundParams)):
+    """The ground as a height, roll and pitch measurement of a ground vehicle (registration/ground.py ``GroundParams``)."""
+
+    @model_validator(mode="after")
+    def _checks(self):
+        if not self.min_range < self.max_range:
+            raise ValueError(f"need min_range < max_range, got {self.min_range} and {self.max_range}")
         return self
 
 
@@ -351,6 +362,7 @@ class FlockmapConfig(_Strict):
     preprocess: PreprocessConfig = Field(default_factory=PreprocessConfig)
     odometry: OdometryConfig = Field(default_factory=OdometryConfig)
     ekf: EkfConfig = Field(default_factory=EkfConfig)
+    ground: GroundConfig = Field(default_factory=GroundConfig)
     map: MapConfig = Field(default_factory=MapConfig)
     backend: BackendConfig = Field(default_factory=BackendConfig)
     rgbd: RgbdConfig = Field(default_factory=RgbdConfig)

@@ -51,6 +51,22 @@ ekf:  # The EKF (fusion/ekf.py ``EkfParams``), its IMU noise and the odometry up
   r_rmse_scale: 1.0  # (>= 0) R = floor^2 + scale * rmse^2 * inv(information)
   adaptive_r: false  # innovation-based (windowed covariance matching) scaling of R
   adaptive_window: 30  # (>= 1) updates in the matching window
+ground:  # The ground as a height, roll and pitch measurement of a ground vehicle (registration/ground.py ``GroundParams``).
+  enabled: false  # a ground vehicle: fuse the scan's ground against the mapped ground (height, roll, pitch)
+  cell_size: 1.0  # (> 0) m, cells of the ground height map
+  min_range: 3.0  # (>= 0) m, horizontal distance from the sensor of the ground returns used ...
+  max_range: 30.0  # (> 0) m ... and the farthest
+  below_sensor_m: 0.5  # (>= 0) m, ground candidates lie at least this far below the sensor
+  plane_threshold: 0.1  # (> 0) m, a return this close to the scan's fitted ground plane is ground
+  max_tilt_deg: 10.0  # (> 0, <= 180) the fitted plane's normal is at most this far from the world's up
+  residual_gate: 0.3  # (> 0) m, ground returns this far from their cell's mapped height are left out
+  insert_range: 20.0  # (> 0) m, ground returns this close fill the ground height map ...
+  max_observations: 3  # (>= 1) ... a cell averages its first this many scans, then stays as it is
+  map_radius: 100.0  # (> 0) m, cells farther from the sensor are dropped
+  min_points: 200  # (>= 1) fewer matched ground returns: no measurement
+  height_floor: 0.01  # (> 0) m, smallest standard deviation of a ground height measurement
+  tilt_floor_deg: 0.05  # (> 0) deg, smallest standard deviation of its roll and pitch
+  sigma_scale: 1.0  # (>= 0) covariance = floor^2 + scale * rmse^2 * inv(J^T J)
 map:  # The exported voxel map (LiDAR).
   voxel_size: 0.2  # (> 0) m, exported voxel point map (first point per voxel kept)
   keyframe_distance: 1.0  # (> 0) m, without a back end a scan joins the map after this much travel ...

@@ -278,6 +278,27 @@ class PoseEkf:
         self._track_rate()
         return UpdateOutcome(True, nis, self.gate, False, self.T_world_imu)
 
+    def update_subspace(self, y: np.ndarray, H_pose: np.ndarray, R_meas: np.ndarray) -> UpdateOutcome:
+        """Fuse a measurement of part of the pose: ``y = H_pose @ [dp (world), dtheta (imu)] + noise``
+        (``y``: k values, ``H_pose``: k x 6, ``R_meas``: k x k), the correction a sensor says the
+        nominal pose needs in those k directions (a ground plane's height and tilt). Gated by NIS
+        at the filter's gate probability with k degrees of freedom; a rejected one is dropped
+        (it never re-anchors the filter)."""
+        if self.t is None:
+            raise RuntimeError("PoseEkf.update_subspace called before initialize")  # a programming error
+        y = np.asarray(y, dtype=np.float64).reshape(-1)
+        H = np.asarray(H_pose, dtype=np.float64) @ _H
+        if H.shape != (len(y), 15) or np.shape(R_meas) != (len(y), len(y)) or not np.all(np.isfinite(y)):
+            raise FusionError("a subspace measurement needs finite y (k,), H_pose (k, 6) and R (k, k)")
+        S = H @ self.P @ H.T + R_meas
+        nis = float(y @ np.linalg.solve(S, y))
+        gate = float(chi2.ppf(self.params.nis_gate_probability, df=len(y)))
+        if nis > gate:
+            return UpdateOutcome(False, nis, gate, False, self.T_world_imu)
+        dx, self.P = kf_update(np.zeros(15), self.P, y, R_meas, H)
+        self._inject(dx)
+        return UpdateOutcome(True, nis, gate, False, self.T_world_imu)
+
     def _inject(self, dx: np.ndarray) -> None:
         self.p = self.p + dx[P_]
         self.v = self.v + dx[V_]

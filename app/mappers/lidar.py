@@ -47,6 +47,7 @@ from flockmap.mapping.keyframes import KeyframeSelector
 from flockmap.mapping.visibility import RangeImage, VisibilityParams, seen_through_mask
 from flockmap.mapping.voxel_map import VoxelMap
 from flockmap.registration.deskew import deskew, deskew_with_poses
+from flockmap.registration.ground import GroundParams, ground_alignment, ground_returns
 from flockmap.registration.odometry import LidarOdometry, OdometryParams
 
 log = logging.getLogger(__name__)
@@ -67,6 +68,8 @@ class FrameStats:
     empty_scans: int = 0  # frames with no point left after the range crop
     moving_points_dropped: int = 0  # ICP points left out as moving (map.visibility.odometry_filter)
     local_map_removed: int = 0  # local-map points dropped as seen through by a later scan
+    ground_updates: int = 0  # frames whose ground fixed height, roll and pitch (config ground)
+    ground_rejections: int = 0  # ground measurements the NIS gate refused
     seen_through_removed: int = 0  # map points the last map build removed as seen through (moving objects)
     nis: list[float] = field(default_factory=list)
 
@@ -125,6 +128,8 @@ class LidarMapper(FrameLog):
         self._map_keyframes = KeyframeSelector(cfg.map.keyframe_distance, cfg.map.keyframe_angle_deg)
         self._rot_floor = np.radians(cfg.ekf.r_rot_floor_deg)
         self._visibility = params_from(VisibilityParams, cfg.map.visibility)
+        self._ground = params_from(GroundParams, cfg.ground)
+        self._ground_map = self._ground.new_map()
         self._views: list[RangeImage] = []  # per map keyframe (backend keyframe), with visibility removal
         self._recent: list[tuple] = []  # (t, T_world_sensor guess, RangeImage) of recent scans (odometry_filter)
         self._view_poses: list[np.ndarray] = []  # without a back end: the poses they entered the map at
@@ -160,6 +165,7 @@ class LidarMapper(FrameLog):
         else:
             scan = self._predict_and_update(scan, t_sensor, samples)
         self._sensor_stamps.append(t_sensor)
+        self._fuse_ground(scan.points)
         T_world_sensor = self._ekf.T_world_imu @ self._T_imu_sensor
         self._odom.update_map(scan, T_world_sensor)
         self._clear_local_map(scan, T_world_sensor)
@@ -203,6 +209,32 @@ class LidarMapper(FrameLog):
         st.nis_rejections += int(not outcome.accepted)
         st.reanchors += int(outcome.reanchored)
         return scan
+
+    def _fuse_ground(self, points_sensor: np.ndarray) -> None:
+        """``config.ground``: the scan's ground against the mapped ground as a height, roll and
+        pitch update (:mod:`flockmap.registration.ground`), then the scan's ground into the map."""
+        g = self._ground
+        if not g.enabled or len(points_sensor) == 0:
+            return
+        ekf = self._ekf
+        T_world_sensor = ekf.T_world_imu @ self._T_imu_sensor
+        pts = se3.transform_points(T_world_sensor, points_sensor)
+        on_ground = ground_returns(pts, T_world_sensor[:3, 3], g)
+        fix = ground_alignment(pts[on_ground], ekf.p, self._ground_map, g)
+        if fix is not None:
+            H = np.zeros((3, 6))
+            H[0, 2] = 1.0  # dz (world)
+            H[1:3, 3:6] = ekf.R[0:2, :]  # world tilt phi = R dtheta
+            outcome = ekf.update_subspace(fix.delta, H, fix.covariance)
+            self.stats.ground_updates += int(outcome.accepted)
+            self.stats.ground_rejections += int(not outcome.accepted)
+            T_world_sensor = ekf.T_world_imu @ self._T_imu_sensor
+        sensor = T_world_sensor[:3, 3]
+        ground = se3.transform_points(T_world_sensor, points_sensor[on_ground])
+        near = np.sum((ground[:, :2] - sensor[:2]) ** 2, axis=1) <= g.insert_range**2
+        self._ground_map.insert(ground[near])
+        if len(self._poses) % 50 == 0:
+            self._ground_map.remove_far(sensor[:2])
 
     def _without_moving(self, scan, T_world_sensor_guess: np.ndarray, t: float):
         """``scan`` without the ICP and local-map points that lie where the scan ``lag_s`` earlier
