@@ -34,7 +34,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from flockmap.mapping.ground_map import GroundHeightMap
 from flockmap.ranges import Count, Degrees, NonNegative, Positive
 
 
@@ -57,9 +56,6 @@ class GroundParams:
     height_floor: Positive = 0.01  # m, smallest standard deviation of a ground height measurement
     tilt_floor_deg: Positive = 0.05  # deg, smallest standard deviation of its roll and pitch
     sigma_scale: NonNegative = 1.0  # covariance = floor^2 + scale * rmse^2 * inv(J^T J)
-
-    def new_map(self) -> GroundHeightMap:
-        return GroundHeightMap(self.cell_size, self.max_observations, self.map_radius)
 
 
 @dataclass(frozen=True)
@@ -96,11 +92,12 @@ def ground_returns(points_world: np.ndarray, sensor_world: np.ndarray, p: Ground
     return mask
 
 
-def ground_alignment(ground_world: np.ndarray, origin_world: np.ndarray, ground_map: GroundHeightMap,
+def ground_alignment(ground_world: np.ndarray, origin_world: np.ndarray, ground_map,
                      p: GroundParams) -> GroundFix | None:
     """The correction that puts ``ground_world`` (Nx3, the scan's ground returns at the filter's
-    pose) onto ``ground_map``, tilting about ``origin_world``; None when too few returns match or
-    they do not fix the tilt (all on a line)."""
+    pose) onto ``ground_map`` (anything with ``heights(xy) -> (height, known)``, such as
+    :class:`flockmap.mapping.ground_map.GroundHeightMap`), tilting about ``origin_world``; None
+    when too few returns match or they do not fix the tilt (all on a line)."""
     g = np.asarray(ground_world, dtype=np.float64)
     if len(g) < p.min_points:
         return None

@@ -73,7 +73,7 @@ def test_height_map_keeps_its_first_observations_and_forgets_far_cells():
 
 @pytest.mark.parametrize("dz, roll_deg, pitch_deg", [(0.08, 0.0, 0.0), (0.0, 0.6, -0.4), (-0.05, -0.3, 0.5)])
 def test_alignment_recovers_a_known_height_and_tilt_offset_on_simulated_scans(sim, dz, roll_deg, pitch_deg):
-    ground_map = P.new_map()
+    ground_map = GroundHeightMap(P.cell_size, P.max_observations, P.map_radius)
     for k in range(20, 30):  # earlier scans at their true poses map the ground
         pts, T = _scan_world(sim, k)
         world = se3.transform_points(T, pts)
@@ -94,7 +94,7 @@ def test_alignment_recovers_a_known_height_and_tilt_offset_on_simulated_scans(si
 def test_alignment_needs_mapped_ground():
     rng = np.random.default_rng(1)
     pts = np.column_stack([rng.uniform(-20, 20, size=(3000, 2)), np.zeros(3000)])
-    assert ground_alignment(pts, np.zeros(3), P.new_map(), P) is None
+    assert ground_alignment(pts, np.zeros(3), GroundHeightMap(P.cell_size, P.max_observations, P.map_radius), P) is None
 
 
 def test_subspace_update_corrects_only_the_measured_directions_and_gates_outliers():
@@ -113,3 +113,18 @@ def test_subspace_update_corrects_only_the_measured_directions_and_gates_outlier
     assert np.degrees(roll[0]) == pytest.approx(0.5, abs=0.1) and abs(roll[2]) < 1e-9
     assert not ekf.update_subspace(np.array([50.0, 0.0, 0.0]), H, R).accepted
     assert ekf.p[2] == pytest.approx(0.0, abs=0.01)
+
+
+def test_mapper_fuses_the_ground_every_frame_and_stays_on_the_ground_truth(sim):
+    """End to end: with ``ground.enabled`` the LiDAR mapper fuses the ground in (nearly) every frame
+    and its trajectory stays within a few centimetres of the simulator's (a wrong sign or frame in
+    the update would tilt or lift it by decimetres within these 40 frames)."""
+    from flockmap.datasets.registry import open_dataset
+    from flockmap.export.results import evaluate_against_gt
+    from flockmap.pipeline import run_dataset
+
+    cfg = load_config(overrides={"ground": {"enabled": True}})
+    res = run_dataset(open_dataset(sim, cfg.dataset), cfg, progress=False)
+    assert res.stats.ground_updates >= 35 and res.stats.ground_rejections <= 2
+    ev = evaluate_against_gt(res.gt, res.trajectory, cfg)
+    assert ev.ate.rmse < 0.03

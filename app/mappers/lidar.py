@@ -43,6 +43,7 @@ from flockmap.mappers.common import (
     make_filter, params_from, start_filter,
 )
 from flockmap.mapping.backend import BackendParams, LoopClosingBackend
+from flockmap.mapping.ground_map import GroundHeightMap
 from flockmap.mapping.keyframes import KeyframeSelector
 from flockmap.mapping.visibility import RangeImage, VisibilityParams, seen_through_mask
 from flockmap.mapping.voxel_map import VoxelMap
@@ -128,7 +129,8 @@ class LidarMapper(FrameLog):
         self._rot_floor = np.radians(cfg.ekf.r_rot_floor_deg)
         self._visibility = params_from(VisibilityParams, cfg.map.visibility)
         self._ground = params_from(GroundParams, cfg.ground)
-        self._ground_map = self._ground.new_map()
+        self._ground_map = GroundHeightMap(self._ground.cell_size, self._ground.max_observations,
+                                           self._ground.map_radius)
         self._views: list[RangeImage] = []  # per map keyframe (backend keyframe), with visibility removal
         self._recent: list[tuple] = []  # (t, T_world_sensor guess, RangeImage) of recent scans (odometry_filter)
         self._view_poses: list[np.ndarray] = []  # without a back end: the poses they entered the map at
