@@ -155,8 +155,8 @@ class EkfConfig(_fields_of(EkfParams, exclude=("imu_noise", "gravity_m_s2"))):
     gyro_noise_density: Positive | None = None
     accel_bias_random_walk: Positive | None = None
     gyro_bias_random_walk: Positive | None = None
-    r_trans_floor: Positive = 0.02  # m, smallest standard deviation of an odometry position update
-    r_rot_floor_deg: Positive = 0.2  # deg, smallest standard deviation of an odometry rotation update
+    r_trans_floor: Positive = 0.002  # m, smallest standard deviation of an odometry position update (the scan-to-map error, a few mm)
+    r_rot_floor_deg: Positive = 0.02  # deg, smallest standard deviation of an odometry rotation update
     r_rmse_scale: NonNegative = 1.0  # R = floor^2 + scale * rmse^2 * inv(information)
     adaptive_r: bool = False  # innovation-based (windowed covariance matching) scaling of R
     adaptive_window: Count = 30  # updates in the matching window

@@ -47,8 +47,8 @@ ekf:  # The EKF (fusion/ekf.py ``EkfParams``), its IMU noise and the odometry up
   gyro_noise_density: null  # (> 0)
   accel_bias_random_walk: null  # (> 0)
   gyro_bias_random_walk: null  # (> 0)
-  r_trans_floor: 0.02  # (> 0) m, smallest standard deviation of an odometry position update
-  r_rot_floor_deg: 0.2  # (> 0) deg, smallest standard deviation of an odometry rotation update
+  r_trans_floor: 0.002  # (> 0) m, smallest standard deviation of an odometry position update (the scan-to-map error, a few mm)
+  r_rot_floor_deg: 0.02  # (> 0) deg, smallest standard deviation of an odometry rotation update
   r_rmse_scale: 1.0  # (>= 0) R = floor^2 + scale * rmse^2 * inv(information)
   adaptive_r: false  # innovation-based (windowed covariance matching) scaling of R
   adaptive_window: 30  # (>= 1) updates in the matching window

@@ -169,3 +169,32 @@ def test_stamp_jitter_is_absorbed_by_the_scan_clock(sim_dir):
     clean = ate(100, False)
     assert ate(100, True) < 1.25 * clean
     assert ate(0, True) > 1.4 * clean  # what the clock removes
+
+
+def _fed_mapper(sim_dir, cfg, corrupt=None):
+    """A LidarMapper fed the dataset frame by frame; ``corrupt(k, points) -> points`` edits scans."""
+    ds = open_dataset(sim_dir, cfg.dataset)
+    info = ds.info
+    mapper = flockmap.LidarMapper(cfg, T_imu_sensor=info.T_imu_sensor, imu_noise=info.imu_noise)
+    sizes = []
+    for k, frame in enumerate(ds):
+        t = frame.timestamp
+        imu = info.imu.between(t - ALIGNMENT_WINDOW_S, t + ALIGNMENT_WINDOW_S) if k == 0 else frame.imu
+        points = frame.points if corrupt is None else corrupt(k, frame.points)
+        mapper.register_frame(points, t, imu=_imu_array(imu))
+        sizes.append(mapper._odom.map.size())
+    return mapper, sizes
+
+
+def test_the_filter_is_as_confident_as_its_registrations(sim_dir):
+    """The odometry updates' R is what the scan-to-map registration's error is (a few mm, a few
+    hundredths of a degree), so the NIS approaches a consistent 6-dof filter's (chi-square median
+    5.35). With R floors of 2 cm / 0.2 deg (ten times that error) the filter followed the IMU's
+    prediction instead of the registration, and the local map, grown at the fused poses, drifted
+    with the prediction's errors. Measured on the 50 m world (550 scans): NIS median 0.22 -> 3.7,
+    front-end ATE 0.034 -> 0.012 m. On these first 80 scans (the standstill, the ramp; the filter's
+    covariance still settling): NIS median 0.023 with the old floors, 0.35 with the new."""
+    mapper, _ = _fed_mapper(sim_dir, flockmap.load_config())
+    nis = np.array(mapper.stats.nis)
+    assert len(nis) == FRAMES - 1 and mapper.stats.nis_rejections == 0
+    assert 0.2 < np.median(nis) < 12.0, np.median(nis)
