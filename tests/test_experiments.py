@@ -74,8 +74,9 @@ def test_bench_pose_graph_cli(tmp_path, capsys):
 def test_adaptive_noise_experiment_runs_both_ways_on_the_same_data(tmp_path, capsys):
     """Adaptive R where it has work to do: an R ten times too confident (the registration term scaled
     by 0.1, floors near zero), so the innovations exceed what the filter predicts and the
-    inflate-only adapter raises R. With the default R (2 cm / 0.2 deg floors) this data's NIS
-    median is 0.19, below the consistent value, and the switch changes nothing (checked last)."""
+    inflate-only adapter raises R. With the default R (2 mm / 0.02 deg floors) this data's NIS
+    median stays below 1 (the first 4 s: the standstill and the ramp, the filter's covariance still
+    settling; 0.19 with the earlier 2 cm / 0.2 deg floors), and the switch changes nothing (checked last)."""
     from flockmap.config import load_config
     from flockmap.datasets.registry import open_dataset
     from flockmap.export.results import evaluate_against_gt
