@@ -34,19 +34,24 @@ def test_tune_cli_end_to_end_and_tuned_config_round_trips(tmp_path, capsys):
     data = tmp_path / "sim"
     simulate(load_config().simulator, data, max_frames=40, progress=False)
     out = tmp_path / "tune"
-    assert main(["tune", str(data), "--params", "ekf_q_scale,keyframe_dist", "--particles", "2",
+    # ekf_r_scale, not ekf_q_scale: with the 2 mm / 0.02 deg R floors the default q_scale beat both
+    # seeded particles on these 40 frames, and a tuned config equal to the default cannot show
+    # that tuned.yaml is what gets applied (the last check below)
+    assert main(["tune", str(data), "--params", "ekf_r_scale,keyframe_dist", "--particles", "2",
                  "--iterations", "1", "--workers", "2", "--out", str(out), "--no-progress"]) == 0
     report = json.loads((out / "tune.json").read_text())
-    assert set(report["params"]) == {"ekf_q_scale", "keyframe_dist"}
+    assert set(report["params"]) == {"ekf_r_scale", "keyframe_dist"}
     assert report["evaluations"] == 2 * 2 + 1 and (out / "convergence.png").is_file()
     history = np.asarray(report["history"])
     assert len(history) == 2 and np.all(np.diff(history) <= 0) and history[-1] == report["cost"]
     tuned = load_config(out / "tuned.yaml")  # usable by `flockmap run --config`
-    assert tuned.ekf.q_scale == pytest.approx(report["params"]["ekf_q_scale"])
+    base = load_config()
+    assert tuned.ekf.r_trans_floor == pytest.approx(base.ekf.r_trans_floor * report["params"]["ekf_r_scale"])
+    assert tuned.ekf.r_rot_floor_deg == pytest.approx(base.ekf.r_rot_floor_deg * report["params"]["ekf_r_scale"])
     assert tuned.backend.keyframe_distance == pytest.approx(report["params"]["keyframe_dist"])
     capsys.readouterr()
     # the reported costs are what the configs cost: `flockmap run` with tuned.yaml, and with the
-    # defaults, on the same data, give those ATEs (measured: 0.006211 and 0.006542 m, equal to the
+    # defaults, on the same data, give those ATEs (measured: 0.000824 and 0.000831 m, equal to the
     # report's to 1e-16)
     assert main(["run", str(data), "--config", str(out / "tuned.yaml"), "--out", str(tmp_path / "run"),
                  "--no-progress", "--no-snapshot"]) == 0

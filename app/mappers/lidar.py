@@ -169,10 +169,12 @@ class LidarMapper(FrameLog):
         self._sensor_stamps.append(t_sensor)
         self._fuse_ground(scan.points)
         T_world_sensor = self._ekf.T_world_imu @ self._T_imu_sensor
-        # The odometry's local map takes the scan where the registration put it (when the filter
-        # accepted it), not at the fused pose: a map built at the fused poses inherits the IMU's
-        # errors (a gyro bias the filter has not learnt yet turns it), and later registrations,
-        # aligned to that map, then measure only the newest increment of the error, never the whole.
+        # The odometry's local map takes the scan where the registration put it, not at the fused
+        # pose: a map built at the fused poses inherits the IMU's errors (a gyro bias the filter has
+        # not learnt yet turns it), and later registrations, aligned to that map, then measure only
+        # the newest increment of the error, never the whole. That holds when the filter's NIS gate
+        # refused the registration too: a frozen sensor repeating its last sweep registers where
+        # that sweep was taken, and putting it at the prediction would smear a stale copy ahead.
         self._odom.update_map(scan, T_world_sensor if T_registered is None else T_registered)
         self._map(scan, T_world_sensor)
         return self._log(t, T_world_sensor, t_start)
@@ -190,8 +192,8 @@ class LidarMapper(FrameLog):
 
     def _predict_and_update(self, scan, t: float, samples):
         """Predict, register, update; returns the scan as registered (without moving points when
-        ``map.visibility.odometry_filter``) and the registered ``T_world_sensor`` when the filter
-        accepted it (else None)."""
+        ``map.visibility.odometry_filter``) and the registered ``T_world_sensor`` when the
+        registration converged (else None), whether or not the filter accepted it."""
         cfg, ekf, st = self.config, self._ekf, self.stats
         if self.use_imu and samples is not None:
             self._clock.observe(samples)
@@ -214,7 +216,7 @@ class LidarMapper(FrameLog):
         st.nis.append(outcome.nis)
         st.nis_rejections += int(not outcome.accepted)
         st.reanchors += int(outcome.reanchored)
-        return scan, (result.T_target_source if outcome.accepted else None)
+        return scan, result.T_target_source
 
     def _fuse_ground(self, points_sensor: np.ndarray) -> None:
         """``config.ground``: the scan's ground against the mapped ground as a height, roll and
