@@ -177,14 +177,51 @@ def _pixel(az, el, el0, az_res, el_res, rows, cols) -> np.ndarray:
     return row * cols + col
 
 
+class _PointCells:
+    """The points bucketed on a cubic grid of ``cell`` metres: the indices of the points in the
+    cells a ball touches, so that a keyframe judges only the map near it (the whole map's distance
+    test per keyframe grew with the map and made the final removal quadratic in the run)."""
+
+    def __init__(self, points: np.ndarray, cell: float):
+        self.cell = cell
+        ijk = np.floor(points / cell).astype(np.int64)
+        self.lo = ijk.min(axis=0) if len(ijk) else np.zeros(3, dtype=np.int64)
+        self.shape = (ijk.max(axis=0) - self.lo + 1) if len(ijk) else np.ones(3, dtype=np.int64)
+        flat = np.ravel_multi_index((ijk - self.lo).T, self.shape) if len(ijk) else np.zeros(0, dtype=np.int64)
+        self.order = np.argsort(flat, kind="stable")
+        self.keys, self.starts = np.unique(flat[self.order], return_index=True)
+        self.ends = np.append(self.starts[1:], len(flat))
+
+    def near(self, center: np.ndarray, radius: float) -> np.ndarray:
+        """Indices (ascending) of the points in the cells overlapping the ball (a superset of it)."""
+        a = np.maximum(np.floor((center - radius) / self.cell).astype(np.int64) - self.lo, 0)
+        b = np.minimum(np.floor((center + radius) / self.cell).astype(np.int64) - self.lo, self.shape - 1)
+        if (b < a).any():
+            return np.zeros(0, dtype=np.int64)
+        grid = np.stack(np.meshgrid(*[np.arange(a[d], b[d] + 1) for d in range(3)], indexing="ij"), -1).reshape(-1, 3)
+        flat = np.ravel_multi_index(grid.T, self.shape)
+        pos = np.searchsorted(self.keys, flat)
+        hit = pos < len(self.keys)
+        hit[hit] = self.keys[pos[hit]] == flat[hit]
+        pos = pos[hit]
+        if len(pos) == 0:
+            return np.zeros(0, dtype=np.int64)
+        return np.sort(np.concatenate([self.order[s:e] for s, e in zip(self.starts[pos], self.ends[pos])]))
+
+
 def seen_through_mask(points_world: np.ndarray, views: list[tuple[np.ndarray, RangeImage]],
                       params: VisibilityParams) -> np.ndarray:
-    """(N,) bool: the world points that at least one view ``(T_world_sensor, RangeImage)`` saw through."""
+    """(N,) bool: the world points that at least one view ``(T_world_sensor, RangeImage)`` saw through.
+
+    Each view tests only the points in the grid cells within ``max_range`` of it (then the exact
+    distance), so the cost is the views times the points near each, not times the whole map."""
     pts = np.asarray(points_world, dtype=np.float64)
     removed = np.zeros(len(pts), dtype=bool)
+    cells = _PointCells(pts, 0.5 * params.max_range) if len(views) > 1 and len(pts) else None
     for T_world_sensor, image in views:
-        d2 = np.sum((pts - T_world_sensor[:3, 3]) ** 2, axis=1)
-        near = np.flatnonzero((d2 <= params.max_range ** 2) & ~removed)
+        cand = cells.near(T_world_sensor[:3, 3], params.max_range) if cells is not None else np.arange(len(pts))
+        d2 = np.sum((pts[cand] - T_world_sensor[:3, 3]) ** 2, axis=1)
+        near = cand[(d2 <= params.max_range ** 2) & ~removed[cand]]
         if len(near) == 0:
             continue
         local = se3.transform_points(se3.inv(T_world_sensor), pts[near])

@@ -175,3 +175,27 @@ def test_ground_test_removes_a_low_trail_over_bare_ground_and_keeps_a_wall_foot(
     later_off = [(np.eye(4), RangeImage.from_points(np.concatenate([ground, wall]), off))]
     # the range test alone misses much of it (the lowest layers most)
     assert seen_through_mask(pts, later_off, off)[n_static:].mean() < removed[n_static:].mean() - 0.3
+
+
+def test_grid_indexed_removal_equals_every_view_against_every_point():
+    """The cell index only narrows which points a view tests: the verdict is the one of testing
+    each view against the whole map (views scattered over 300 m, points out to 60 m from them,
+    some on the 40 m boundary)."""
+    p = VisibilityParams()
+    rng = np.random.default_rng(3)
+    views, pts = [], []
+    for _ in range(12):
+        T = se3.make_T(se3.so3_exp(np.array([0.0, 0.0, rng.uniform(-np.pi, np.pi)])), np.array([*rng.uniform(-150, 150, 2), 0.0]))
+        scan = rng.normal(size=(4000, 3)) * (15.0, 15.0, 1.0)
+        views.append((T, RangeImage.from_points(scan, p)))
+        d = rng.normal(size=(3000, 3))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        r = np.concatenate([rng.uniform(1.0, 60.0, 2900), np.full(100, p.max_range)])
+        pts.append(T[:3, 3] + d * r[:, None] * (1.0, 1.0, 0.1))
+    pts = np.concatenate(pts)
+    brute = np.zeros(len(pts), dtype=bool)
+    for T, image in views:
+        near = np.sum((pts - T[:3, 3]) ** 2, axis=1) <= p.max_range ** 2
+        brute[np.flatnonzero(near)[image.seen_through(se3.transform_points(se3.inv(T), pts[near]), p)]] = True
+    assert brute.sum() > 100
+    np.testing.assert_array_equal(seen_through_mask(pts, views, p), brute)
