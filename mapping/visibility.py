@@ -109,15 +109,17 @@ class RangeImage:
         rp = r[inside]
         out[inside] = np.isfinite(measured) & (measured > rp + params.margin_m + params.margin_frac * rp)
         if self.ground is not None:
-            out |= _above_bare_ground(points_sensor, self.ground, params)
+            out |= _above_bare_ground(points_sensor, self.ground, params, az)
         return out
 
 
-def _bin_index(points: np.ndarray, params: VisibilityParams, rings: int, sectors: int):
-    """(flat bin index, inside) of sensor-frame points in the horizontal polar grid."""
+def _bin_index(points: np.ndarray, params: VisibilityParams, rings: int, sectors: int, az: np.ndarray | None = None):
+    """(flat bin index, inside) of sensor-frame points in the horizontal polar grid (``az``: their
+    azimuths in [0, 2 pi) when already computed)."""
     rho = np.hypot(points[:, 0], points[:, 1])
     ring = np.floor(rho / params.bin_range_m).astype(np.int64)
-    az = np.mod(np.arctan2(points[:, 1], points[:, 0]), 2.0 * np.pi)
+    if az is None:
+        az = np.mod(np.arctan2(points[:, 1], points[:, 0]), 2.0 * np.pi)
     sector = np.floor(az / np.radians(params.bin_azimuth_deg)).astype(np.int64) % sectors
     inside = (rho >= params.min_range) & (ring < rings)
     return np.where(inside, ring * sectors + sector, 0), inside
@@ -151,11 +153,12 @@ def _ground_bins(points_sensor: np.ndarray, params: VisibilityParams) -> np.ndar
     return out.reshape(2, rings, sectors).astype(np.float16)
 
 
-def _above_bare_ground(points_sensor: np.ndarray, ground: np.ndarray, params: VisibilityParams) -> np.ndarray:
+def _above_bare_ground(points_sensor: np.ndarray, ground: np.ndarray, params: VisibilityParams,
+                       az: np.ndarray | None = None) -> np.ndarray:
     """(N,) bool: points standing in a bin where the scan saw bare ground (low, above its returns)."""
     _, rings, sectors = ground.shape
     p = np.asarray(points_sensor, dtype=np.float64)
-    idx, inside = _bin_index(p, params, rings, sectors)
+    idx, inside = _bin_index(p, params, rings, sectors, az)
     lo = ground[0].reshape(-1)[idx].astype(np.float64)
     hi = ground[1].reshape(-1)[idx].astype(np.float64)
     z = p[:, 2]
@@ -178,22 +181,24 @@ def _pixel(az, el, el0, az_res, el_res, rows, cols) -> np.ndarray:
 
 
 class _PointCells:
-    """The points bucketed on a cubic grid of ``cell`` metres: the indices of the points in the
-    cells a ball touches, so that a keyframe judges only the map near it (the whole map's distance
-    test per keyframe grew with the map and made the final removal quadratic in the run)."""
+    """The points bucketed on a cubic grid of ``cell`` metres, stored cell by cell (:attr:`points`,
+    :attr:`order` their original indices): the points of the cells a ball touches, so that a
+    keyframe judges only the map near it (the whole map's distance test per keyframe grew with the
+    map and made the final removal quadratic in the run)."""
 
     def __init__(self, points: np.ndarray, cell: float):
         self.cell = cell
         ijk = np.floor(points / cell).astype(np.int64)
-        self.lo = ijk.min(axis=0) if len(ijk) else np.zeros(3, dtype=np.int64)
-        self.shape = (ijk.max(axis=0) - self.lo + 1) if len(ijk) else np.ones(3, dtype=np.int64)
-        flat = np.ravel_multi_index((ijk - self.lo).T, self.shape) if len(ijk) else np.zeros(0, dtype=np.int64)
+        self.lo = ijk.min(axis=0)
+        self.shape = ijk.max(axis=0) - self.lo + 1
+        flat = np.ravel_multi_index((ijk - self.lo).T, self.shape)
         self.order = np.argsort(flat, kind="stable")
+        self.points = points[self.order]
         self.keys, self.starts = np.unique(flat[self.order], return_index=True)
         self.ends = np.append(self.starts[1:], len(flat))
 
     def near(self, center: np.ndarray, radius: float) -> np.ndarray:
-        """Indices (ascending) of the points in the cells overlapping the ball (a superset of it)."""
+        """Indices into :attr:`points` of those in the cells overlapping the ball (a superset of it)."""
         a = np.maximum(np.floor((center - radius) / self.cell).astype(np.int64) - self.lo, 0)
         b = np.minimum(np.floor((center + radius) / self.cell).astype(np.int64) - self.lo, self.shape - 1)
         if (b < a).any():
@@ -206,7 +211,7 @@ class _PointCells:
         pos = pos[hit]
         if len(pos) == 0:
             return np.zeros(0, dtype=np.int64)
-        return np.sort(np.concatenate([self.order[s:e] for s, e in zip(self.starts[pos], self.ends[pos])]))
+        return np.concatenate([np.arange(s, e) for s, e in zip(self.starts[pos], self.ends[pos])])
 
 
 def seen_through_mask(points_world: np.ndarray, views: list[tuple[np.ndarray, RangeImage]],
@@ -216,14 +221,18 @@ def seen_through_mask(points_world: np.ndarray, views: list[tuple[np.ndarray, Ra
     Each view tests only the points in the grid cells within ``max_range`` of it (then the exact
     distance), so the cost is the views times the points near each, not times the whole map."""
     pts = np.asarray(points_world, dtype=np.float64)
-    removed = np.zeros(len(pts), dtype=bool)
-    cells = _PointCells(pts, 0.5 * params.max_range) if len(views) > 1 and len(pts) else None
+    if len(pts) == 0:
+        return np.zeros(0, dtype=bool)
+    cells = _PointCells(pts, 0.5 * params.max_range)
+    pts, removed = cells.points, np.zeros(len(pts), dtype=bool)  # cell order until the end
     for T_world_sensor, image in views:
-        cand = cells.near(T_world_sensor[:3, 3], params.max_range) if cells is not None else np.arange(len(pts))
+        cand = cells.near(T_world_sensor[:3, 3], params.max_range)
         d2 = np.sum((pts[cand] - T_world_sensor[:3, 3]) ** 2, axis=1)
         near = cand[(d2 <= params.max_range ** 2) & ~removed[cand]]
         if len(near) == 0:
             continue
         local = se3.transform_points(se3.inv(T_world_sensor), pts[near])
         removed[near[image.seen_through(local, params)]] = True
-    return removed
+    out = np.zeros(len(pts), dtype=bool)
+    out[cells.order] = removed
+    return out
