@@ -61,7 +61,7 @@ class FrameStats:
     nis_rejections: int = 0
     reanchors: int = 0
     constant_velocity_predictions: int = 0
-    map_rebuilds: int = 0  # voxel map rebuilt from the graph during the run (the final one not counted)
+    map_rebuilds: int = 0  # loops during the run that made the voxel map stale (rebuilt when read; final not counted)
     deskewed: int = 0  # frames whose points were motion-compensated
     deskewed_imu: int = 0  # of which with the IMU's motion inside the sweep (the rest: constant velocity)
     empty_scans: int = 0  # frames with no point left after the range crop
@@ -127,6 +127,7 @@ class LidarMapper(FrameLog):
         self._views: list[RangeImage] = []  # per map keyframe (backend keyframe), with visibility removal
         self._recent: list[tuple] = []  # (t, T_world_sensor guess, RangeImage) of recent scans (odometry_filter)
         self._view_poses: list[np.ndarray] = []  # without a back end: the poses they entered the map at
+        self._map_stale = False  # a loop closure moved keyframes: rebuild the voxel map before reading it
         self.stats = FrameStats()
         self._ekf = None
         self.use_imu = False
@@ -239,10 +240,15 @@ class LidarMapper(FrameLog):
         closed = backend.add_keyframe(len(self._poses), T_world_sensor, scan.points)
         key = len(backend.keyframes) - 1
         self._add_view(scan.points)
-        self._vmap.integrate(backend.keyframe_points_world(key))
+        if not self._map_stale:
+            self._vmap.integrate(backend.keyframe_points_world(key))
         backend.mark_keyframe_mapped(key)
         if closed and backend.map_needs_rebuild:
-            self._rebuild_map()
+            # The voxel map is stale: rebuilt from the graph when next read (map_points) or at the
+            # end, not now (nothing in the run reads it, and every rebuild is the whole map's
+            # visibility removal); the staleness bookkeeping goes on as if it were rebuilt now.
+            self._map_stale = True
+            backend.mark_map_rebuilt()
             self.stats.map_rebuilds += 1
 
     def _deskew(self, pts: np.ndarray, point_times, t: float, samples) -> np.ndarray:
@@ -295,6 +301,7 @@ class LidarMapper(FrameLog):
             self._vmap.integrate(chunk)
         self._remove_seen_through()
         self._backend.mark_map_rebuilt()
+        self._map_stale = False
 
     # --------------------------------------------------------------------------------- the end
     def _close(self, traj: Trajectory) -> RunResult:
@@ -312,5 +319,8 @@ class LidarMapper(FrameLog):
         return RunResult(traj, None, self._busy, self._vmap, self.stats, odometry, self._backend)
 
     def map_points(self) -> np.ndarray:
-        """(N, 3) world points of the voxel map as it stands (optimised after ``finish()``)."""
+        """(N, 3) world points of the voxel map as it stands (optimised after ``finish()``; rebuilt
+        at the graph's current poses first when a loop closure made it stale)."""
+        if self._map_stale:
+            self._rebuild_map()
         return self._vmap.points
