@@ -168,7 +168,7 @@ class LidarMapper(FrameLog):
         else:
             scan, T_registered = self._predict_and_update(scan, t_sensor, samples)
         self._sensor_stamps.append(t_sensor)
-        self._fuse_ground(scan.points)
+        self._fuse_ground(scan)
         T_world_sensor = self._ekf.T_world_imu @ self._T_imu_sensor
         # The odometry's local map takes the scan where the registration put it, not at the fused
         # pose: a map built at the fused poses inherits the IMU's errors (a gyro bias the filter has
@@ -219,11 +219,14 @@ class LidarMapper(FrameLog):
         st.reanchors += int(outcome.reanchored)
         return scan, result.T_target_source
 
-    def _fuse_ground(self, points_sensor: np.ndarray) -> None:
+    def _fuse_ground(self, scan) -> None:
         """``config.ground``: the scan's ground against the mapped ground as a height, roll and
         pitch update (:mod:`flockmap.registration.ground`), then the scan's ground into the map."""
         g = self._ground
-        if not g.enabled or len(points_sensor) == 0:
+        if not g.enabled:
+            return  # before touching scan.points: the full-resolution crop is made only when asked for
+        points_sensor = scan.points
+        if len(points_sensor) == 0:
             return
         ekf = self._ekf
         T_world_sensor = ekf.T_world_imu @ self._T_imu_sensor
