@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from flockmap.commands.common import add_dataset_source_args, dataset_overrides, int_at_least, positive_float, seed
+from flockmap.commands.common import add_dataset_source_args, config_from_args, int_at_least, positive_float, seed
 
 
 def add_parser(subparsers) -> None:
@@ -161,11 +161,9 @@ def run_table1_command(args: argparse.Namespace) -> int:
 
 
 def run_ablation_command(args: argparse.Namespace) -> int:
-    from flockmap.config import load_config
     from flockmap.experiments.ablation import run_ablation
 
-    overrides = dataset_overrides(args) or None
-    cfg = load_config(args.config, overrides, overrides_source="command-line options")
+    cfg = config_from_args(args)
     s = run_ablation(args.experiment, args.data, cfg, args.out, max_frames=args.frames,
                      progress=not getattr(args, "quiet", False))
     key = s["switch"].split(".")[1]
@@ -180,11 +178,9 @@ def run_ablation_command(args: argparse.Namespace) -> int:
 
 
 def run_faults_command(args: argparse.Namespace) -> int:
-    from flockmap.config import load_config
     from flockmap.experiments.faults import run_faults
 
-    overrides = dataset_overrides(args) or None
-    cfg = load_config(args.config, overrides, overrides_source="command-line options")
+    cfg = config_from_args(args)
     s = run_faults(args.data, cfg, args.out, seed=args.seed, max_frames=args.frames,
                    progress=not getattr(args, "quiet", False))
     clean = s["clean"]["ate_rmse_m"]
@@ -223,11 +219,9 @@ def run_real_imu_command(args: argparse.Namespace) -> int:
 
 
 def run_deskew_command(args: argparse.Namespace) -> int:
-    from flockmap.config import load_config
     from flockmap.experiments.deskew import run_deskew
 
-    overrides = dataset_overrides(args) or None
-    cfg = load_config(args.config, overrides, overrides_source="command-line options")
+    cfg = config_from_args(args)
     s = run_deskew(args.data, cfg, args.out, max_frames=args.frames, progress=not getattr(args, "quiet", False))
     for r in s["runs"]:
         ate = _fmt(r["ate_rmse_m"], ".4f", " m")
