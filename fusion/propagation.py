@@ -18,15 +18,28 @@ def integrate_nominal(p: np.ndarray, v: np.ndarray, R: np.ndarray, dts: np.ndarr
                       a_imu: np.ndarray, g_world: np.ndarray, poses: list | None = None):
     """Integrate bias-corrected rates ``w_imu`` (rad/s) and specific forces ``a_imu`` (m/s^2), one
     step of ``dts[i]`` seconds each; returns ``(p, v, R)`` at the end. With a ``poses`` list, the
-    pose ``T_world_imu`` after every step is appended to it."""
-    for dt, w, a in zip(dts, w_imu, a_imu):
-        a_world = R @ a + g_world
-        p = p + v * dt + (0.5 * dt * dt) * a_world
-        v = v + a_world * dt
-        R = R @ se3.so3_exp(w * dt)
-        if poses is not None:
-            poses.append(se3.make_T(R, p))
-    return p, v, R
+    pose ``T_world_imu`` after every step is appended to it.
+
+    Step ``i``: ``a_world = R_i a_i + g``, ``p += v dt + a_world dt^2 / 2``, ``v += a_world dt``,
+    ``R_{i+1} = R_i exp(w_i dt)``. Only the rotation chain is a loop (one 3x3 product per
+    sample); the exponentials and the position/velocity sums are vectorised."""
+    dts = np.asarray(dts, dtype=np.float64)
+    n = len(dts)
+    if n == 0:
+        return p, v, R
+    dR = se3.so3_exp_batch(np.asarray(w_imu, dtype=np.float64) * dts[:, None])
+    Rs = np.empty((n + 1, 3, 3))
+    Rs[0] = R
+    for i in range(n):
+        Rs[i + 1] = Rs[i] @ dR[i]
+    a_world = np.einsum("nij,nj->ni", Rs[:-1], np.asarray(a_imu, dtype=np.float64)) + g_world
+    dt = dts[:, None]
+    vs = v + np.cumsum(a_world * dt, axis=0)  # the velocity after each step
+    v_before = np.vstack([np.asarray(v, dtype=np.float64)[None], vs[:-1]])
+    ps = p + np.cumsum(v_before * dt + (0.5 * dt * dt) * a_world, axis=0)
+    if poses is not None:
+        poses.extend(se3.make_T(Rs[i + 1], ps[i]) for i in range(n))
+    return ps[-1], vs[-1], Rs[-1]
 
 
 def sweep_poses(t0: float, T_world_imu0: np.ndarray, v_world0: np.ndarray, ba: np.ndarray, bg: np.ndarray,

@@ -118,7 +118,7 @@ class LoopClosingBackend(KeyframeGraph):
         out: dict[int, tuple[np.ndarray, str]] = {}
         T_cur = self.graph.pose(kf.key)
         cands = self.keyframes[: last + 1]
-        pos = np.array([self.graph.pose(c.key)[:3, 3] for c in cands])
+        pos = self.graph.positions()[[c.key for c in cands]]
         dist = np.linalg.norm(pos - T_cur[:3, 3], axis=1)
         radius = p.loop_radius + p.loop_radius_per_m * (kf.travelled_m - np.array([c.travelled_m for c in cands]))
         for i in np.argsort(dist)[:2]:

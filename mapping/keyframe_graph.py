@@ -165,7 +165,7 @@ class KeyframeGraph:
         """How far optimisation has moved some keyframe since it entered the map (or its last rebuild)."""
         if not self._mapped_at:
             return 0.0
-        now = np.array([self.graph.pose(k.key)[:3, 3] for k in self.keyframes])
+        now = self.graph.positions()[[k.key for k in self.keyframes]]
         return float(np.linalg.norm(now - np.array(self._mapped_at), axis=1).max())
 
     @property

@@ -148,6 +148,7 @@ class PoseGraph:
         self._isam_fed = 0  # factors of self._graph already given to ISAM2
         self._isam_keys: set[int] = set()
         self._marginals: gtsam.Marginals | None = None
+        self._positions: np.ndarray | None = None  # cache of positions(), dropped when the estimate changes
 
     # -- building -------------------------------------------------------------------------------
 
@@ -160,6 +161,7 @@ class PoseGraph:
         T = _check_pose(T_world_kf_initial, f"initial pose of node {key}")
         self._values.insert(key, gtsam.Pose3(T))
         self._keys.append(key)
+        self._positions = None
         if len(self._keys) == 1:
             p = self.params
             sig = np.r_[[p.prior_sigma_rot_rad] * 3, [p.prior_sigma_trans_m] * 3]
@@ -238,6 +240,7 @@ class PoseGraph:
             raise PoseGraphError(f"pose graph optimisation failed: {exc}") from exc
         self._values = values
         self._marginals = None
+        self._positions = None
         return PoseGraphSolution(self.poses(), method, iterations, converged, float(before),
                                  float(self._graph.error(values)))
 
@@ -315,6 +318,18 @@ class PoseGraph:
     def pose(self, key: int) -> np.ndarray:
         self._check_key(key)
         return self._values.atPose3(int(key)).matrix().copy()
+
+    def positions(self) -> np.ndarray:
+        """(N, 3) current position of every node, in the order of :attr:`keys`, read off in one
+        native call (the back end asks for all of them per keyframe: one :meth:`pose` each made
+        that quadratic in Python calls). Read-only."""
+        if self._positions is None:
+            xyz = gtsam.utilities.extractPose3(self._values)[:, 9:12] if self._keys else np.zeros((0, 3))
+            keys = np.asarray(self._keys)
+            xyz = xyz[np.searchsorted(np.sort(keys), keys)]  # Values iterate in key order
+            xyz.flags.writeable = False
+            self._positions = xyz
+        return self._positions
 
     def poses(self) -> dict[int, np.ndarray]:
         """Current estimate (initial guesses before the first optimize) of every node."""

@@ -116,10 +116,12 @@ class RangeImage:
 def _bin_index(points: np.ndarray, params: VisibilityParams, rings: int, sectors: int, az: np.ndarray | None = None):
     """(flat bin index, inside) of sensor-frame points in the horizontal polar grid (``az``: their
     azimuths in [0, 2 pi) when already computed)."""
-    rho = np.hypot(points[:, 0], points[:, 1])
+    x, y = points[:, 0], points[:, 1]
+    rho = np.sqrt(x * x + y * y)
     ring = np.floor(rho / params.bin_range_m).astype(np.int64)
     if az is None:
-        az = np.mod(np.arctan2(points[:, 1], points[:, 0]), 2.0 * np.pi)
+        az = np.arctan2(y, x)
+        az[az < 0.0] += 2.0 * np.pi
     sector = np.floor(az / np.radians(params.bin_azimuth_deg)).astype(np.int64) % sectors
     inside = (rho >= params.min_range) & (ring < rings)
     return np.where(inside, ring * sectors + sector, 0), inside
@@ -168,9 +170,11 @@ def _above_bare_ground(points_sensor: np.ndarray, ground: np.ndarray, params: Vi
 
 def _spherical(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     p = np.asarray(points, dtype=np.float64)
-    r = np.linalg.norm(p, axis=1)
-    az = np.mod(np.arctan2(p[:, 1], p[:, 0]), 2.0 * np.pi)
-    el = np.arcsin(np.clip(p[:, 2] / np.maximum(r, 1e-12), -1.0, 1.0))
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    r = np.sqrt(x * x + y * y + z * z)  # column-wise: np.linalg.norm(axis=1) is ~3x slower here
+    az = np.arctan2(y, x)
+    az[az < 0.0] += 2.0 * np.pi
+    el = np.arcsin(np.clip(z / np.maximum(r, 1e-12), -1.0, 1.0))
     return r, az, el
 
 
@@ -215,24 +219,38 @@ class _PointCells:
 
 
 def seen_through_mask(points_world: np.ndarray, views: list[tuple[np.ndarray, RangeImage]],
-                      params: VisibilityParams) -> np.ndarray:
+                      params: VisibilityParams, num_threads: int = 1) -> np.ndarray:
     """(N,) bool: the world points that at least one view ``(T_world_sensor, RangeImage)`` saw through.
 
     Each view tests only the points in the grid cells within ``max_range`` of it (then the exact
-    distance), so the cost is the views times the points near each, not times the whole map."""
+    distance), so the cost is the views times the points near each, not times the whole map.
+    ``num_threads`` > 1 judges views in parallel (numpy releases the GIL in its array loops); the
+    result is the union over the views either way, so it does not depend on the order."""
     pts = np.asarray(points_world, dtype=np.float64)
     if len(pts) == 0:
         return np.zeros(0, dtype=bool)
     cells = _PointCells(pts, 0.5 * params.max_range)
     pts, removed = cells.points, np.zeros(len(pts), dtype=bool)  # cell order until the end
-    for T_world_sensor, image in views:
-        cand = cells.near(T_world_sensor[:3, 3], params.max_range)
-        d2 = np.sum((pts[cand] - T_world_sensor[:3, 3]) ** 2, axis=1)
-        near = cand[(d2 <= params.max_range ** 2) & ~removed[cand]]
-        if len(near) == 0:
-            continue
-        local = se3.transform_points(se3.inv(T_world_sensor), pts[near])
-        removed[near[image.seen_through(local, params)]] = True
+    xs, ys, zs = (np.ascontiguousarray(pts[:, i]) for i in range(3))
+
+    def judge(view) -> None:
+        T_world_sensor, image = view
+        c = T_world_sensor[:3, 3]
+        cand = cells.near(c, params.max_range)
+        d2 = (xs[cand] - c[0]) ** 2 + (ys[cand] - c[1]) ** 2 + (zs[cand] - c[2]) ** 2
+        near = cand[(d2 <= params.max_range ** 2) & ~removed[cand]]  # a point already removed is skipped
+        if len(near):
+            local = se3.transform_points(se3.inv(T_world_sensor), pts[near])
+            removed[near[image.seen_through(local, params)]] = True
+
+    if num_threads > 1 and len(views) > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(num_threads) as pool:
+            list(pool.map(judge, views))
+    else:
+        for view in views:
+            judge(view)
     out = np.zeros(len(pts), dtype=bool)
     out[cells.order] = removed
     return out

@@ -54,6 +54,21 @@ def test_so3_log_exp_round_trip(seed):
         np.testing.assert_allclose(se3.so3_exp(se3.so3_log(R)), R, atol=1e-12)
 
 
+def test_so3_log_matches_scipy_near_a_half_turn():
+    """The closed form switches to the symmetric part within ~8 degrees of pi: both branches and
+    the switch agree with scipy's (orthonormalising) from_matrix."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(11)
+    axes = rng.normal(size=(400, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = np.concatenate([np.pi - rng.uniform(0.0, 0.3, 300), rng.uniform(0.0, np.pi, 100)])
+    for rotvec in axes * angles[:, None]:
+        R = Rotation.from_rotvec(rotvec).as_matrix()
+        np.testing.assert_allclose(se3.so3_exp(se3.so3_log(R)), R, atol=1e-12)
+        assert se3.rotation_angle(R) == pytest.approx(Rotation.from_matrix(R).magnitude(), abs=1e-12)
+
+
 def test_small_angles_are_accurate():
     for angle in (1e-12, 1e-9, 1e-6, 1e-3):
         rotvec = np.array([0.3, -0.4, 0.5]) / np.linalg.norm([0.3, -0.4, 0.5]) * angle

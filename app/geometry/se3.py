@@ -55,9 +55,38 @@ def random_rotvecs(rng: np.random.Generator, n: int) -> np.ndarray:
     return Rotation.random(n, random_state=rng).as_rotvec()
 
 
+def _angle_parts(R: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """``(w, s, c)`` of a rotation matrix: ``w = vee(R - R^T) = 2 sin(theta) axis``,
+    ``s = sin(theta)``, ``c = cos(theta)``."""
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    s = 0.5 * float(np.sqrt(w @ w))
+    c = min(1.0, max(-1.0, 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)))
+    return w, s, c
+
+
 def so3_log(R: np.ndarray) -> np.ndarray:
-    """Rotation vector of a rotation matrix; the inverse of :func:`so3_exp` for angles < pi."""
-    return Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_rotvec()
+    """Rotation vector of a rotation matrix (or (N, 3) of a stack); the inverse of :func:`so3_exp`
+    for angles < pi.
+
+    Closed form (a hot path: scipy's ``from_matrix`` costs ~30x more per call): the angle is
+    ``atan2(sin, cos)``, well conditioned everywhere; the axis comes from the skew part, except
+    within ~8 degrees of a half turn, where that part vanishes and the axis is read off the
+    symmetric part ``(R + R^T)/2 - cos I = (1 - cos) a a^T`` instead."""
+    R = np.asarray(R, dtype=np.float64)
+    if R.ndim != 2:  # a stack (N, 3, 3): one vectorised scipy call
+        return Rotation.from_matrix(R).as_rotvec()
+    w, s, c = _angle_parts(R)
+    theta = float(np.arctan2(s, c))
+    if c > -0.99:
+        return 0.5 * w if s < 1e-12 else w * (theta / (2.0 * s))
+    B = 0.5 * (R + R.T)
+    i = int(np.argmax(np.diag(B)))
+    axis = B[:, i].copy()
+    axis[i] -= c
+    axis /= np.linalg.norm(axis)
+    if axis @ w < 0.0:
+        axis = -axis
+    return theta * axis
 
 
 def rotation_between(u_a: np.ndarray, u_b: np.ndarray) -> np.ndarray:
@@ -70,7 +99,8 @@ def rotation_between(u_a: np.ndarray, u_b: np.ndarray) -> np.ndarray:
 
 def rotation_angle(R: np.ndarray) -> float:
     """Angle of a rotation matrix in radians, in [0, pi]."""
-    return float(np.linalg.norm(so3_log(R)))
+    _, s, c = _angle_parts(np.asarray(R, dtype=np.float64))
+    return float(np.arctan2(s, c))
 
 
 def right_jacobian(rotvec: np.ndarray) -> np.ndarray:
@@ -146,8 +176,30 @@ def adjoint(T: np.ndarray) -> np.ndarray:
 
 
 def transform_points(T_a_b: np.ndarray, points_b: np.ndarray) -> np.ndarray:
-    """Map an Nx3 array of points from frame b to frame a."""
-    return points_b @ T_a_b[:3, :3].T + T_a_b[:3, 3]
+    """Map an Nx3 array of points from frame b to frame a (float64 out)."""
+    return rotate_points(T_a_b[:3, :3], points_b, T_a_b[:3, 3])
+
+
+def rotate_points(R_a_b: np.ndarray, vectors_b: np.ndarray, t_a_b: np.ndarray | None = None) -> np.ndarray:
+    """``vectors_b @ R_a_b.T (+ t_a_b)`` for Nx3 vectors, as nine scalar-times-column products.
+
+    Not ``@``: numpy hands an (N, 3) x (3, 3) product to OpenBLAS, whose threads make it 3-20x
+    slower than this (measured on the 2-core machine: 63 ms against 2.8 ms for 200,000 points, and
+    7 ms with one BLAS thread), and point clouds go through here on every hot path."""
+    v = np.asarray(vectors_b)
+    R = np.asarray(R_a_b, dtype=np.float64)
+    if v.ndim != 2 or v.shape[1] != 3 or len(v) < 32:
+        out = v @ R.T
+        return out if t_a_b is None else out + np.asarray(t_a_b, dtype=np.float64)
+    x, y, z = v[:, 0], v[:, 1], v[:, 2]
+    out = np.empty((len(v), 3), dtype=np.float64)
+    for i in range(3):
+        col = R[i, 0] * x + R[i, 1] * y
+        col += R[i, 2] * z
+        if t_a_b is not None:
+            col += t_a_b[i]
+        out[:, i] = col
+    return out
 
 
 def from_rotvec_translation(rotvec: np.ndarray, t: np.ndarray) -> np.ndarray:

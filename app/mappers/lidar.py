@@ -329,7 +329,8 @@ class LidarMapper(FrameLog):
             poses = [self._backend.graph.pose(k.key) for k in self._backend.keyframes]
         else:
             poses = self._view_poses
-        removed = seen_through_mask(self._vmap.points, list(zip(poses, self._views)), self._visibility)
+        removed = seen_through_mask(self._vmap.points, list(zip(poses, self._views)), self._visibility,
+                                     num_threads=self._odom.threads)
         self.stats.seen_through_removed = int(removed.sum())
         self._vmap = self._vmap.subset(~removed)
 
