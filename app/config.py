@@ -444,6 +444,15 @@ def dump_config(cfg: FlockmapConfig, path: str | Path) -> Path:
     return atomic_write_text(Path(path), yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
 
 
+def start_results_folder(out_dir: str | Path, cfg: FlockmapConfig) -> Path:
+    """Create a results folder (with its parents) and write the resolved config into it as
+    ``config.yaml``: every results folder carries the config that made it."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    dump_config(cfg, out_dir / "config.yaml")
+    return out_dir
+
+
 # ------------------------------------------------------------------- the shipped default YAML
 
 _FIELD_LINE = re.compile(r"^(\s+)(\w+)\s*:[^#]*?(?:#\s?(.*))?$")

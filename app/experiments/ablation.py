@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flockmap.config import FlockmapConfig, dump_config
+from flockmap.config import FlockmapConfig, start_results_folder
 from flockmap.datasets.registry import open_dataset
 from flockmap.errors import ConfigError
 from flockmap.io.atomic import atomic_write_json, atomic_write_text, finite_or_none
@@ -61,8 +61,7 @@ def run_ablation(name: str, data: Path, cfg: FlockmapConfig, out_dir: Path, max_
     summary = {"experiment": name, "switch": f"{section}.{key}", "label": label, "dataset": str(data), "runs": rows}
     if off["rpe_trans_m"] and on["rpe_trans_m"] is not None:
         summary["rpe_ratio_on_off"] = on["rpe_trans_m"] / off["rpe_trans_m"]
-    out_dir.mkdir(parents=True, exist_ok=True)
-    dump_config(cfg, out_dir / "config.yaml")
+    start_results_folder(out_dir, cfg)
     stem = name.replace("-", "_")
     atomic_write_json(out_dir / f"{stem}.json", summary)
     atomic_write_text(out_dir / f"{stem}.md", to_markdown(summary))

@@ -12,7 +12,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from flockmap.baselines.kiss import run_kiss_icp
-from flockmap.config import FlockmapConfig, dump_config
+from flockmap.config import FlockmapConfig, start_results_folder
 from flockmap.datasets.registry import open_dataset
 from flockmap.errors import ConfigError
 from flockmap.export.results import evaluate_against_gt
@@ -58,8 +58,7 @@ def run_deskew(data: str | Path, cfg: FlockmapConfig, out_dir: str | Path, max_f
         rows.append(_entry("kiss-icp", traj, busy, gt, cfg, deskew="constant-velocity" if use else "none"))
     summary = {"dataset": str(data), "frames": rows[0]["frames"], "runs": rows,
                "note": "fps measured in one process; per-frame work only"}
-    out_dir.mkdir(parents=True, exist_ok=True)
-    dump_config(cfg, out_dir / "config.yaml")
+    start_results_folder(out_dir, cfg)
     atomic_write_json(out_dir / "deskew.json", summary)
     atomic_write_text(out_dir / "deskew.md", to_markdown(summary))
     return summary

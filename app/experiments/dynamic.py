@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from flockmap.baselines.kiss import run_kiss_icp
-from flockmap.config import FlockmapConfig, dump_config
+from flockmap.config import FlockmapConfig, start_results_folder
 from flockmap.datasets.registry import open_dataset
 from flockmap.errors import ConfigError
 from flockmap.export.results import evaluate_against_gt
@@ -99,8 +99,7 @@ def run_dynamic(fractions: list[float], cfg: FlockmapConfig, out_dir: str | Path
                                if base and r["ate_rmse_m"] is not None else None)
     summary = {"size_m": size, "seed": seed, "frames": max_frames, "fractions": fractions, "rows": rows,
                "precision_tolerance_m": PRECISION_VOXELS * voxel, "targets": TARGETS, "paper": PAPER}
-    out_dir.mkdir(parents=True, exist_ok=True)
-    dump_config(cfg, out_dir / "config.yaml")
+    start_results_folder(out_dir, cfg)
     _plot(summary, out_dir / "dynamic.png")
     atomic_write_json(out_dir / "dynamic.json", summary)
     return summary

@@ -14,7 +14,7 @@ from typing import Callable, Iterator
 
 import numpy as np
 
-from flockmap.config import FlockmapConfig, dump_config
+from flockmap.config import FlockmapConfig, start_results_folder
 from flockmap.datasets.base import Dataset, DatasetInfo, Frame
 from flockmap.datasets.registry import open_dataset
 from flockmap.errors import ConfigError
@@ -134,8 +134,7 @@ def run_faults(data: str | Path, cfg: FlockmapConfig, out_dir: str | Path, seed:
                      "growth": finite_or_none(growth) if growth is not None else None})
     summary = {"data": str(data), "seed": seed, "clean": {"ate_rmse_m": clean}, "faults": rows,
                "target_growth": 1.5}
-    out_dir.mkdir(parents=True, exist_ok=True)
-    dump_config(c, out_dir / "config.yaml")
+    start_results_folder(out_dir, c)
     _plot(summary, out_dir / "faults.png")
     atomic_write_json(out_dir / "faults.json", summary)
     return summary

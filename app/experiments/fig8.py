@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from flockmap.baselines.registry import installed_baselines, parse_baselines
-from flockmap.config import FlockmapConfig, dump_config
+from flockmap.config import FlockmapConfig, start_results_folder
 from flockmap.datasets.registry import open_dataset
 from flockmap.errors import EvaluationError
 from flockmap.export.results import evaluate_against_gt
@@ -111,8 +111,7 @@ def run_fig8(data: str | Path, cfg: FlockmapConfig, out_dir: str | Path, baselin
     red_a, red_r = summary["ate_reduction_pct"], summary["rpe_reduction_pct"]
     summary["meets_paper_vs_kiss_icp"] = (None if red_a is None or red_r is None else
                                           bool(red_a >= PAPER["ate_reduction_pct"] and red_r >= PAPER["rpe_reduction_pct"]))
-    out_dir.mkdir(parents=True, exist_ok=True)
-    dump_config(cfg, out_dir / "config.yaml")
+    start_results_folder(out_dir, cfg)
     for name, r in runs.items():
         write_tum(out_dir / (name.replace("-", "_") + "_tum.txt"), r.trajectory)
     atomic_write_json(out_dir / "fig8.json", summary)

@@ -31,7 +31,7 @@ import numpy as np
 import yaml
 from scipy.stats import chi2
 
-from flockmap.config import FlockmapConfig, dump_config
+from flockmap.config import FlockmapConfig, start_results_folder
 from flockmap.datasets.imu_csv import read_imu_csv
 from flockmap.errors import ConfigError, DatasetError
 from flockmap.evaluation.metrics import evaluate
@@ -160,8 +160,7 @@ def run_real_imu(imu_csv: str | Path, groundtruth: str | Path, cfg: FlockmapConf
         summary["euroc_bias"] = None
         log.info("%s has no bias columns (only EuRoC's state_groundtruth csv has them): no reference biases",
                  groundtruth)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    dump_config(cfg, out_dir / "config.yaml")
+    start_results_folder(out_dir, cfg)
     _plot(times - gt.timestamps[0], bg, ba, sig_bg, ref_bias, gt.timestamps[0], out_dir / "real_imu.png")
     atomic_write_json(out_dir / "real_imu.json", summary)
     return summary

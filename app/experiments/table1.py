@@ -27,7 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from flockmap.baselines.kiss import run_kiss_icp
-from flockmap.config import FlockmapConfig, build_config, config_to_dict, dump_config, merge
+from flockmap.config import FlockmapConfig, build_config, config_to_dict, start_results_folder, merge
 from flockmap.datasets.registry import open_dataset
 from flockmap.export.occupancy import occupancy_params
 from flockmap.geometry import se3
@@ -184,8 +184,7 @@ def run_table1(out_dir: str | Path, cfg: FlockmapConfig, sizes=SIZES, seed: int 
                repeats: int = 5, max_frames: int | None = None, progress: bool = True) -> dict:
     """Table I for ``sizes``; writes table1.json, table1.md, fig7.png and the maps' grids into ``out_dir``."""
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    dump_config(cfg, out_dir / "config.yaml")
+    start_results_folder(out_dir, cfg)
     params = occupancy_params(cfg)
     cfg_plain = no_ekf_pso_config(cfg)
     rows, worlds = [], {}

@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from flockmap.config import FlockmapConfig, dump_config
+from flockmap.config import FlockmapConfig, start_results_folder
 from flockmap.errors import DatasetError, EvaluationError
 from flockmap.evaluation.loops import loop_audit
 from flockmap.evaluation.metrics import EvalResult, evaluate
@@ -58,8 +58,7 @@ def peak_rss_mib() -> float:
 def _run_report(out_dir: Path, result, cfg: FlockmapConfig, dataset_name: str, map_voxel_m: float) -> dict:
     """What every run writes: the resolved config, the trajectories, accuracy and loop closure
     (loops judged against the map's resolution, ``map_voxel_m``)."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    dump_config(cfg, out_dir / "config.yaml")
+    start_results_folder(out_dir, cfg)
     write_tum(out_dir / "trajectory_tum.txt", result.trajectory)
     write_kitti(out_dir / "trajectory_kitti.txt", result.trajectory)
     report: dict = {"dataset": dataset_name, "frames": result.frames, "runtime_s": result.runtime_s,
