@@ -78,7 +78,7 @@ class RangeImage:
     def from_points(points_sensor: np.ndarray, params: VisibilityParams) -> "RangeImage":
         az_res, el_res = np.radians(params.azimuth_res_deg), np.radians(params.elevation_res_deg)
         cols = int(np.ceil(2.0 * np.pi / az_res))
-        r, az, el = _spherical(points_sensor)
+        r, az, el = _spherical(np.asarray(points_sensor, dtype=np.float32))  # the image is float16 anyway
         ok = r > 0
         r, az, el = r[ok], az[ok], el[ok]
         if len(r) == 0:
@@ -105,7 +105,7 @@ class RangeImage:
         if not inside.any():
             return out
         idx = _pixel(az[inside], el[inside], self.el0, self.az_res, self.el_res, rows, cols)
-        measured = self.ranges.reshape(-1)[idx].astype(np.float64)
+        measured = self.ranges.reshape(-1)[idx].astype(np.float32)  # float16 -> float32 is exact
         rp = r[inside]
         out[inside] = np.isfinite(measured) & (measured > rp + params.margin_m + params.margin_frac * rp)
         if self.ground is not None:
@@ -159,17 +159,21 @@ def _above_bare_ground(points_sensor: np.ndarray, ground: np.ndarray, params: Vi
                        az: np.ndarray | None = None) -> np.ndarray:
     """(N,) bool: points standing in a bin where the scan saw bare ground (low, above its returns)."""
     _, rings, sectors = ground.shape
-    p = np.asarray(points_sensor, dtype=np.float64)
+    p = np.asarray(points_sensor)
     idx, inside = _bin_index(p, params, rings, sectors, az)
-    lo = ground[0].reshape(-1)[idx].astype(np.float64)
-    hi = ground[1].reshape(-1)[idx].astype(np.float64)
+    lo = ground[0].reshape(-1)[idx].astype(np.float32)  # float16 -> float32 is exact
+    hi = ground[1].reshape(-1)[idx].astype(np.float32)
     z = p[:, 2]
     with np.errstate(invalid="ignore"):
         return inside & (z > hi + params.ground_margin_m) & (z < lo + params.low_height_m)
 
 
 def _spherical(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    p = np.asarray(points, dtype=np.float64)
+    """(range, azimuth in [0, 2 pi), elevation) in the points' precision (float32 stays float32:
+    the trigonometry is twice as fast, and 4 um at 50 m is far below any margin here)."""
+    p = np.asarray(points)
+    if p.dtype != np.float32:
+        p = p.astype(np.float64, copy=False)
     x, y, z = p[:, 0], p[:, 1], p[:, 2]
     r = np.sqrt(x * x + y * y + z * z)  # column-wise: np.linalg.norm(axis=1) is ~3x slower here
     az = np.arctan2(y, x)
@@ -230,18 +234,26 @@ def seen_through_mask(points_world: np.ndarray, views: list[tuple[np.ndarray, Ra
     if len(pts) == 0:
         return np.zeros(0, dtype=bool)
     cells = _PointCells(pts, 0.5 * params.max_range)
-    pts, removed = cells.points, np.zeros(len(pts), dtype=bool)  # cell order until the end
-    xs, ys, zs = (np.ascontiguousarray(pts[:, i]) for i in range(3))
+    removed = np.zeros(len(pts), dtype=bool)  # in cell order until the end
+    # float32 columns: the views' work is trigonometry and gathers over the points near each, twice
+    # as fast in single precision (the offsets from a view are at most max_range: 4 um rounding)
+    xs, ys, zs = (np.ascontiguousarray(cells.points[:, i], dtype=np.float32) for i in range(3))
+    max_r2 = np.float32(params.max_range ** 2)
 
     def judge(view) -> None:
         T_world_sensor, image = view
-        c = T_world_sensor[:3, 3]
-        cand = cells.near(c, params.max_range)
-        d2 = (xs[cand] - c[0]) ** 2 + (ys[cand] - c[1]) ** 2 + (zs[cand] - c[2]) ** 2
-        near = cand[(d2 <= params.max_range ** 2) & ~removed[cand]]  # a point already removed is skipped
-        if len(near):
-            local = se3.transform_points(se3.inv(T_world_sensor), pts[near])
-            removed[near[image.seen_through(local, params)]] = True
+        c = T_world_sensor[:3, 3].astype(np.float32)
+        cand = cells.near(T_world_sensor[:3, 3], params.max_range)
+        dx, dy, dz = xs[cand] - c[0], ys[cand] - c[1], zs[cand] - c[2]
+        keep = (dx * dx + dy * dy + dz * dz <= max_r2) & ~removed[cand]  # a point already removed is skipped
+        if not keep.any():
+            return
+        near, dx, dy, dz = cand[keep], dx[keep], dy[keep], dz[keep]
+        Rt = T_world_sensor[:3, :3].T.astype(np.float32)  # R_sensor_world
+        local = np.empty((len(near), 3), dtype=np.float32)
+        for i in range(3):
+            local[:, i] = Rt[i, 0] * dx + Rt[i, 1] * dy + Rt[i, 2] * dz
+        removed[near[image.seen_through(local, params)]] = True
 
     if num_threads > 1 and len(views) > 1:
         from concurrent.futures import ThreadPoolExecutor
