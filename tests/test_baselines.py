@@ -68,7 +68,7 @@ def test_nearest_rigid_repairs_a_drifted_rotation():
     fixed = se3.nearest_rigid(drifted)
     assert se3.is_rigid(fixed, atol=1e-12)
     trans, rot = se3.pose_error(T, fixed)
-    assert trans == 0.0 and rot < 0.2
+    assert trans < 1e-12 and rot < 0.2  # the translation is kept (to rounding: BLAS kernels differ by CPU)
     np.testing.assert_allclose(se3.nearest_rigid(T), T, atol=1e-12)
 
 
