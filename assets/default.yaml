@@ -119,6 +119,7 @@ backend:  # The LiDAR back end (mapping/backend.py ``BackendParams``): keyframes
   rmse_floor: 0.03  # (> 0) m, the smallest residual sigma a loop's information is scaled by
   loop_pso: true  # false: loop candidates are verified by ICP alone (no PSO->ICP)
   map_rebuild_distance: 0.2  # (> 0) m, rebuild the map when optimisation moved a keyframe this far (one map voxel)
+  revisit_radius: 2.0  # (>= 0) m, a keyframe this near an older one holding its scan keeps only what adds to the map (0: every keyframe keeps its scan)
   enabled: true  # keyframes, loop closure (ICP / PSO->ICP verified), gtsam pose graph
 rgbd:  # The RGB-D path: ORB visual odometry, EKF with the IMU, ORB loops, TSDF.
   vo:  # ORB visual odometry (registration/vo_params.py ``VoParams`` documents every key).

@@ -23,6 +23,15 @@ a keyframe far enough that a map built so far is stale.
 
 Every frame's optimised pose is its keyframe's optimised pose times the front end's motion since
 that keyframe (``reanchor``).
+
+Memory grows with the mapped area, not with the distance driven: a keyframe that revisits a place
+(within ``revisit_radius`` of an earlier keyframe that holds its scan, at least
+``loop_min_separation`` keyframes older; judged after its own loop search, at its graph pose) keeps
+only its points in world voxels (``keyframe_voxel``) that no stored point occupies yet, i.e. the
+points that add to the map, and no Scan Context: it is no loop candidate itself, the keyframe whose
+place it revisits is. Its scan still serves its own loop search, as the source. The occupied voxels
+are rebuilt at the graph's poses when an accepted loop moved a keyframe by more than
+``map_rebuild_distance`` since its points entered them.
 """
 
 from __future__ import annotations
@@ -37,7 +46,7 @@ from flockmap.mapping.loop_acceptance import LoopCriteria, LoopMeasurement, geom
 from flockmap.mapping.scan_context import ScanContextDatabase, scan_context
 from flockmap.geometry import se3
 from flockmap.registration.registrars import RegistrationParams, register
-from flockmap.registration.voxel import downsample
+from flockmap.registration.voxel import VoxelSet, downsample, voxel_keys
 from flockmap.ranges import Count, Degrees, Fraction, NonNegative, NonNegativeInt, Positive, PositiveFraction
 
 
@@ -71,6 +80,7 @@ class BackendParams:
     rmse_floor: Positive = 0.03  # m, the smallest residual sigma a loop's information is scaled by
     loop_pso: bool = True  # false: loop candidates are verified by ICP alone (no PSO->ICP)
     map_rebuild_distance: Positive = 0.2  # m, rebuild the map when optimisation moved a keyframe this far (one map voxel)
+    revisit_radius: NonNegative = 2.0  # m, a keyframe this near an older one holding its scan keeps only what adds to the map (0: every keyframe keeps its scan)
 
 
 class LoopClosingBackend(KeyframeGraph):
@@ -91,6 +101,8 @@ class LoopClosingBackend(KeyframeGraph):
             correction_deg_per_m=params.loop_rot_per_m_deg, info_scale=params.loop_info_scale,
             rmse_floor=params.rmse_floor, cooldown=params.loop_cooldown,
             retry_after=params.loop_retry_after, retry_half=params.loop_submap_half)
+        self._occupied = VoxelSet(params.keyframe_voxel)  # world voxels of every stored point (at its pose then)
+        self._occupied_at: list[np.ndarray] = []  # each keyframe's position when its points entered them
 
     # -- keyframes -------------------------------------------------------------------------------
 
@@ -104,8 +116,62 @@ class LoopClosingBackend(KeyframeGraph):
         pts = downsample(points_sensor, self.params.keyframe_voxel).astype(np.float32)
         kf = self._add_keyframe_node(frame_index, T_world_sensor, pts, place=scan_context(pts.astype(np.float64)))
         accepted = self._search_loops(kf)
-        self.scan_db.add(kf.key, kf.place)
+        if accepted and self._occupied_moved_m() > self.params.map_rebuild_distance:
+            self._rebuild_occupied()
+        self._store(kf)
         return accepted
+
+    # -- what a keyframe keeps -------------------------------------------------------------------
+
+    def _store(self, kf: Keyframe) -> None:
+        """Keep the whole scan and the Scan Context of a keyframe in a new place; of a revisit only
+        the points in voxels that no stored point occupies (the points that add to the map)."""
+        kf.revisit_of = self._revisited(kf)
+        keys = voxel_keys(self.keyframe_points_world(kf.key), self.params.keyframe_voxel)
+        if kf.revisit_of is None:
+            self.scan_db.add(kf.key, kf.place)
+        else:
+            new = ~self._occupied.contains(keys)
+            kf.points, kf.place, keys = kf.points[new], None, keys[new]
+        self._occupied.add(keys)
+        self._occupied_at.append(self.graph.pose(kf.key)[:3, 3].copy())
+
+    def _revisited(self, kf: Keyframe) -> int | None:
+        """The nearest keyframe holding its scan, at least ``loop_min_separation`` older, within
+        ``revisit_radius`` of ``kf`` (graph poses); None when there is none."""
+        p = self.params
+        holders = [c.key for c in self.keyframes[: max(0, kf.key - p.loop_min_separation + 1)] if c.revisit_of is None]
+        if p.revisit_radius <= 0 or not holders:
+            return None
+        pos = np.array([self.graph.pose(k)[:3, 3] for k in holders])
+        d = np.linalg.norm(pos - self.graph.pose(kf.key)[:3, 3], axis=1)
+        i = int(np.argmin(d))
+        return holders[i] if d[i] <= p.revisit_radius else None
+
+    def _occupied_moved_m(self) -> float:
+        if not self._occupied_at:
+            return 0.0
+        now = np.array([self.graph.pose(k)[:3, 3] for k in range(len(self._occupied_at))])
+        return float(np.linalg.norm(now - np.array(self._occupied_at), axis=1).max())
+
+    def _rebuild_occupied(self) -> None:
+        """The occupied voxels of the stored keyframes' points at the graph's current poses (a few
+        keyframes at a time; the newest keyframe, not stored yet, is left out)."""
+        stored = self.keyframes[: len(self._occupied_at)]
+        keys, parts, n = np.zeros(0, dtype=np.int64), [], 0
+        for i, kf in enumerate(stored):
+            parts.append(voxel_keys(self.keyframe_points_world(kf.key), self.params.keyframe_voxel))
+            n += len(parts[-1])
+            if n >= 500_000 or i == len(stored) - 1:
+                keys, parts, n = np.union1d(keys, np.concatenate(parts)), [], 0
+        self._occupied = VoxelSet(self.params.keyframe_voxel)
+        self._occupied.insert(keys)
+        self._occupied_at = [self.graph.pose(kf.key)[:3, 3].copy() for kf in stored]
+
+    def stored_nbytes(self) -> int:
+        """Bytes of what the keyframes keep: their points, descriptors and the occupied voxels."""
+        return (sum(k.points.nbytes + (k.place.nbytes if k.place is not None else 0) for k in self.keyframes)
+                + self.scan_db.nbytes + self._occupied.keys.nbytes)
 
     # -- loops: what is LiDAR's own (the acceptance path is KeyframeGraph._search_loops) --------
 
@@ -117,13 +183,14 @@ class LoopClosingBackend(KeyframeGraph):
             return []
         out: dict[int, tuple[np.ndarray, str]] = {}
         T_cur = self.graph.pose(kf.key)
-        cands = self.keyframes[: last + 1]
-        pos = np.array([self.graph.pose(c.key)[:3, 3] for c in cands])
-        dist = np.linalg.norm(pos - T_cur[:3, 3], axis=1)
-        radius = p.loop_radius + p.loop_radius_per_m * (kf.travelled_m - np.array([c.travelled_m for c in cands]))
-        for i in np.argsort(dist)[:2]:
-            if dist[i] <= radius[i]:
-                out[cands[i].key] = (se3.relative(self.graph.pose(cands[i].key), T_cur), "proximity")
+        cands = [c for c in self.keyframes[: last + 1] if c.revisit_of is None]  # revisits hold no scan
+        if cands:
+            pos = np.array([self.graph.pose(c.key)[:3, 3] for c in cands])
+            dist = np.linalg.norm(pos - T_cur[:3, 3], axis=1)
+            radius = p.loop_radius + p.loop_radius_per_m * (kf.travelled_m - np.array([c.travelled_m for c in cands]))
+            for i in np.argsort(dist)[:2]:
+                if dist[i] <= radius[i]:
+                    out[cands[i].key] = (se3.relative(self.graph.pose(cands[i].key), T_cur), "proximity")
         found = self.scan_db.query(kf.place, exclude_recent=p.loop_min_separation, top_k=5, max_distance=1.0)
         if found and found[0][1] <= p.loop_sc_max_distance:
             key, d, yaw = found[0]

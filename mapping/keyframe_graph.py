@@ -39,6 +39,8 @@ class Keyframe:
     points: np.ndarray  # Nx3 float32, sensor frame, downsampled
     travelled_m: float  # path length from the first keyframe
     place: Any = None  # the subclass's place descriptor (Scan Context, ORB features)
+    revisit_of: int | None = None  # LiDAR: the earlier keyframe whose place this one revisits (it keeps only
+    #                                the points that add to the map and is no loop target); None: it keeps its scan
 
 
 @dataclass

@@ -241,6 +241,11 @@ class ScanContextDatabase:
     def __len__(self) -> int:
         return self._n
 
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the database's arrays (their capacity, not only the entries)."""
+        return sum(getattr(self, n).nbytes for n in ("_keys", "_ring_keys", "_sector_keys", "_norm", "_valid"))
+
     def __contains__(self, key: int) -> bool:
         return int(key) in self._index
 

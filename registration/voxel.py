@@ -44,6 +44,19 @@ class VoxelSet:
             uniq, first = uniq[fresh], first[fresh]
         return first, uniq
 
+    def contains(self, keys: np.ndarray) -> np.ndarray:
+        """(N,) bool: each voxel key (from :func:`voxel_keys` at this set's size) is in the set."""
+        keys = np.asarray(keys, dtype=np.int64)
+        if len(self.keys) == 0:
+            return np.zeros(len(keys), dtype=bool)
+        pos = np.minimum(np.searchsorted(self.keys, keys), len(self.keys) - 1)
+        return self.keys[pos] == keys
+
+    def add(self, keys: np.ndarray) -> None:
+        """Insert voxel keys, any order; repeated keys and keys already in the set are skipped."""
+        uniq = np.unique(np.asarray(keys, dtype=np.int64))
+        self.insert(uniq[~self.contains(uniq)])
+
     def insert(self, sorted_new_keys: np.ndarray) -> None:
         """Insert keys returned by :meth:`new_points` (sorted, unique, absent)."""
         self.keys = np.insert(self.keys, np.searchsorted(self.keys, sorted_new_keys), sorted_new_keys)

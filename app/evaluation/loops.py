@@ -3,7 +3,8 @@
 The rule: a loop is false when it misplaces the map by more than one map voxel
 -------------------------------------------------------------------------------
 A loop ``T_i_j`` (keyframe j registered onto keyframe i) puts keyframe j's own stored points into
-frame i; the ground truth's relative pose puts them elsewhere. The loop's **displacement** is the
+frame i (a revisiting j keeps only what it added to the map: then keyframe i's scan, put into j's
+frame by the truth); the ground truth's relative pose puts them elsewhere. The loop's **displacement** is the
 median distance between the two placements of those points, so it weighs a rotation error by the
 range at which the keyframe actually sees its scene. The loop is **false** when the displacement
 exceeds one voxel of the map it builds (``map.voxel_size``, 0.2 m, for LiDAR;
@@ -53,6 +54,15 @@ def displacement_m(T_i_j: np.ndarray, T_i_j_true: np.ndarray, points_j: np.ndarr
     return float(np.median(np.linalg.norm(se3.transform_points(T_i_j, p) - se3.transform_points(T_i_j_true, p), axis=1)))
 
 
+def _scene_points_j(backend, i: int, j: int, T_i_j_true: np.ndarray) -> np.ndarray:
+    """Keyframe j's stored points, or, when j revisits a place and kept only what added to the map
+    (``revisit_of``), keyframe i's scan put into j's frame by the truth: the scene both saw."""
+    kj = backend.keyframes[j]
+    if kj.revisit_of is None:
+        return kj.points
+    return se3.transform_points(se3.inv(T_i_j_true), np.asarray(backend.keyframes[i].points, dtype=np.float64))
+
+
 def loop_audit(result, map_voxel_m: float) -> dict:
     """Accepted loops, judged by the ground truth when the run has it.
 
@@ -73,7 +83,7 @@ def loop_audit(result, map_voxel_m: float) -> dict:
         if gt is not None:
             T_true = se3.relative(gt[fi], gt[fj])
             trans, rot = se3.pose_error(T_true, T_i_j)
-            moved = displacement_m(T_i_j, T_true, backend.keyframes[j].points)
+            moved = displacement_m(T_i_j, T_true, _scene_points_j(backend, i, j, T_true))
             entry.update(gt_error_m=trans, gt_error_deg=rot, displacement_m=moved, chi2=loop_chi2(T_i_j, T_true, L),
                          false=bool(moved > map_voxel_m))
             false += int(moved > map_voxel_m)
