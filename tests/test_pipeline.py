@@ -123,6 +123,8 @@ def test_cli_run_writes_every_output(sim_dir, tmp_path, capsys):
 
     assert 100 < report["peak_rss_mib"] <= peak_rss_mib()
     assert report["map"]["points"] > 10_000 and report["ate"]["rmse"] < 0.05
+    kf = report["keyframes"]  # a short straight drive: no place is revisited
+    assert kf["count"] == report["loops"]["keyframes"] > 0 and kf["revisits"] == 0 and kf["stored_mib"] > 0
     assert set(report["rpe"]) == {"trans_rmse", "rot_rmse_deg", "delta"}
     # the occupancy grid of the map, in map_server's convention, as the report says
     from flockmap.mapping.occupancy import read_map_server

@@ -104,6 +104,10 @@ def write_lidar_run(out_dir: str | Path, result: RunResult, cfg: FlockmapConfig,
         "reanchors": result.stats.reanchors,
         "constant_velocity_predictions": result.stats.constant_velocity_predictions,
     }
+    if result.backend is not None:  # what the keyframes keep (revisits: only the points they added)
+        b = result.backend
+        report["keyframes"] = {"count": len(b.keyframes), "revisits": sum(k.revisit_of is not None for k in b.keyframes),
+                               "stored_mib": round(b.stored_nbytes() / 2**20, 1)}
     report["occupancy"] = write_run_occupancy(out_dir, result, cfg)
     if snapshot:
         render_map(result.voxel_map.points, out_dir / "snapshot.png", result.trajectory.positions, view="top")
