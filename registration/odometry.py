@@ -165,13 +165,20 @@ class LidarOdometry:
         return small_gicp.align(voxel_map, cloud, T_init, max_correspondence_distance=max_distance,
                                 num_threads=self.threads, max_iterations=self.params.icp_max_iterations)
 
-    def update_map(self, scan: PreparedScan, T_world_sensor: np.ndarray) -> None:
-        """Insert the scan into the local (and coarse) voxel maps at ``T_world_sensor``."""
+    def update_map(self, scan: PreparedScan, T_world_sensor: np.ndarray, insert: bool = True) -> None:
+        """The scan's pose ``T_world_sensor`` settled (the motion statistics' last pose); with
+        ``insert``, the scan joins the local (and coarse) voxel maps there (a caller that filters
+        scans before they join inserts them later with :meth:`insert`)."""
         self._T_last = np.array(T_world_sensor, dtype=np.float64)
+        if insert:
+            self.insert(scan, self._T_last)
+
+    def insert(self, scan: PreparedScan, T_world_sensor: np.ndarray) -> None:
+        """Insert the scan into the local (and coarse) voxel maps at ``T_world_sensor``."""
         if scan.cloud is None:
             return
-        self.map.insert(scan.cloud, self._T_last)
-        self._coarse.insert(scan.cloud, self._T_last)
+        self.map.insert(scan.cloud, T_world_sensor)
+        self._coarse.insert(scan.cloud, T_world_sensor)
 
     def register_frame(self, points_sensor: np.ndarray, T_world_sensor_guess: np.ndarray) -> RegistrationResult:
         """prepare + register + update_map with the registered pose (or the guess on failure)."""

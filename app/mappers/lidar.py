@@ -45,6 +45,7 @@ from flockmap.mappers.common import (
 from flockmap.mapping.backend import BackendParams, LoopClosingBackend
 from flockmap.mapping.ground_map import GroundHeightMap
 from flockmap.mapping.keyframes import KeyframeSelector
+from flockmap.mapping.moving_points import DelayedScans, RecentViews
 from flockmap.mapping.visibility import RangeImage, VisibilityParams, seen_through_mask
 from flockmap.mapping.voxel_map import VoxelMap
 from flockmap.registration.deskew import deskew, deskew_with_poses
@@ -68,6 +69,7 @@ class FrameStats:
     deskewed_imu: int = 0  # of which with the IMU's motion inside the sweep (the rest: constant velocity)
     empty_scans: int = 0  # frames with no point left after the range crop
     moving_points_dropped: int = 0  # ICP points left out as moving (map.visibility.odometry_filter)
+    moving_points_unmapped: int = 0  # points kept out of the odometry's local map as moving (odometry_map_delay_s)
     ground_updates: int = 0  # frames whose ground fixed height, roll and pitch (config ground)
     ground_rejections: int = 0  # ground measurements the NIS gate refused
     seen_through_removed: int = 0  # map points the last map build removed as seen through (moving objects)
@@ -132,7 +134,9 @@ class LidarMapper(FrameLog):
         self._ground_map = GroundHeightMap(self._ground.cell_size, self._ground.max_observations,
                                            self._ground.map_radius)
         self._views: list[RangeImage] = []  # per map keyframe (backend keyframe), with visibility removal
-        self._recent: list[tuple] = []  # (t, T_world_sensor guess, RangeImage) of recent scans (odometry_filter)
+        v = self._visibility
+        self._recent = RecentViews(v.lags_s, v, 1.5 * max(v.lags_s) + v.odometry_map_delay_s)  # recent scans' views
+        self._delayed = DelayedScans(v.odometry_map_delay_s)  # scans waiting to join the odometry's local map
         self._view_poses: list[np.ndarray] = []  # without a back end: the poses they entered the map at
         self._map_stale = False  # a loop closure moved keyframes: rebuild the voxel map before reading it
         self.stats = FrameStats()
@@ -176,7 +180,7 @@ class LidarMapper(FrameLog):
         # the newest increment of the error, never the whole. That holds when the filter's NIS gate
         # refused the registration too: a frozen sensor repeating its last sweep registers where
         # that sweep was taken, and putting it at the prediction would smear a stale copy ahead.
-        self._odom.update_map(scan, T_world_sensor if T_registered is None else T_registered)
+        self._grow_local_map(scan, T_world_sensor if T_registered is None else T_registered, t_sensor)
         self._map(scan, T_world_sensor)
         return self._log(t, T_world_sensor, t_start)
 
@@ -249,23 +253,42 @@ class LidarMapper(FrameLog):
             self._ground_map.remove_far(sensor[:2])
 
     def _without_moving(self, scan, T_world_sensor_guess: np.ndarray, t: float):
-        """``scan`` without the registered (and mapped) points that lie where the scan ``lag_s``
-        earlier saw through (something arrived there since: a moving object); their covariances are
-        computed from the points kept. The full-resolution points stay for the keyframes. Also
-        remembers this scan for later frames."""
+        """``scan`` without the registered (and mapped) points that lie where a recent scan saw
+        through (something arrived there since: a moving object; :mod:`flockmap.mapping.moving_points`);
+        their covariances are computed from the points kept. The full-resolution points stay for
+        the keyframes."""
         v = self._visibility
         if not (v.enabled and v.odometry_filter) or scan.empty:
             return scan
-        self._recent.append((t, T_world_sensor_guess, RangeImage.from_points(scan.points, v)))
-        while len(self._recent) > 1 and t - self._recent[1][0] >= v.lag_s:
-            self._recent.pop(0)
-        t_old, T_old, image = self._recent[0]
-        if t - t_old < 0.5 * v.lag_s:
-            return scan
-        views = [(T_old, image)]
-        keep_src = ~seen_through_mask(se3.transform_points(T_world_sensor_guess, scan.source_points), views, v)
-        self.stats.moving_points_dropped += int((~keep_src).sum())
-        return dataclasses.replace(scan, source_points=scan.source_points[keep_src])
+        moving = self._recent.moving(se3.transform_points(T_world_sensor_guess, scan.source_points), t)
+        self.stats.moving_points_dropped += int(moving.sum())
+        return dataclasses.replace(scan, source_points=scan.source_points[~moving])
+
+    def _grow_local_map(self, scan, T_world_sensor: np.ndarray, t: float) -> None:
+        """The scan into the odometry's local map, at once or (``map.visibility.odometry_map_delay_s``)
+        when the scans after it have shown which of its points were moving: those that a scan
+        ``lags_s`` before it or up to the delay after it saw through stay out
+        (:mod:`flockmap.mapping.moving_points`; with ``map.visibility.enabled`` only, the delay
+        alone otherwise). The first scan goes in at once (nothing to register against otherwise)."""
+        v = self._visibility
+        if v.enabled and (v.odometry_filter or v.odometry_map_delay_s > 0) and not scan.empty:
+            self._recent.remember(t, T_world_sensor, scan.points)
+        delayed = v.odometry_map_delay_s > 0 and self._odom.map.size() > 0
+        self._odom.update_map(scan, T_world_sensor, insert=not delayed)
+        if not delayed:
+            return
+        self._delayed.push(t, scan, T_world_sensor)
+        delay = v.odometry_map_delay_s
+        offsets = [-s for s in v.lags_s] + sorted({s for s in v.lags_s if s < delay} | {delay})
+        for t_j, scan_j, T_j in self._delayed.due(t):
+            if scan_j.empty:
+                continue
+            if not v.enabled:
+                self._odom.insert(scan_j, T_j)
+                continue
+            moving = self._recent.moving(se3.transform_points(T_j, scan_j.source_points), t_j, offsets)
+            self.stats.moving_points_unmapped += int(moving.sum())
+            self._odom.insert(dataclasses.replace(scan_j, source_points=scan_j.source_points[~moving]), T_j)
 
     def _map(self, scan, T_world_sensor: np.ndarray) -> None:
         backend = self._backend

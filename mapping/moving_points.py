@@ -1,0 +1,91 @@
+"""Moving points of a new scan, found against the recent scans' free space (the odometry's filter).
+
+``map.visibility.odometry_filter``: a point of the new scan that lies where an earlier scan saw
+*through* (its ray passed the point and hit something farther away) arrived there since, so it
+is on a moving object; it is left out of the registration and of the odometry's local map.
+One earlier scan sees only part of a mover free: where it saw the mover too, or something in
+front of it, it says nothing. So the test asks several earlier scans, at the ages ``lags_s``
+(0.2, 0.5, 1 and 2 s by default); on the 50 m world at 30% moving returns, with ground-truth
+poses, one scan 0.5 s back flags 37% of the moving returns, the four together 70%, and each
+flags fewer than 0.05% of the static returns.
+
+The views are the scans' full-resolution range images (:class:`~flockmap.mapping.visibility.RangeImage`,
+the map removal's test and margins) at the poses their scans entered the local map at.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from flockmap.mapping.visibility import RangeImage, VisibilityParams, seen_through_mask
+
+
+class RecentViews:
+    """The range images of the recent scans (``horizon_s`` seconds of them), and the tests against them."""
+
+    def __init__(self, lags_s: tuple[float, ...], params: VisibilityParams, horizon_s: float | None = None):
+        if not lags_s or min(lags_s) <= 0:
+            raise ValueError(f"lags_s must hold positive ages in seconds, got {lags_s}")
+        self.lags_s = tuple(sorted(float(s) for s in lags_s))
+        self.horizon_s = 1.5 * self.lags_s[-1] if horizon_s is None else float(horizon_s)
+        self.params = dataclasses.replace(params, ground_test=False)  # measured: the bins add 0.1% recall
+        self._views: list[tuple[float, np.ndarray, RangeImage]] = []  # (t, T_world_sensor, image), oldest first
+
+    def __len__(self) -> int:
+        return len(self._views)
+
+    def views_around(self, t: float, offsets_s) -> list[tuple[np.ndarray, RangeImage]]:
+        """Per offset (negative: before ``t``), the remembered scan whose time is nearest ``t + offset``
+        on that side of ``t``, at least half the offset away; each scan once."""
+        if not self._views:
+            return []
+        dt = np.array([v[0] for v in self._views]) - t
+        chosen: list[int] = []
+        for off in offsets_s:
+            ok = np.flatnonzero(dt * np.sign(off) >= 0.5 * abs(off))
+            if len(ok):
+                i = int(ok[np.argmin(np.abs(dt[ok] - off))])
+                if i not in chosen:
+                    chosen.append(i)
+        return [(self._views[i][1], self._views[i][2]) for i in chosen]
+
+    def moving(self, points_world: np.ndarray, t: float, offsets_s=None) -> np.ndarray:
+        """(N,) bool: the world points (taken at ``t``) that a scan at one of the offsets saw through
+        (default: the earlier scans ``lags_s`` back)."""
+        offsets = [-s for s in self.lags_s] if offsets_s is None else offsets_s
+        views = self.views_around(t, offsets)
+        if not views or len(points_world) == 0:
+            return np.zeros(len(points_world), dtype=bool)
+        return seen_through_mask(points_world, views, self.params)
+
+    def remember(self, t: float, T_world_sensor: np.ndarray, points_sensor: np.ndarray) -> None:
+        """Keep this scan's range image (at ``T_world_sensor``) and forget those too old to be asked."""
+        self._views.append((float(t), np.array(T_world_sensor, dtype=np.float64),
+                            RangeImage.from_points(points_sensor, self.params)))
+        while len(self._views) > 1 and self._views[0][0] < t - self.horizon_s:
+            self._views.pop(0)
+
+
+class DelayedScans:
+    """Scans waiting ``delay_s`` before they join the odometry's local map (FIFO)."""
+
+    def __init__(self, delay_s: float):
+        self.delay_s = float(delay_s)
+        self._pending: list[tuple[float, object, np.ndarray]] = []  # (t, PreparedScan, T_world_sensor)
+
+    def __len__(self) -> int:
+        return len(self._pending)
+
+    def push(self, t: float, scan, T_world_sensor: np.ndarray) -> None:
+        self._pending.append((float(t), scan, np.array(T_world_sensor, dtype=np.float64)))
+
+    def due(self, t_now: float) -> list[tuple[float, object, np.ndarray]]:
+        """The scans at least ``delay_s`` old at ``t_now``, oldest first (removed from the queue)."""
+        n = 0
+        while n < len(self._pending) and t_now - self._pending[n][0] >= self.delay_s - 1e-9:
+            n += 1
+        out, self._pending = self._pending[:n], self._pending[n:]
+        return out
+

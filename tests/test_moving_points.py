@@ -1,0 +1,129 @@
+"""The odometry's moving-point filter: recent scans' free space, the delayed local map."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from flockmap.config import load_config
+from flockmap.geometry import se3
+from flockmap.mappers.lidar import LidarMapper
+from flockmap.mapping.moving_points import DelayedScans, RecentViews
+from flockmap.mapping.visibility import VisibilityParams
+
+
+def _plane(x0: float, ys: np.ndarray, zs: np.ndarray) -> np.ndarray:
+    y, z = np.meshgrid(ys, zs)
+    return np.column_stack([np.full(y.size, x0), y.ravel(), z.ravel()])
+
+
+def _scan(rng) -> np.ndarray:
+    return rng.uniform(-10, 10, (500, 3))
+
+
+def test_recent_views_pick_the_scan_nearest_each_offset_on_its_side():
+    rng = np.random.default_rng(0)
+    views = RecentViews((0.2, 0.5), VisibilityParams(), horizon_s=1.0)
+    for k in range(21):  # scans at 0.0 .. 2.0 s, each at x = its time
+        views.remember(0.1 * k, se3.make_T(t=(0.1 * k, 0.0, 0.0)), _scan(rng))
+    assert len(views) == 11  # 1.0 .. 2.0 s: older ones are forgotten
+    picked = [T[0, 3] for T, _ in views.views_around(1.5, [-0.2, -0.5, 0.2, 0.5, -3.0])]
+    np.testing.assert_allclose(picked, [1.3, 1.0, 1.7, 2.0])  # nothing 1.5 s or more before 1.5 s is left
+    # at least half the offset away on its own side: no scan at or after 2.0 + 0.1
+    assert views.views_around(2.0, [0.2]) == []
+    # two offsets that land on the same scan ask it once
+    assert len(views.views_around(2.0, [-0.2, -0.22])) == 1
+    with pytest.raises(ValueError, match="lags_s"):
+        RecentViews((), VisibilityParams())
+
+
+def test_delayed_scans_come_due_oldest_first_after_the_delay():
+    q = DelayedScans(0.5)
+    for k in range(6):
+        q.push(0.1 * k, f"scan{k}", np.eye(4))
+    assert q.due(0.45) == []
+    assert [s for _, s, _ in q.due(0.5)] == ["scan0"]  # exactly the delay counts (0.1 s steps in floats)
+    assert [s for _, s, _ in q.due(0.75)] == ["scan1", "scan2"]
+    assert len(q) == 3
+
+
+def test_a_point_where_an_earlier_scan_saw_through_is_moving_and_the_wall_is_not():
+    """A wall 20 m ahead and the ground seen by a scan 0.5 s ago; now a car stands 8 m ahead
+    (where that scan's rays passed): the car's points are moving, the wall's and a point behind
+    the wall are not."""
+    p = VisibilityParams()
+    wall = _plane(20.0, np.arange(-8.0, 8.0, 0.1), np.arange(-1.8, 3.0, 0.1))
+    gx, gy = np.meshgrid(np.arange(2.0, 20.0, 0.1), np.arange(-8.0, 8.0, 0.1))
+    ground = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, -1.8)])
+    car = _plane(8.0, np.arange(-1.0, 1.0, 0.1), np.arange(-1.2, 0.0, 0.1))
+    views = RecentViews((0.5,), p)
+    views.remember(0.0, np.eye(4), np.concatenate([wall, ground]))
+    now = np.concatenate([wall[::7], car, [[25.0, 0.0, 0.0]]])
+    moving = views.moving(now, 0.5)
+    n_wall = len(wall[::7])
+    assert not moving[:n_wall].any()
+    assert moving[n_wall:n_wall + len(car)].all()
+    assert not moving[-1]  # behind the wall: that scan could not see there
+
+
+def _corridor_scan(rng, x_sensor: float, car_x: float | None) -> np.ndarray:
+    """A street seen from (x_sensor, 0, 0): two walls, the ground, optionally a car (a box face) at car_x."""
+    xs = np.arange(x_sensor - 30.0, x_sensor + 30.0, 0.25)
+    walls = [np.column_stack([x, np.full_like(x, y), z]) for y in (-6.0, 6.0)
+             for x, z in [np.meshgrid(xs, np.arange(-1.8, 4.0, 0.25))] for x, z in [(x.ravel(), z.ravel())]]
+    gx, gy = np.meshgrid(xs, np.arange(-6.0, 6.0, 0.25))
+    ground = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, -1.8)])
+    posts = []  # pillars along both walls every 4 m (the street's structure along x)
+    for x0 in np.arange(-40.0, 80.0, 4.0):
+        py, pz = np.meshgrid(np.arange(0.0, 0.8, 0.1), np.arange(-1.8, 4.0, 0.1))
+        for y in (-6.0, 6.0):
+            posts.append(np.column_stack([np.full(py.size, x0), np.sign(y) * (abs(y) - py.ravel()), pz.ravel()]))
+    parts = walls + [ground] + posts
+    if car_x is not None:  # its rear face and its left side, 2.5 m right of the sensor's path
+        cy, cz = np.meshgrid(np.arange(-3.4, -1.6, 0.1), np.arange(-1.8, -0.2, 0.1))
+        rear = np.column_stack([np.full(cy.size, car_x), cy.ravel(), cz.ravel()])
+        sx, sz = np.meshgrid(np.arange(car_x, car_x + 4.3, 0.1), np.arange(-1.8, -0.2, 0.1))
+        side = np.column_stack([sx.ravel(), np.full(sx.size, -1.6), sz.ravel()])
+        parts += [rear, side]
+    world = np.concatenate(parts) + rng.normal(0.0, 0.01, (sum(len(q) for q in parts), 3))
+    world = world[np.linalg.norm(world - (x_sensor, 0.0, 0.0), axis=1) < 40.0]
+    return world - (x_sensor, 0.0, 0.0)  # sensor frame = world frame shifted
+
+
+def _overtaken(delay: float, odometry_filter: bool):
+    """LiDAR-only along a straight street at 1 m/s for 3 s while a car overtakes at 6 m/s from
+    the second second on; returns the mapper and the local map's voxel means on the car's path
+    and on the static structure."""
+    rng = np.random.default_rng(4)
+    cfg = load_config(overrides={"backend": {"enabled": False}, "ekf": {"use_imu": False},
+                                 "odometry": {"num_threads": 1},
+                                 "map": {"visibility": {"odometry_filter": odometry_filter,
+                                                        "odometry_map_delay_s": delay}}})
+    mapper = LidarMapper(cfg)
+    for k in range(30):
+        t = 0.1 * k
+        mapper.register_frame(_corridor_scan(rng, t, 10.0 + 6.0 * t if k >= 10 else None), t)
+    means = np.asarray(mapper._odom.map.voxel_points())[:, :3]
+    on_car_path = (means[:, 1] > -3.5) & (means[:, 1] < -1.5) & (means[:, 2] > -1.2) & (means[:, 2] < 0.0) \
+        & (means[:, 0] > 8.0)
+    static = (np.abs(np.abs(means[:, 1]) - 6.0) < 0.6) | (means[:, 2] < -1.5)
+    return mapper, int(on_car_path.sum()), int(static.sum())
+
+
+def test_the_delayed_local_map_keeps_most_of_a_passing_car_out():
+    """With ``odometry_map_delay_s`` the scans after each scan (and those before) show where the
+    overtaking car was: most of its trail stays out of the odometry's local map (measured: 40
+    voxels without the filter, 31 with the scans before only, 11 with those after too; what is
+    left is its side seen at grazing incidence, which the range image's erosion hides); the
+    walls and the ground all go in and the poses stay right."""
+    plain, car_plain, static_plain = _overtaken(0.0, False)
+    filtered, car_filtered, static_filtered = _overtaken(0.5, True)
+    assert car_plain >= 30, car_plain
+    assert car_filtered <= 0.4 * car_plain, (car_filtered, car_plain)
+    assert filtered.stats.moving_points_unmapped > 0 and filtered.stats.moving_points_dropped > 0
+    assert plain.stats.moving_points_unmapped == 0
+    # the local map lags the last 0.5 s (5 scans); the static structure is all there
+    assert static_filtered >= 0.95 * static_plain, (static_filtered, static_plain)
+    for mapper in (plain, filtered):
+        trans, _ = se3.pose_error(se3.make_T(t=(2.9, 0.0, 0.0)), mapper._poses[-1])
+        assert trans < 0.05, trans
