@@ -166,8 +166,12 @@ class LoopClosingBackend(KeyframeGraph):
             check = self._verify(source, target, res.T_target_source)
         if res.converged and self._passes(check):  # refine at the stored resolution before use
             dense = self._submap(cand, dense=True)
-            fine = register("icp", source, dense, self._fine, T_init=res.T_target_source)
-            fine_check = self._verify(source, dense, fine.T_target_source)
+            # a proximity candidate's fine pass also starts from the estimate: the coarse pass can
+            # settle off on a scan pair and the fine one not find its way back (measured on the
+            # 50 m world, seed 1: 2.6 then 0.73 degrees off even from the true relative pose, where
+            # the fine pass from there stays within 0.04 degrees)
+            starts = [res.T_target_source] + ([T_init] if origin == "proximity" else [])
+            fine, fine_check = refine(source, dense, starts, self._fine, self.loop_criteria.verify_distance)
             if fine.converged and fine_check.fitness >= check.fitness:
                 res, check = fine, fine_check
         return LoopMeasurement(res.T_target_source, res.information, res.converged, check.fitness,
@@ -178,3 +182,23 @@ class LoopClosingBackend(KeyframeGraph):
 
     def _passes(self, check) -> bool:
         return passes_check(self.loop_criteria, check.fitness, check.inlier_rmse)
+
+
+def refine(source: np.ndarray, target: np.ndarray, starts: list[np.ndarray], params: RegistrationParams,
+           verify_distance: float):
+    """ICP of ``source`` onto ``target`` from each start; the converged result whose geometric
+    check is best (a higher fitness, or at the same fitness within 0.001 a lower inlier RMSE),
+    with that check (the first start's when none converged)."""
+    best = None
+    for T0 in starts:
+        res = register("icp", source, target, params, T_init=T0)
+        check = geometric_check(source, target, res.T_target_source, verify_distance)
+        if best is None or (res.converged and (not best[0].converged or _better_check(check, best[1]))):
+            best = (res, check)
+    return best
+
+
+def _better_check(a, b, tie: float = 1e-3) -> bool:
+    if a.fitness > b.fitness + tie:
+        return True
+    return a.fitness >= b.fitness - tie and a.inlier_rmse < b.inlier_rmse

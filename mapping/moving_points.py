@@ -9,6 +9,13 @@ front of it, it says nothing. So the test asks several earlier scans, at the age
 poses, one scan 0.5 s back flags 37% of the moving returns, the four together 70%, and each
 flags fewer than 0.05% of the static returns.
 
+``map.visibility.odometry_map_delay_s``: the odometry's local map matters more than the
+registration (an oracle that keeps the labelled movers out of the local map only reaches 0.0118 m
+ATE at 30%, out of the registration only 0.034 m, against 0.0438 m), and a scan's points can be
+judged by the scans *after* it too, if it joins the map late: :class:`DelayedScans` holds each
+scan ``delay_s``, then the points that the scans ``lags_s`` before it or up to the delay after it
+saw through stay out (with ground-truth poses: 84% of the moving returns, 0.04% of the static).
+
 The views are the scans' full-resolution range images (:class:`~flockmap.mapping.visibility.RangeImage`,
 the map removal's test and margins) at the poses their scans entered the local map at.
 """

@@ -50,10 +50,12 @@ def test_accepted_loops_agree_with_ground_truth(full_tour):
                             gt=result.gt, stats=result.stats)
     bad = loop_audit(wrong, cfg.map.voxel_size)
     assert bad["false"] == len(moved) and all(p["displacement_m"] > 0.25 for p in bad["pairs"]), bad["pairs"]
-    # loop closure improves the trajectory (measured: ATE 17.0 mm before, 13.0 mm after, ratio 0.76)
+    # loop closure does not degrade the trajectory (measured: ATE 3.03 mm before, 2.97 mm after; an
+    # earlier odometry drifted more, 17.0 mm to 13.0 mm): the odometry drifts by millimetres here;
+    # test_a_loop_corrects_injected_drift checks the correction of a real drift
     ate_odom = evaluate(result.gt, result.odometry).ate.rmse
     ate_loop = evaluate(result.gt, result.trajectory).ate.rmse
-    assert ate_loop < 0.9 * ate_odom, (ate_odom, ate_loop)
+    assert ate_loop <= ate_odom and ate_loop < 0.005, (ate_odom, ate_loop)
 
 
 def test_loop_audit_flags_a_loop_that_misplaces_the_map():
@@ -173,3 +175,31 @@ def test_the_map_is_stale_once_a_loop_moves_keyframes_more_than_the_threshold():
     assert graph.map_staleness_m > 0.2 and graph.map_needs_rebuild
     graph.mark_map_rebuilt()
     assert graph.map_staleness_m == 0.0 and not graph.map_needs_rebuild
+
+
+def test_loop_refinement_keeps_the_start_that_fits_best():
+    """``refine`` runs the fine ICP from each start and keeps the best check: along a street of
+    posts every 2 m, a start one post off (where a coarse pass can settle) stays one post off,
+    while the start at the estimate finds the true pose; given both, the estimate's wins."""
+    from flockmap.mapping.backend import refine
+    from flockmap.registration.registrars import RegistrationParams
+
+    rng = np.random.default_rng(11)
+    posts = np.concatenate([np.column_stack([np.full(40, x), np.full(40, y), np.linspace(0.0, 3.0, 40)])
+                            + rng.normal(0.0, 0.01, (40, 3))
+                            for x in np.arange(0.0, 40.0, 2.0) for y in (-5.0, 5.0)])
+    gx, gy = np.meshgrid(np.arange(-2.0, 42.0, 0.25), np.arange(-6.0, 6.0, 0.25))
+    ground = np.column_stack([gx.ravel(), gy.ravel(), rng.normal(0.0, 0.01, gx.size)])
+    target = np.concatenate([posts, ground])
+    T_true = se3.make_T(se3.so3_exp(np.array([0.0, 0.0, np.radians(1.0)])), np.array([0.4, 0.1, 0.0]))
+    near = np.linalg.norm(target[:, :2] - (10.0, 0.0), axis=1) < 12.0  # what the keyframe saw
+    source = se3.transform_points(se3.inv(T_true), target[near]) + rng.normal(0.0, 0.01, (int(near.sum()), 3))
+    fine = RegistrationParams(icp_voxel=1.0 / 400, icp_max_correspondence=1.5, icp_iterations=50)
+    one_post_off = T_true @ se3.make_T(t=(2.0, 0.0, 0.0))
+    estimate = T_true @ se3.make_T(t=(0.05, -0.03, 0.0))
+    off, _ = refine(source, target, [one_post_off], fine, 0.3)
+    assert se3.pose_error(T_true, off.T_target_source)[0] > 1.5  # stuck one post off
+    best, check = refine(source, target, [one_post_off, estimate], fine, 0.3)
+    trans, rot = se3.pose_error(T_true, best.T_target_source)
+    assert trans < 0.02 and rot < 0.1, (trans, rot)
+    assert check.fitness > 0.9
