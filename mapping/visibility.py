@@ -89,10 +89,7 @@ class RangeImage:
             return RangeImage(np.full((1, cols), np.inf, dtype=np.float16), 0.0, az_res, el_res)
         el0 = float(el.min())
         rows = int(np.floor((el.max() - el0) / el_res)) + 1
-        img = np.full(rows * cols, np.inf)
-        idx = _pixel(az, el, el0, az_res, el_res, rows, cols)
-        np.minimum.at(img, idx, r)
-        img = img.reshape(rows, cols)
+        img = _nearest_per_pixel(_pixel(az, el, el0, az_res, el_res, rows, cols), r, rows * cols).reshape(rows, cols)
         w = int(params.window) | 1
         if w > 1:  # wrap in azimuth, not in elevation (infinite rows beyond the ends)
             img = minimum_filter(img, size=(w, w), mode=("constant", "wrap"), cval=np.inf)
@@ -186,10 +183,27 @@ def _spherical(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return r, az, el
 
 
+def _nearest_per_pixel(pixel: np.ndarray, r: np.ndarray, size: int) -> np.ndarray:
+    """(size,) float32: the smallest of the ranges ``r`` (float32, > 0) per pixel index, inf where none.
+    One sort of (pixel, range) keys: a positive float32's bits order like the float, so the first
+    key of each pixel holds its nearest return (``np.minimum.at`` did the same 3x slower)."""
+    key = (pixel.astype(np.uint64) << np.uint64(32)) | r.astype(np.float32).view(np.uint32).astype(np.uint64)
+    key.sort()
+    pix = (key >> np.uint64(32)).astype(np.int64)
+    first = np.ones(len(key), dtype=bool)
+    first[1:] = pix[1:] != pix[:-1]
+    img = np.full(size, np.inf, dtype=np.float32)
+    img[pix[first]] = (key[first] & np.uint64(0xFFFFFFFF)).astype(np.uint32).view(np.float32)
+    return img
+
+
 def _pixel(az, el, el0, az_res, el_res, rows, cols) -> np.ndarray:
     row = np.clip(np.floor((el - el0) / el_res).astype(np.int64), 0, rows - 1)
     col = np.floor(az / az_res).astype(np.int64) % cols
     return row * cols + col
+
+
+_DIRECT_POINTS = 50_000  # at most this many points: no grid (measured: 3283 points, 4 views, 2.1 -> 1.2 ms)
 
 
 class _PointCells:
@@ -237,17 +251,21 @@ def seen_through_mask(points_world: np.ndarray, views: list[tuple[np.ndarray, Ra
     pts = np.asarray(points_world, dtype=np.float64)
     if len(pts) == 0:
         return np.zeros(0, dtype=bool)
-    cells = _PointCells(pts, 0.5 * params.max_range)
+    # a few points (one scan, in the odometry's filter) are judged by every view directly: the
+    # grid's bucketing and lookups cost more than the distance test it saves
+    cells = _PointCells(pts, 0.5 * params.max_range) if len(pts) > _DIRECT_POINTS else None
+    ordered = pts if cells is None else cells.points
+    every = np.arange(len(pts))
     removed = np.zeros(len(pts), dtype=bool)  # in cell order until the end
     # float32 columns: the views' work is trigonometry and gathers over the points near each, twice
     # as fast in single precision (the offsets from a view are at most max_range: 4 um rounding)
-    xs, ys, zs = (np.ascontiguousarray(cells.points[:, i], dtype=np.float32) for i in range(3))
+    xs, ys, zs = (np.ascontiguousarray(ordered[:, i], dtype=np.float32) for i in range(3))
     max_r2 = np.float32(params.max_range ** 2)
 
     def judge(view) -> None:
         T_world_sensor, image = view
         c = T_world_sensor[:3, 3].astype(np.float32)
-        cand = cells.near(T_world_sensor[:3, 3], params.max_range)
+        cand = every if cells is None else cells.near(T_world_sensor[:3, 3], params.max_range)
         dx, dy, dz = xs[cand] - c[0], ys[cand] - c[1], zs[cand] - c[2]
         keep = (dx * dx + dy * dy + dz * dz <= max_r2) & ~removed[cand]  # a point already removed is skipped
         if not keep.any():
@@ -267,6 +285,8 @@ def seen_through_mask(points_world: np.ndarray, views: list[tuple[np.ndarray, Ra
     else:
         for view in views:
             judge(view)
+    if cells is None:
+        return removed
     out = np.zeros(len(pts), dtype=bool)
     out[cells.order] = removed
     return out

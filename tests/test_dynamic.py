@@ -181,10 +181,14 @@ def test_ground_test_removes_a_low_trail_over_bare_ground_and_keeps_a_wall_foot(
     assert seen_through_mask(pts, later_off, off)[n_static:].mean() < removed[n_static:].mean() - 0.3
 
 
-def test_grid_indexed_removal_equals_every_view_against_every_point():
+@pytest.mark.parametrize("direct_points", [0, 10**9], ids=["grid", "direct"])
+def test_grid_indexed_removal_equals_every_view_against_every_point(monkeypatch, direct_points):
     """The cell index only narrows which points a view tests: the verdict is the one of testing
     each view against the whole map (views scattered over 300 m, points out to 60 m from them,
-    some on the 40 m boundary)."""
+    some on the 40 m boundary), with the grid and without it (few points)."""
+    from flockmap.mapping import visibility
+
+    monkeypatch.setattr(visibility, "_DIRECT_POINTS", direct_points)
     p = VisibilityParams()
     rng = np.random.default_rng(3)
     views, pts = [], []
@@ -203,3 +207,18 @@ def test_grid_indexed_removal_equals_every_view_against_every_point():
         brute[np.flatnonzero(near)[image.seen_through(se3.transform_points(se3.inv(T), pts[near]), p)]] = True
     assert brute.sum() > 100
     np.testing.assert_array_equal(seen_through_mask(pts, views, p), brute)
+
+
+def test_range_image_holds_the_nearest_return_of_each_pixel():
+    """The sort-based minimum per pixel equals ``np.minimum.at`` (repeated pixels, ties, empty pixels)."""
+    from flockmap.mapping.visibility import _nearest_per_pixel
+
+    rng = np.random.default_rng(5)
+    pixel = rng.integers(0, 500, 20000)
+    r = rng.uniform(0.5, 80.0, 20000).astype(np.float32)
+    r[:50] = r[50:100]  # ties
+    ref = np.full(700, np.inf)
+    np.minimum.at(ref, pixel, r)
+    got = _nearest_per_pixel(pixel, r, 700)
+    assert np.isinf(got[500:]).all() and got.dtype == np.float32
+    np.testing.assert_array_equal(got, ref.astype(np.float32))
