@@ -74,7 +74,7 @@ map:  # The exported voxel map (LiDAR).
   keyframe_angle_deg: 10.0  # (> 0, <= 180) ... or this much rotation since the last scan that joined it
   visibility:  # Removal of moving objects' trails (mapping/visibility.py ``VisibilityParams``): map points a keyframe sees through.
     enabled: true  # remove map points that a keyframe's scan sees through (moving objects' trails)
-    odometry_filter: true  # register and map only the scan points in space that no scan lags_s earlier saw free
+    odometry_filter: true  # register and map only the scan points in space that no scan lags_s earlier saw free (after an IMU prediction only)
     lags_s: [0.2, 0.5, 1.0, 2.0]  # (> 0) s, the ages of the earlier scans odometry_filter asks
     odometry_map_delay_s: 0.5  # (>= 0) s, the odometry's local map takes each scan this late, without what the scans lags_s before and up to this after it saw through; 0: at once
     azimuth_res_deg: 0.5  # (> 0) deg, range image columns

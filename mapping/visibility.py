@@ -49,7 +49,7 @@ from flockmap.ranges import Count, NonNegative, Positive
 @dataclass(frozen=True)
 class VisibilityParams:
     enabled: bool = True  # remove map points that a keyframe's scan sees through (moving objects' trails)
-    odometry_filter: bool = True  # register and map only the scan points in space that no scan lags_s earlier saw free
+    odometry_filter: bool = True  # register and map only the scan points in space that no scan lags_s earlier saw free (after an IMU prediction only)
     lags_s: Annotated[tuple[Positive, ...], MinLen(1)] = (0.2, 0.5, 1.0, 2.0)  # s, the ages of the earlier scans odometry_filter asks
     odometry_map_delay_s: NonNegative = 0.5  # s, the odometry's local map takes each scan this late, without what the scans lags_s before and up to this after it saw through; 0: at once
     azimuth_res_deg: Positive = 0.5  # deg, range image columns

@@ -222,3 +222,27 @@ def test_range_image_holds_the_nearest_return_of_each_pixel():
     got = _nearest_per_pixel(pixel, r, 700)
     assert np.isinf(got[500:]).all() and got.dtype == np.float32
     np.testing.assert_array_equal(got, ref.astype(np.float32))
+
+
+@pytest.mark.parametrize("use_imu", [True, False], ids=["imu", "lidar-only"])
+def test_the_registration_filter_runs_only_after_an_imu_prediction(dyn_dir, use_imu):
+    """``odometry_filter`` places the new scan at the predicted pose: after an IMU prediction it
+    drops moving points from the registration; after a constant-velocity guess it stays off
+    (that guess is off by decimetres in a turn and flagged static points: LiDAR-only on the
+    motion-distorted 100 m world went from 0.13 to 8.3 m ATE), while the delayed insertion, at
+    the registered pose, still keeps moving points out of the local map."""
+    from flockmap.datasets.registry import open_dataset
+    from flockmap.evaluation.metrics import evaluate
+    from flockmap.pipeline import run_dataset
+
+    cfg = load_config(overrides={"backend": {"enabled": False}, "ekf": {"use_imu": use_imu},
+                                 "odometry": {"num_threads": 1}})
+    res = run_dataset(open_dataset(dyn_dir, cfg.dataset), cfg, progress=False)
+    st = res.stats
+    assert st.moving_points_unmapped > 100, st
+    if use_imu:
+        assert st.moving_points_dropped > 100, st
+    else:
+        assert st.moving_points_dropped == 0, st
+    ate = evaluate(res.gt, res.trajectory).ate.rmse
+    assert ate < 0.01, ate  # measured 2.3 mm (IMU), 3.3 mm (LiDAR-only) over 40 scans

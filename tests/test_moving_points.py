@@ -120,7 +120,8 @@ def test_the_delayed_local_map_keeps_most_of_a_passing_car_out():
     filtered, car_filtered, static_filtered = _overtaken(0.5, True)
     assert car_plain >= 30, car_plain
     assert car_filtered <= 0.4 * car_plain, (car_filtered, car_plain)
-    assert filtered.stats.moving_points_unmapped > 0 and filtered.stats.moving_points_dropped > 0
+    # LiDAR-only: the registration's filter waits for an IMU prediction; the delayed insertion works
+    assert filtered.stats.moving_points_unmapped > 0 and filtered.stats.moving_points_dropped == 0
     assert plain.stats.moving_points_unmapped == 0
     # the local map lags the last 0.5 s (5 scans); the static structure is all there
     assert static_filtered >= 0.95 * static_plain, (static_filtered, static_plain)

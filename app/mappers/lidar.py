@@ -205,7 +205,8 @@ class LidarMapper(FrameLog):
         pred = ekf.predict(samples if self.use_imu and samples is not None else _NO_IMU, t,
                            max_imu_gap=self._clock.max_gap)
         st.constant_velocity_predictions += int(pred.constant_velocity and self.use_imu)
-        scan = self._without_moving(scan, pred.T_world_imu @ self._T_imu_sensor, t)
+        if not pred.constant_velocity:  # the test needs an IMU's prediction (below)
+            scan = self._without_moving(scan, pred.T_world_imu @ self._T_imu_sensor, t)
         result = self._odom.register(scan, pred.T_world_imu @ self._T_imu_sensor)
         if not result.converged:
             st.registration_failures += 1
@@ -256,7 +257,11 @@ class LidarMapper(FrameLog):
         """``scan`` without the registered (and mapped) points that lie where a recent scan saw
         through (something arrived there since: a moving object; :mod:`flockmap.mapping.moving_points`);
         their covariances are computed from the points kept. The full-resolution points stay for
-        the keyframes."""
+        the keyframes. Only after an IMU prediction: the points are placed at the predicted pose,
+        and a constant-velocity guess is off by decimetres in a turn, which flags static points by
+        the hundred (LiDAR-only, motion-distorted 100 m world: the ATE went from 0.13 to 8.3 m
+        after a degenerate registration); the delayed insertion, at the registered pose, still
+        runs."""
         v = self._visibility
         if not (v.enabled and v.odometry_filter) or scan.empty:
             return scan
