@@ -102,6 +102,9 @@ def write_lidar_run(out_dir: str | Path, result: RunResult, cfg: FlockmapConfig,
         "nis_rejections": result.stats.nis_rejections,
         "reanchors": result.stats.reanchors,
         "constant_velocity_predictions": result.stats.constant_velocity_predictions,
+        # moving points (map.visibility): left out of registrations, kept out of the local map
+        "moving_points_dropped": result.stats.moving_points_dropped,
+        "moving_points_unmapped": result.stats.moving_points_unmapped,
     }
     if result.backend is not None:  # what the keyframes keep (revisits: only the points they added)
         b = result.backend
