@@ -166,7 +166,7 @@ class LoopClosingBackend(KeyframeGraph):
                 keys, parts, n = np.union1d(keys, np.concatenate(parts)), [], 0
         self._occupied = VoxelSet(self.params.keyframe_voxel)
         self._occupied.insert(keys)
-        self._occupied_at = [self.graph.pose(kf.key)[:3, 3].copy() for kf in stored]
+        self._occupied_at = list(self.graph.positions()[: len(stored)].copy())
 
     def stored_nbytes(self) -> int:
         """Bytes of what the keyframes keep: their points, descriptors and the occupied voxels."""

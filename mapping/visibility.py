@@ -121,8 +121,7 @@ def _bin_index(points: np.ndarray, params: VisibilityParams, rings: int, sectors
     rho = np.sqrt(x * x + y * y)
     ring = np.floor(rho / params.bin_range_m).astype(np.int64)
     if az is None:
-        az = np.arctan2(y, x)
-        az[az < 0.0] += 2.0 * np.pi
+        az = _azimuth(x, y)
     sector = np.floor(az / np.radians(params.bin_azimuth_deg)).astype(np.int64) % sectors
     inside = (rho >= params.min_range) & (ring < rings)
     return np.where(inside, ring * sectors + sector, 0), inside
@@ -177,10 +176,15 @@ def _spherical(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         p = p.astype(np.float64, copy=False)
     x, y, z = p[:, 0], p[:, 1], p[:, 2]
     r = np.sqrt(x * x + y * y + z * z)  # column-wise: np.linalg.norm(axis=1) is ~3x slower here
+    el = np.arcsin(np.clip(z / np.maximum(r, 1e-12), -1.0, 1.0))
+    return r, _azimuth(x, y), el
+
+
+def _azimuth(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Azimuth in [0, 2 pi) (in place of ``np.mod``, which costs a division per point)."""
     az = np.arctan2(y, x)
     az[az < 0.0] += 2.0 * np.pi
-    el = np.arcsin(np.clip(z / np.maximum(r, 1e-12), -1.0, 1.0))
-    return r, az, el
+    return az
 
 
 def _nearest_per_pixel(pixel: np.ndarray, r: np.ndarray, size: int) -> np.ndarray:
@@ -255,7 +259,7 @@ def seen_through_mask(points_world: np.ndarray, views: list[tuple[np.ndarray, Ra
     # grid's bucketing and lookups cost more than the distance test it saves
     cells = _PointCells(pts, 0.5 * params.max_range) if len(pts) > _DIRECT_POINTS else None
     ordered = pts if cells is None else cells.points
-    every = np.arange(len(pts))
+    every = np.arange(len(pts)) if cells is None else None
     removed = np.zeros(len(pts), dtype=bool)  # in cell order until the end
     # float32 columns: the views' work is trigonometry and gathers over the points near each, twice
     # as fast in single precision (the offsets from a view are at most max_range: 4 um rounding)

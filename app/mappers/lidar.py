@@ -205,8 +205,7 @@ class LidarMapper(FrameLog):
         pred = ekf.predict(samples if self.use_imu and samples is not None else _NO_IMU, t,
                            max_imu_gap=self._clock.max_gap)
         st.constant_velocity_predictions += int(pred.constant_velocity and self.use_imu)
-        if not pred.constant_velocity:  # the test needs an IMU's prediction (below)
-            scan = self._without_moving(scan, pred.T_world_imu @ self._T_imu_sensor, t)
+        scan = self._without_moving(scan, pred, t)
         result = self._odom.register(scan, pred.T_world_imu @ self._T_imu_sensor)
         if not result.converged:
             st.registration_failures += 1
@@ -253,7 +252,7 @@ class LidarMapper(FrameLog):
         if len(self._poses) % 50 == 0:
             self._ground_map.remove_far(sensor[:2])
 
-    def _without_moving(self, scan, T_world_sensor_guess: np.ndarray, t: float):
+    def _without_moving(self, scan, pred, t: float):
         """``scan`` without the registered (and mapped) points that lie where a recent scan saw
         through (something arrived there since: a moving object; :mod:`flockmap.mapping.moving_points`);
         their covariances are computed from the points kept. The full-resolution points stay for
@@ -262,12 +261,17 @@ class LidarMapper(FrameLog):
         the hundred (LiDAR-only, motion-distorted 100 m world: the ATE went from 0.13 to 8.3 m
         after a degenerate registration); the delayed insertion, at the registered pose, still
         runs."""
-        v = self._visibility
-        if not (v.enabled and v.odometry_filter) or scan.empty:
+        if not self._filters_registration() or pred.constant_velocity or scan.empty:
             return scan
+        T_world_sensor_guess = pred.T_world_imu @ self._T_imu_sensor
         moving = self._recent.moving(se3.transform_points(T_world_sensor_guess, scan.source_points), t)
         self.stats.moving_points_dropped += int(moving.sum())
         return dataclasses.replace(scan, source_points=scan.source_points[~moving])
+
+    def _filters_registration(self) -> bool:
+        """``map.visibility.odometry_filter`` applies: with an IMU (see :meth:`_without_moving`)."""
+        v = self._visibility
+        return v.enabled and v.odometry_filter and self.use_imu
 
     def _grow_local_map(self, scan, T_world_sensor: np.ndarray, t: float) -> None:
         """The scan into the odometry's local map, at once or (``map.visibility.odometry_map_delay_s``)
@@ -276,7 +280,8 @@ class LidarMapper(FrameLog):
         (:mod:`flockmap.mapping.moving_points`; with ``map.visibility.enabled`` only, the delay
         alone otherwise). The first scan goes in at once (nothing to register against otherwise)."""
         v = self._visibility
-        if v.enabled and (v.odometry_filter or v.odometry_map_delay_s > 0) and not scan.empty:
+        # the recent views serve the registration's filter and the delayed insertion's tests
+        if v.enabled and (self._filters_registration() or v.odometry_map_delay_s > 0) and not scan.empty:
             self._recent.remember(t, T_world_sensor, scan.points)
         delayed = v.odometry_map_delay_s > 0 and self._odom.map.size() > 0
         self._odom.update_map(scan, T_world_sensor, insert=not delayed)
