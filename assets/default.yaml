@@ -41,7 +41,8 @@ ekf:  # The EKF (fusion/ekf.py ``EkfParams``), its IMU noise and the odometry up
   cv_accel_sigma: 3.0  # (> 0) m/s^2/sqrt(Hz), process noise of the constant-velocity model
   cv_gyro_sigma: 0.5  # (> 0) rad/s/sqrt(Hz)
   nis_gate_probability: 0.999  # (> 0, < 1) chi-square gate on the 6-dof innovation
-  max_consecutive_rejections: 3  # (>= 0) then the filter re-anchors on the odometry pose
+  max_consecutive_rejections: 3  # (>= 0) outliers "reject": then the filter re-anchors on the odometry pose
+  outliers: downweight  # an update past the NIS gate: downweight (Huber: R * sqrt(NIS / gate)) | reject (then re-anchor after max_consecutive_rejections)
   use_imu: true  # false: constant-velocity model even when the data has an IMU
   accel_noise_density: null  # (> 0) null: from the dataset's metadata, else ImuNoise's MEMS defaults
   gyro_noise_density: null  # (> 0)

@@ -34,8 +34,8 @@ def circle_imu(t0: float, t1: float, ba=np.zeros(3), bg=np.zeros(3)) -> ImuSampl
     return ImuSamples(t, np.array(gyro).reshape(-1, 3), np.array(accel).reshape(-1, 3))
 
 
-def make_ekf(use_imu=True) -> PoseEkf:
-    return PoseEkf(EkfParams(ImuNoise(), 1.0, 3.0, 0.5, 0.999, 3), use_imu=use_imu)
+def make_ekf(use_imu=True, outliers="downweight") -> PoseEkf:
+    return PoseEkf(EkfParams(ImuNoise(), 1.0, 3.0, 0.5, 0.999, 3, outliers=outliers), use_imu=use_imu)
 
 
 R_MEAS = np.diag([0.01**2] * 3 + [np.radians(0.1) ** 2] * 3)
@@ -70,7 +70,7 @@ def test_biases_are_estimated_from_pose_updates():
 
 
 def test_nis_gate_rejects_a_bad_registration_and_keeps_the_state():
-    ekf = make_ekf()
+    ekf = make_ekf(outliers="reject")
     T0, v0 = circle_state(0.0)
     ekf.initialize(0.0, T0, v_world=v0)
     for k in range(20):
@@ -87,7 +87,7 @@ def test_nis_gate_rejects_a_bad_registration_and_keeps_the_state():
 
 
 def test_repeated_rejections_reanchor_on_odometry():
-    ekf = make_ekf()
+    ekf = make_ekf(outliers="reject")
     T0, v0 = circle_state(0.0)
     ekf.initialize(0.0, T0, v_world=v0)
     for k in range(10):  # settle on good updates first
@@ -102,6 +102,59 @@ def test_repeated_rejections_reanchor_on_odometry():
         outcomes.append(ekf.update(shift @ circle_state(t)[0], R_MEAS))
     assert [o.accepted for o in outcomes] == [False, False, False, True] and outcomes[-1].reanchored
     assert se3.pose_error(shift @ circle_state(1.4)[0], ekf.T_world_imu)[0] < 1e-6
+
+
+def _settled_on_the_circle(outliers: str) -> PoseEkf:
+    ekf = make_ekf(outliers=outliers)
+    T0, v0 = circle_state(0.0)
+    ekf.initialize(0.0, T0, v_world=v0)
+    for k in range(20):
+        t = (k + 1) * 0.1
+        ekf.predict(circle_imu(k * 0.1, t), t)
+        ekf.update(circle_state(t)[0], R_MEAS)
+    return ekf
+
+
+@pytest.mark.parametrize("offset_m", [0.1, 0.3, 1.0])
+def test_an_update_past_the_gate_is_fused_with_huber_weight(offset_m):
+    """outliers "downweight": the update past the gate equals a Kalman update with R * sqrt(NIS /
+    gate), moves the state toward the measurement by less than a full update would, and the
+    step shrinks relative to the offset as the offset grows (a slid registration only nudges)."""
+    ekf, full = _settled_on_the_circle("downweight"), _settled_on_the_circle("downweight")
+    t = 2.1
+    for e in (ekf, full):
+        e.predict(circle_imu(2.0, t), t)
+    before = ekf.T_world_imu[:3, 3].copy()
+    bad = circle_state(t)[0] @ se3.make_T(t=[offset_m, 0.0, 0.0])
+    z_dir = bad[:3, 3] - before
+    outcome = ekf.update(bad, R_MEAS)
+    assert outcome.accepted and outcome.downweighted and not outcome.reanchored and outcome.nis > outcome.gate
+    step = ekf.T_world_imu[:3, 3] - before
+    # the closed form: one full update with the inflated R, on a copy of the filter's state
+    full.params = EkfParams(ImuNoise(), 1.0, 3.0, 0.5, 1.0 - 1e-15, 3)  # a gate nothing fails
+    full.gate = 1e300
+    full_out = full.update(bad, R_MEAS * np.sqrt(outcome.nis / outcome.gate))
+    assert full_out.accepted and not full_out.downweighted
+    np.testing.assert_allclose(ekf.T_world_imu, full.T_world_imu, atol=1e-12)
+    frac = float(step @ z_dir / (z_dir @ z_dir))
+    assert 0.0 < frac < 0.5
+    assert np.linalg.norm(step) < 0.6 * offset_m
+
+
+def test_a_persistent_offset_is_followed_without_reanchoring():
+    """outliers "downweight" never re-anchors, yet a lasting 0.5 m offset of every measurement (the
+    filter, not the odometry, is off) is followed within seconds, in bounded steps (measured: 0.24 m
+    left after 2 s, 0.05 m after 5 s, 0.012 m after 8 s)."""
+    ekf = _settled_on_the_circle("downweight")
+    shift = se3.make_T(t=[0.5, 0.0, 0.0])
+    outcomes = []
+    for k in range(20, 100):
+        t = (k + 1) * 0.1
+        ekf.predict(circle_imu(k * 0.1, t), t)
+        outcomes.append(ekf.update(shift @ circle_state(t)[0], R_MEAS))
+    assert outcomes[0].downweighted and not any(o.reanchored for o in outcomes)
+    assert not outcomes[-1].downweighted  # inside the gate again
+    assert se3.pose_error(shift @ circle_state(10.0)[0], ekf.T_world_imu)[0] < 0.03
 
 
 def test_constant_velocity_model_without_imu_tracks_straight_motion():

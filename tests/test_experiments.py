@@ -102,11 +102,13 @@ def test_adaptive_noise_experiment_runs_both_ways_on_the_same_data(tmp_path, cap
                                                    rel=1e-9)
         assert row["nis_median"] == pytest.approx(float(np.median(res.stats.nis)), rel=1e-9)
         assert row["nis_rejections"] == res.stats.nis_rejections
+        assert row["nis_downweighted"] == res.stats.nis_downweighted
     assert summary["rpe_ratio_on_off"] == pytest.approx(on["rpe_trans_m"] / off["rpe_trans_m"], rel=1e-12)
     # what adaptive R does here (measured: NIS median 9.27 -> 4.24, NIS rejections 4 -> 1,
     # RPE 3.52 -> 3.21 mm, ratio 0.912): the filter gets consistent and rejects less
     assert on["nis_median"] < 0.7 * off["nis_median"], (off["nis_median"], on["nis_median"])
-    assert on["nis_rejections"] < off["nis_rejections"]
+    past_gate = {k: r["nis_rejections"] + r["nis_downweighted"] for k, r in (("off", off), ("on", on))}
+    assert past_gate["on"] < past_gate["off"], past_gate
     assert summary["rpe_ratio_on_off"] < 0.97
     assert (tmp_path / "out" / "adaptive_noise.md").is_file() and (tmp_path / "out" / "config.yaml").is_file()
     assert "adaptive R on" in capsys.readouterr().out

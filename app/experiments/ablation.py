@@ -45,6 +45,7 @@ def _one(data: Path, cfg: FlockmapConfig, section: str, key: str, value: bool, l
         "rpe_rot_deg": None if ev is None else ev.rpe_rot_rmse_deg,
         "nis_median": float(np.median(nis)) if len(nis) else None,
         "nis_rejections": res.stats.nis_rejections,
+        "nis_downweighted": res.stats.nis_downweighted,  # past the gate too, fused down-weighted (ekf.outliers)
     }
 
 
@@ -75,12 +76,12 @@ def _cell(v, fmt: str) -> str:
 def to_markdown(summary: dict) -> str:
     key = summary["switch"].split(".")[1]
     lines = [f"# {summary['label']} off / on (`{summary['switch']}`): {summary['dataset']}", "",
-             f"| {summary['label']} | ATE (m) | RPE trans (m) | RPE rot (deg) | NIS median | NIS rejections | fps |",
+             f"| {summary['label']} | ATE (m) | RPE trans (m) | RPE rot (deg) | NIS median | past the NIS gate (dropped + down-weighted) | fps |",
              "|---|---|---|---|---|---|---|"]
     for r in summary["runs"]:
         lines.append(f"| {'on' if r[key] else 'off'} | {_cell(r['ate_m'], '.4f')} | "
                      f"{_cell(r['rpe_trans_m'], '.4f')} | {_cell(r['rpe_rot_deg'], '.3f')} | "
-                     f"{_cell(r['nis_median'], '.2f')} | {r['nis_rejections']} | {_cell(r['fps'], '.1f')} |")
+                     f"{_cell(r['nis_median'], '.2f')} | {r['nis_rejections']} + {r['nis_downweighted']} | {_cell(r['fps'], '.1f')} |")
     if "rpe_ratio_on_off" in summary:
         lines += ["", f"RPE on / off: {summary['rpe_ratio_on_off']:.3f}"]
     return "\n".join(lines) + "\n"

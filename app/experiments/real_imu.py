@@ -119,12 +119,13 @@ def run_real_imu(imu_csv: str | Path, groundtruth: str | Path, cfg: FlockmapConf
                    sigma_rollpitch_rad=sigma_rad, sigma_yaw_rad=sigma_rad, sigma_ba=INIT_SIGMA_BA,
                    sigma_bg=INIT_SIGMA_BG)
     fused, nis, bg, ba, sig_bg = [meas[0]], [], [ekf.bg.copy()], [ekf.ba.copy()], [np.sqrt(np.diag(ekf.P)[12:15])]
-    rejected = 0
+    rejected = downweighted = 0
     for k in range(1, len(times)):
         ekf.predict(imu.between(times[k - 1], times[k]), times[k], max_imu_gap=clock.max_gap)
         outcome = ekf.update(meas[k], R_meas)
         nis.append(outcome.nis)
         rejected += int(not outcome.accepted)
+        downweighted += int(outcome.downweighted)
         fused.append(ekf.T_world_imu)
         bg.append(ekf.bg.copy())
         ba.append(ekf.ba.copy())
@@ -139,7 +140,7 @@ def run_real_imu(imu_csv: str | Path, groundtruth: str | Path, cfg: FlockmapConf
         "imu": str(imu_csv), "groundtruth": str(groundtruth), "sensor_yaml": None if sensor_yaml is None else str(sensor_yaml),
         "seed": seed, "pose_rate_hz": pose_rate_hz, "pose_noise_m": pose_noise_m, "rot_noise_deg": rot_noise_deg,
         "start_s": float(times[0] - gt.timestamps[0]), "duration_s": float(times[-1] - times[0]),
-        "updates": len(times) - 1, "rejected": rejected, "imu_rate_hz": imu_file.rate_hz,
+        "updates": len(times) - 1, "rejected": rejected, "downweighted": downweighted, "imu_rate_hz": imu_file.rate_hz,
         "rpe_trans_rmse_m": {"measurements": ev_meas.rpe_trans_rmse, "fused": ev_fused.rpe_trans_rmse},
         "rpe_rot_rmse_deg": {"measurements": ev_meas.rpe_rot_rmse_deg, "fused": ev_fused.rpe_rot_rmse_deg},
         "ate_rmse_m": {"measurements": ev_meas.ate.rmse, "fused": ev_fused.ate.rmse},

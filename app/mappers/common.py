@@ -93,7 +93,7 @@ def params_from(cls, *sections):
 def ekf_params(cfg: FlockmapConfig, noise_from_data: ImuNoise | None = None) -> EkfParams:
     e = cfg.ekf
     return EkfParams(imu_noise(cfg, noise_from_data), e.q_scale, e.cv_accel_sigma, e.cv_gyro_sigma,
-                     e.nis_gate_probability, e.max_consecutive_rejections)
+                     e.nis_gate_probability, e.max_consecutive_rejections, outliers=e.outliers)
 
 
 def imu_noise(cfg: FlockmapConfig, from_data: ImuNoise | None) -> ImuNoise:

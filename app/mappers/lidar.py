@@ -62,6 +62,7 @@ class FrameStats:
     registered: int = 0
     registration_failures: int = 0
     nis_rejections: int = 0
+    nis_downweighted: int = 0  # registrations past the NIS gate fused with an inflated R (ekf.outliers)
     reanchors: int = 0
     constant_velocity_predictions: int = 0
     map_rebuilds: int = 0  # loops during the run that made the voxel map stale (rebuilt when read; final not counted)
@@ -220,6 +221,7 @@ class LidarMapper(FrameLog):
         outcome = ekf.update(result.T_target_source @ self._T_sensor_imu, R_meas)
         st.nis.append(outcome.nis)
         st.nis_rejections += int(not outcome.accepted)
+        st.nis_downweighted += int(outcome.downweighted)
         st.reanchors += int(outcome.reanchored)
         return scan, result.T_target_source
 

@@ -61,6 +61,7 @@ class RgbdStats:
     keyframes: int = 0
     nis: list[float] = field(default_factory=list)
     nis_rejections: int = 0
+    nis_downweighted: int = 0  # odometry poses past the NIS gate fused with an inflated R (ekf.outliers)
     reanchors: int = 0
     constant_velocity_predictions: int = 0
     map_rebuilds: int = 0  # TSDF re-integrations during the run (the final one not counted)
@@ -171,6 +172,7 @@ class RgbdMapper(FrameLog):
             outcome = self._ekf.update(T_world_cam @ self._T_cam_imu, R)
             st.nis.append(outcome.nis)
             st.nis_rejections += int(not outcome.accepted)
+            st.nis_downweighted += int(outcome.downweighted)
             st.reanchors += int(outcome.reanchored)
             T_world_cam = self._ekf.T_world_imu @ self._T_imu_cam
         if res.new_keyframe:
