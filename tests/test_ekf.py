@@ -130,9 +130,8 @@ def test_an_update_past_the_gate_is_fused_with_huber_weight(offset_m):
     outcome = ekf.update(bad, R_MEAS)
     assert outcome.accepted and outcome.downweighted and not outcome.reanchored and outcome.nis > outcome.gate
     step = ekf.T_world_imu[:3, 3] - before
-    # the closed form: one full update with the inflated R, on a copy of the filter's state
-    full.params = EkfParams(ImuNoise(), 1.0, 3.0, 0.5, 1.0 - 1e-15, 3)  # a gate nothing fails
-    full.gate = 1e300
+    # the closed form: one full update with the inflated R, on a twin of the filter without a gate
+    full.gate = np.inf
     full_out = full.update(bad, R_MEAS * np.sqrt(outcome.nis / outcome.gate))
     assert full_out.accepted and not full_out.downweighted
     np.testing.assert_allclose(ekf.T_world_imu, full.T_world_imu, atol=1e-12)
