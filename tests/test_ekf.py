@@ -69,14 +69,20 @@ def test_biases_are_estimated_from_pose_updates():
     assert trans < 0.01
 
 
-def test_nis_gate_rejects_a_bad_registration_and_keeps_the_state():
-    ekf = make_ekf(outliers="reject")
+def _settled_on_the_circle(outliers: str, updates: int = 20) -> PoseEkf:
+    """The filter after ``updates`` exact pose updates on the circle (0.1 s apart)."""
+    ekf = make_ekf(outliers=outliers)
     T0, v0 = circle_state(0.0)
     ekf.initialize(0.0, T0, v_world=v0)
-    for k in range(20):
+    for k in range(updates):
         t = (k + 1) * 0.1
         ekf.predict(circle_imu(k * 0.1, t), t)
         ekf.update(circle_state(t)[0], R_MEAS)
+    return ekf
+
+
+def test_nis_gate_rejects_a_bad_registration_and_keeps_the_state():
+    ekf = _settled_on_the_circle("reject")
     t = 2.1
     ekf.predict(circle_imu(2.0, t), t)
     before = ekf.T_world_imu
@@ -87,13 +93,7 @@ def test_nis_gate_rejects_a_bad_registration_and_keeps_the_state():
 
 
 def test_repeated_rejections_reanchor_on_odometry():
-    ekf = make_ekf(outliers="reject")
-    T0, v0 = circle_state(0.0)
-    ekf.initialize(0.0, T0, v_world=v0)
-    for k in range(10):  # settle on good updates first
-        t = (k + 1) * 0.1
-        ekf.predict(circle_imu(k * 0.1, t), t)
-        ekf.update(circle_state(t)[0], R_MEAS)
+    ekf = _settled_on_the_circle("reject", updates=10)
     shift = se3.make_T(t=[2.0, 0.0, 0.0])
     outcomes = []
     for k in range(10, 14):
@@ -104,22 +104,11 @@ def test_repeated_rejections_reanchor_on_odometry():
     assert se3.pose_error(shift @ circle_state(1.4)[0], ekf.T_world_imu)[0] < 1e-6
 
 
-def _settled_on_the_circle(outliers: str) -> PoseEkf:
-    ekf = make_ekf(outliers=outliers)
-    T0, v0 = circle_state(0.0)
-    ekf.initialize(0.0, T0, v_world=v0)
-    for k in range(20):
-        t = (k + 1) * 0.1
-        ekf.predict(circle_imu(k * 0.1, t), t)
-        ekf.update(circle_state(t)[0], R_MEAS)
-    return ekf
-
-
 @pytest.mark.parametrize("offset_m", [0.1, 0.3, 1.0])
 def test_an_update_past_the_gate_is_fused_with_huber_weight(offset_m):
     """outliers "downweight": the update past the gate equals a Kalman update with R * sqrt(NIS /
-    gate), moves the state toward the measurement by less than a full update would, and the
-    step shrinks relative to the offset as the offset grows (a slid registration only nudges)."""
+    gate), and moves the state toward the measurement by less than half the offset (a slid
+    registration only nudges)."""
     ekf, full = _settled_on_the_circle("downweight"), _settled_on_the_circle("downweight")
     t = 2.1
     for e in (ekf, full):
@@ -142,8 +131,8 @@ def test_an_update_past_the_gate_is_fused_with_huber_weight(offset_m):
 
 def test_a_persistent_offset_is_followed_without_reanchoring():
     """outliers "downweight" never re-anchors, yet a lasting 0.5 m offset of every measurement (the
-    filter, not the odometry, is off) is followed within seconds, in bounded steps (measured: 0.24 m
-    left after 2 s, 0.05 m after 5 s, 0.012 m after 8 s)."""
+    filter, not the odometry, is off) is followed within seconds, in bounded steps (measured: 0.25 m
+    left after 2 s, 0.05 m after 5 s, 0.013 m after 8 s)."""
     ekf = _settled_on_the_circle("downweight")
     shift = se3.make_T(t=[0.5, 0.0, 0.0])
     outcomes = []
