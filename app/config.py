@@ -192,6 +192,7 @@ class MapConfig(_Strict):
     voxel_size: Positive = 0.2  # m, exported voxel point map (first point per voxel kept)
     keyframe_distance: Positive = 1.0  # m, without a back end a scan joins the map after this much travel ...
     keyframe_angle_deg: Degrees = 10.0  # ... or this much rotation since the last scan that joined it
+    background: bool = True  # keyframes, loop closure and the map's views on a second thread, in order: the same results in less wall time; false: inline
     visibility: VisibilityConfig = Field(default_factory=VisibilityConfig)
 
 

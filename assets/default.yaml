@@ -73,6 +73,7 @@ map:  # The exported voxel map (LiDAR).
   voxel_size: 0.2  # (> 0) m, exported voxel point map (first point per voxel kept)
   keyframe_distance: 1.0  # (> 0) m, without a back end a scan joins the map after this much travel ...
   keyframe_angle_deg: 10.0  # (> 0, <= 180) ... or this much rotation since the last scan that joined it
+  background: true  # keyframes, loop closure and the map's views on a second thread, in order: the same results in less wall time; false: inline
   visibility:  # Removal of moving objects' trails (mapping/visibility.py ``VisibilityParams``): map points a keyframe sees through.
     enabled: true  # remove map points that a keyframe's scan sees through (moving objects' trails)
     odometry_filter: true  # register and map only the scan points in space that no scan lags_s earlier saw free (after an IMU prediction only)

@@ -40,9 +40,9 @@ from typing import Annotated
 from annotated_types import MinLen
 
 import numpy as np
-from scipy.ndimage import maximum_filter, minimum_filter
+from scipy.ndimage import maximum_filter
 
-from flockmap.geometry import se3
+from flockmap.mapping import range_kernels
 from flockmap.ranges import Count, NonNegative, Positive
 
 
@@ -82,36 +82,33 @@ class RangeImage:
     def from_points(points_sensor: np.ndarray, params: VisibilityParams) -> "RangeImage":
         az_res, el_res = np.radians(params.azimuth_res_deg), np.radians(params.elevation_res_deg)
         cols = int(np.ceil(2.0 * np.pi / az_res))
-        r, az, el = _spherical(np.asarray(points_sensor, dtype=np.float32))  # the image is float16 anyway
-        ok = r > 0
-        r, az, el = r[ok], az[ok], el[ok]
-        if len(r) == 0:
+        pts = np.ascontiguousarray(points_sensor, dtype=np.float64)
+        img, el0 = range_kernels.range_image(pts, az_res, el_res, cols, int(params.window) | 1)
+        if len(img) == 0:
             return RangeImage(np.full((1, cols), np.inf, dtype=np.float16), 0.0, az_res, el_res)
-        el0 = float(el.min())
-        rows = int(np.floor((el.max() - el0) / el_res)) + 1
-        img = _nearest_per_pixel(_pixel(az, el, el0, az_res, el_res, rows, cols), r, rows * cols).reshape(rows, cols)
-        w = int(params.window) | 1
-        if w > 1:  # wrap in azimuth, not in elevation (infinite rows beyond the ends)
-            img = minimum_filter(img, size=(w, w), mode=("constant", "wrap"), cval=np.inf)
-        ground = _ground_bins(points_sensor[ok], params) if params.ground_test else None
-        return RangeImage(img.astype(np.float16), el0, az_res, el_res, ground)
+        ground = None
+        if params.ground_test:
+            ground = _ground_bins(pts[np.einsum("ij,ij->i", pts, pts) > 0], params)
+        return RangeImage(img.astype(np.float16), float(el0), az_res, el_res, ground)
 
     def seen_through(self, points_sensor: np.ndarray, params: VisibilityParams) -> np.ndarray:
         """(N,) bool: the scan saw past each point (sensor-frame points)."""
-        r, az, el = _spherical(points_sensor)
-        rows, cols = self.ranges.shape
-        row = np.floor((el - self.el0) / self.el_res).astype(np.int64)
-        inside = (row >= 0) & (row < rows) & (r >= params.min_range) & (r <= params.max_range)
-        out = np.zeros(len(r), dtype=bool)
-        if not inside.any():
-            return out
-        idx = _pixel(az[inside], el[inside], self.el0, self.az_res, self.el_res, rows, cols)
-        measured = self.ranges.reshape(-1)[idx].astype(np.float32)  # float16 -> float32 is exact
-        rp = r[inside]
-        out[inside] = np.isfinite(measured) & (measured > rp + params.margin_m + params.margin_frac * rp)
-        if self.ground is not None:
-            out |= _above_bare_ground(points_sensor, self.ground, params, az)
-        return out
+        return seen_through_mask(points_sensor, [(np.eye(4), self)], params)
+
+    def mark(self, xs, ys, zs, candidates: np.ndarray, removed: np.ndarray, T_world_sensor: np.ndarray,
+             params: VisibilityParams) -> None:
+        """Set ``removed`` at the ``candidates`` (indices into the world coordinates ``xs``, ``ys``,
+        ``zs``) that this image, taken at ``T_world_sensor``, saw through (:mod:`flockmap.mapping.range_kernels`)."""
+        ground = _NO_GROUND if self.ground is None else self.ground.astype(np.float32)  # float16 -> 32 is exact
+        range_kernels.mark_seen_through(
+            xs, ys, zs, candidates, removed, np.ascontiguousarray(T_world_sensor[:3, 3], dtype=np.float64),
+            np.ascontiguousarray(T_world_sensor[:3, :3].T, dtype=np.float64), self.ranges.astype(np.float32),
+            self.el0, self.az_res, self.el_res, params.min_range, params.max_range, params.margin_m,
+            params.margin_frac, ground, params.bin_range_m, np.radians(params.bin_azimuth_deg),
+            params.ground_margin_m, params.low_height_m)
+
+
+_NO_GROUND = np.zeros((2, 0, 0), dtype=np.float32)
 
 
 def _bin_index(points: np.ndarray, params: VisibilityParams, rings: int, sectors: int, az: np.ndarray | None = None):
@@ -155,56 +152,11 @@ def _ground_bins(points_sensor: np.ndarray, params: VisibilityParams) -> np.ndar
     return out.reshape(2, rings, sectors).astype(np.float16)
 
 
-def _above_bare_ground(points_sensor: np.ndarray, ground: np.ndarray, params: VisibilityParams,
-                       az: np.ndarray | None = None) -> np.ndarray:
-    """(N,) bool: points standing in a bin where the scan saw bare ground (low, above its returns)."""
-    _, rings, sectors = ground.shape
-    p = np.asarray(points_sensor)
-    idx, inside = _bin_index(p, params, rings, sectors, az)
-    lo = ground[0].reshape(-1)[idx].astype(np.float32)  # float16 -> float32 is exact
-    hi = ground[1].reshape(-1)[idx].astype(np.float32)
-    z = p[:, 2]
-    with np.errstate(invalid="ignore"):
-        return inside & (z > hi + params.ground_margin_m) & (z < lo + params.low_height_m)
-
-
-def _spherical(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(range, azimuth in [0, 2 pi), elevation) in the points' precision (float32 stays float32:
-    the trigonometry is twice as fast, and 4 um at 50 m is far below any margin here)."""
-    p = np.asarray(points)
-    if p.dtype != np.float32:
-        p = p.astype(np.float64, copy=False)
-    x, y, z = p[:, 0], p[:, 1], p[:, 2]
-    r = np.sqrt(x * x + y * y + z * z)  # column-wise: np.linalg.norm(axis=1) is ~3x slower here
-    el = np.arcsin(np.clip(z / np.maximum(r, 1e-12), -1.0, 1.0))
-    return r, _azimuth(x, y), el
-
-
 def _azimuth(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Azimuth in [0, 2 pi) (in place of ``np.mod``, which costs a division per point)."""
     az = np.arctan2(y, x)
     az[az < 0.0] += 2.0 * np.pi
     return az
-
-
-def _nearest_per_pixel(pixel: np.ndarray, r: np.ndarray, size: int) -> np.ndarray:
-    """(size,) float32: the smallest of the ranges ``r`` (float32, > 0) per pixel index, inf where none.
-    One sort of (pixel, range) keys: a positive float32's bits order like the float, so the first
-    key of each pixel holds its nearest return (``np.minimum.at`` did the same 3x slower)."""
-    key = (pixel.astype(np.uint64) << np.uint64(32)) | r.astype(np.float32).view(np.uint32).astype(np.uint64)
-    key.sort()
-    pix = (key >> np.uint64(32)).astype(np.int64)
-    first = np.ones(len(key), dtype=bool)
-    first[1:] = pix[1:] != pix[:-1]
-    img = np.full(size, np.inf, dtype=np.float32)
-    img[pix[first]] = (key[first] & np.uint64(0xFFFFFFFF)).astype(np.uint32).view(np.float32)
-    return img
-
-
-def _pixel(az, el, el0, az_res, el_res, rows, cols) -> np.ndarray:
-    row = np.clip(np.floor((el - el0) / el_res).astype(np.int64), 0, rows - 1)
-    col = np.floor(az / az_res).astype(np.int64) % cols
-    return row * cols + col
 
 
 _DIRECT_POINTS = 50_000  # at most this many points: no grid (measured: 3283 points, 4 views, 2.1 -> 1.2 ms)
@@ -250,7 +202,7 @@ def seen_through_mask(points_world: np.ndarray, views: list[tuple[np.ndarray, Ra
 
     Each view tests only the points in the grid cells within ``max_range`` of it (then the exact
     distance), so the cost is the views times the points near each, not times the whole map.
-    ``num_threads`` > 1 judges views in parallel (numpy releases the GIL in its array loops); the
+    ``num_threads`` > 1 judges views in parallel (the compiled test releases the GIL); the
     result is the union over the views either way, so it does not depend on the order."""
     pts = np.asarray(points_world, dtype=np.float64)
     if len(pts) == 0:
@@ -261,25 +213,14 @@ def seen_through_mask(points_world: np.ndarray, views: list[tuple[np.ndarray, Ra
     ordered = pts if cells is None else cells.points
     every = np.arange(len(pts)) if cells is None else None
     removed = np.zeros(len(pts), dtype=bool)  # in cell order until the end
-    # float32 columns: the views' work is trigonometry and gathers over the points near each, twice
-    # as fast in single precision (the offsets from a view are at most max_range: 4 um rounding)
+    # float32 columns: the gathers over the points near each view move half the bytes (the
+    # offsets from a view are at most max_range: 4 um rounding)
     xs, ys, zs = (np.ascontiguousarray(ordered[:, i], dtype=np.float32) for i in range(3))
-    max_r2 = np.float32(params.max_range ** 2)
 
     def judge(view) -> None:
         T_world_sensor, image = view
-        c = T_world_sensor[:3, 3].astype(np.float32)
         cand = every if cells is None else cells.near(T_world_sensor[:3, 3], params.max_range)
-        dx, dy, dz = xs[cand] - c[0], ys[cand] - c[1], zs[cand] - c[2]
-        keep = (dx * dx + dy * dy + dz * dz <= max_r2) & ~removed[cand]  # a point already removed is skipped
-        if not keep.any():
-            return
-        near, dx, dy, dz = cand[keep], dx[keep], dy[keep], dz[keep]
-        Rt = T_world_sensor[:3, :3].T.astype(np.float32)  # R_sensor_world
-        local = np.empty((len(near), 3), dtype=np.float32)
-        for i in range(3):
-            local[:, i] = Rt[i, 0] * dx + Rt[i, 1] * dy + Rt[i, 2] * dz
-        removed[near[image.seen_through(local, params)]] = True
+        image.mark(xs, ys, zs, cand, removed, T_world_sensor, params)  # a point already removed is skipped
 
     if num_threads > 1 and len(views) > 1:
         from concurrent.futures import ThreadPoolExecutor

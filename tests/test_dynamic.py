@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -206,24 +207,90 @@ def test_grid_indexed_removal_equals_every_view_against_every_point(monkeypatch,
     brute = np.zeros(len(pts), dtype=bool)
     for T, image in views:
         near = np.sum((pts - T[:3, 3]) ** 2, axis=1) <= p.max_range ** 2
-        brute[np.flatnonzero(near)[image.seen_through(se3.transform_points(se3.inv(T), pts[near]), p)]] = True
+        brute[np.flatnonzero(near)[_reference_seen_through(image, se3.transform_points(se3.inv(T), pts[near]), p)]] = True
     assert brute.sum() > 100
     np.testing.assert_array_equal(seen_through_mask(pts, views, p), brute)
 
 
-def test_range_image_holds_the_nearest_return_of_each_pixel():
-    """The sort-based minimum per pixel equals ``np.minimum.at`` (repeated pixels, ties, empty pixels)."""
-    from flockmap.mapping.visibility import _nearest_per_pixel
+def _reference_image(points_sensor, p):
+    """The range image by its definition, in plain numpy (np.minimum.at, scipy's minimum filter)."""
+    from scipy.ndimage import minimum_filter
 
+    az_res, el_res = np.radians(p.azimuth_res_deg), np.radians(p.elevation_res_deg)
+    cols = int(np.ceil(2 * np.pi / az_res))
+    r = np.linalg.norm(points_sensor, axis=1)
+    pts, r = points_sensor[r > 0], r[r > 0]
+    az = np.mod(np.arctan2(pts[:, 1], pts[:, 0]), 2 * np.pi)
+    el = np.arcsin(pts[:, 2] / r)
+    rows = int(np.floor((el.max() - el.min()) / el_res)) + 1
+    row = np.clip(np.floor((el - el.min()) / el_res).astype(int), 0, rows - 1)
+    col = np.floor(az / az_res).astype(int) % cols
+    img = np.full(rows * cols, np.inf)
+    np.minimum.at(img, row * cols + col, r)
+    img = minimum_filter(img.reshape(rows, cols), size=p.window, mode=("constant", "wrap"), cval=np.inf)
+    return img.astype(np.float16), el.min()
+
+
+def _reference_seen_through(image, local, p):
+    """The range test and the ground test of :mod:`flockmap.mapping.visibility`, in plain numpy."""
+    r = np.linalg.norm(local, axis=1)
+    az = np.mod(np.arctan2(local[:, 1], local[:, 0]), 2 * np.pi)
+    el = np.arcsin(np.clip(local[:, 2] / np.maximum(r, 1e-12), -1, 1))
+    rows, cols = image.ranges.shape
+    row = np.floor((el - image.el0) / image.el_res).astype(int)
+    ok = (row >= 0) & (row < rows) & (r >= p.min_range) & (r <= p.max_range)
+    measured = np.full(len(r), np.inf)
+    measured[ok] = image.ranges[row[ok], np.floor(az[ok] / image.az_res).astype(int) % cols]
+    out = ok & np.isfinite(measured) & (measured > r + p.margin_m + p.margin_frac * r)
+    if image.ground is not None:
+        _, rings, sectors = image.ground.shape
+        rho = np.hypot(local[:, 0], local[:, 1])
+        ring = np.floor(rho / p.bin_range_m).astype(int)
+        inside = (rho >= p.min_range) & (ring < rings) & (r <= p.max_range)
+        sector = np.floor(az / np.radians(p.bin_azimuth_deg)).astype(int) % sectors
+        lo = np.where(inside, image.ground[0][np.minimum(ring, rings - 1), sector], np.nan)
+        hi = np.where(inside, image.ground[1][np.minimum(ring, rings - 1), sector], np.nan)
+        with np.errstate(invalid="ignore"):
+            out |= inside & (local[:, 2] > hi + p.ground_margin_m) & (local[:, 2] < lo + p.low_height_m)
+    return out
+
+
+def test_range_image_holds_the_nearest_return_of_each_pixel():
+    """The compiled image equals its definition in numpy: the nearest return per pixel (repeated
+    pixels, ties, empty pixels), eroded 3x3 with azimuth wrapping; points at the origin are skipped."""
     rng = np.random.default_rng(5)
-    pixel = rng.integers(0, 500, 20000)
-    r = rng.uniform(0.5, 80.0, 20000).astype(np.float32)
-    r[:50] = r[50:100]  # ties
-    ref = np.full(700, np.inf)
-    np.minimum.at(ref, pixel, r)
-    got = _nearest_per_pixel(pixel, r, 700)
-    assert np.isinf(got[500:]).all() and got.dtype == np.float32
-    np.testing.assert_array_equal(got, ref.astype(np.float32))
+    d = rng.normal(size=(20000, 3)) * (1.0, 1.0, 0.2)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    pts = d * rng.uniform(0.5, 80.0, (20000, 1))
+    pts[:50] = pts[50:100]  # ties
+    pts[100:110] = 0.0
+    pts[200:300, 1] = -1e-9  # azimuths just below 2 pi: the last column, wrapping onto the first
+    p = dataclasses.replace(VisibilityParams(), ground_test=False)
+    image = RangeImage.from_points(pts, p)
+    ref, el0 = _reference_image(pts, p)
+    assert image.el0 == pytest.approx(el0, abs=1e-12)
+    assert np.isinf(ref).sum() > 100 and np.isfinite(ref).sum() > 1000
+    np.testing.assert_array_equal(image.ranges, ref)
+    empty = RangeImage.from_points(np.zeros((3, 3)), p)
+    assert empty.ranges.shape == (1, 720) and np.isinf(empty.ranges).all()
+
+
+def test_seen_through_equals_its_numpy_definition():
+    """The compiled test against the numpy reference, range and ground tests, on a scan with bare
+    ground (the ground bins say something) and points all around it, near and beyond the ranges."""
+    rng = np.random.default_rng(8)
+    ground = np.column_stack([rng.uniform(-30, 30, (30000, 2)), rng.normal(-1.7, 0.02, 30000)])
+    wall = np.column_stack([np.full(3000, 12.0), rng.uniform(-20, 20, 3000), rng.uniform(-1.7, 3, 3000)])
+    p = VisibilityParams()
+    image = RangeImage.from_points(np.concatenate([ground, wall]), p)
+    assert image.ground is not None and np.isfinite(image.ground).sum() > 100
+    d = rng.normal(size=(20000, 3)) * (1.0, 1.0, 0.1)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    local = d * rng.uniform(0.0, 45.0, (20000, 1))
+    local[:2000, 2] = rng.uniform(-1.6, -1.0, 2000)  # low, over the bare ground
+    ref = _reference_seen_through(image, local, p)
+    assert 500 < ref.sum() < len(ref) - 500
+    np.testing.assert_array_equal(image.seen_through(local, p), ref)
 
 
 @pytest.mark.parametrize("use_imu", [True, False], ids=["imu", "lidar-only"])

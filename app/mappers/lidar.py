@@ -26,6 +26,7 @@ the map from the optimised poses.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import time
 from dataclasses import dataclass, field
@@ -43,6 +44,7 @@ from flockmap.mappers.common import (
     make_filter, params_from, start_filter,
 )
 from flockmap.mapping.backend import BackendParams, LoopClosingBackend
+from flockmap.mapping.background import InOrder
 from flockmap.mapping.ground_map import GroundHeightMap
 from flockmap.mapping.keyframes import KeyframeSelector
 from flockmap.mapping.moving_points import DelayedScans, RecentViews
@@ -140,6 +142,8 @@ class LidarMapper(FrameLog):
         self._delayed = DelayedScans(v.odometry_map_delay_s)  # scans waiting to join the odometry's local map
         self._view_poses: list[np.ndarray] = []  # without a back end: the poses they entered the map at
         self._map_stale = False  # a loop closure moved keyframes: rebuild the voxel map before reading it
+        # the map's keyframes (back end, voxel map, views) on a second thread, in order (config map.background)
+        self._background = InOrder(cfg.map.background)
         self.stats = FrameStats()
         self._ekf = None
         self.use_imu = False
@@ -304,17 +308,26 @@ class LidarMapper(FrameLog):
             self._odom.insert(scan_j, T_j)
 
     def _map(self, scan, T_world_sensor: np.ndarray) -> None:
+        """Whether the scan is a keyframe is settled here; what a keyframe does (the back end's
+        loop search, the voxel map, its view) runs on the background thread, in order
+        (:mod:`flockmap.mapping.background`): nothing in it feeds the front end back."""
+        T = np.array(T_world_sensor, dtype=np.float64)
+        if self._backend is None:
+            if self._map_keyframes.is_keyframe(T):
+                self._background.submit(functools.partial(self._add_map_scan, scan.points, T))
+        elif self._backend.is_keyframe(T, scan.source_points):
+            self._background.submit(functools.partial(self._add_keyframe, len(self._poses), scan.points, T))
+
+    def _add_map_scan(self, points_sensor: np.ndarray, T_world_sensor: np.ndarray) -> None:
+        """Without a back end: the scan into the voxel map at its pose, and its view."""
+        self._vmap.integrate(se3.transform_points(T_world_sensor, points_sensor))
+        self._add_view(points_sensor, T_world_sensor)
+
+    def _add_keyframe(self, frame_index: int, points_sensor: np.ndarray, T_world_sensor: np.ndarray) -> None:
         backend = self._backend
-        if backend is None:
-            if self._map_keyframes.is_keyframe(T_world_sensor):
-                self._vmap.integrate(se3.transform_points(T_world_sensor, scan.points))
-                self._add_view(scan.points, T_world_sensor)
-            return
-        if not backend.is_keyframe(T_world_sensor, scan.source_points):
-            return
-        closed = backend.add_keyframe(len(self._poses), T_world_sensor, scan.points)
+        closed = backend.add_keyframe(frame_index, T_world_sensor, points_sensor)
         key = len(backend.keyframes) - 1
-        self._add_view(scan.points)
+        self._add_view(points_sensor)
         if not self._map_stale:
             self._vmap.integrate(backend.keyframe_points_world(key))
         backend.mark_keyframe_mapped(key)
@@ -381,6 +394,9 @@ class LidarMapper(FrameLog):
 
     # --------------------------------------------------------------------------------- the end
     def _close(self, traj: Trajectory) -> RunResult:
+        t_start = time.perf_counter()
+        self._background.close()  # the keyframes still queued (their time counts as the run's)
+        self._busy += time.perf_counter() - t_start
         odometry = None
         if self._backend is not None:
             t_start = time.perf_counter()
@@ -397,6 +413,7 @@ class LidarMapper(FrameLog):
     def map_points(self) -> np.ndarray:
         """(N, 3) world points of the voxel map as it stands (optimised after ``finish()``; rebuilt
         at the graph's current poses first when a loop closure made it stale)."""
+        self._background.drain()
         if self._map_stale:
             self._rebuild_map()
         return self._vmap.points
