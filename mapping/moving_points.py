@@ -70,7 +70,7 @@ class RecentViews:
     def remember(self, t: float, T_world_sensor: np.ndarray, points_sensor: np.ndarray) -> None:
         """Keep this scan's range image (at ``T_world_sensor``) and forget those too old to be asked."""
         self._views.append((float(t), np.array(T_world_sensor, dtype=np.float64),
-                            RangeImage.from_points(points_sensor, self.params)))
+                            RangeImage.from_points(points_sensor, self.params).widened()))
         while len(self._views) > 1 and self._views[0][0] < t - self.horizon_s:
             self._views.pop(0)
 

@@ -34,6 +34,7 @@ along gravity, as on a car): the bins are in the sensor frame.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Annotated
 
@@ -72,7 +73,7 @@ class VisibilityParams:
 class RangeImage:
     """The nearest return per (elevation, azimuth) pixel of one scan, eroded; inf: no return near."""
 
-    ranges: np.ndarray  # (rows, cols) float16, metres
+    ranges: np.ndarray  # (rows, cols) float16 (float32 once widened), metres
     el0: float  # rad, elevation of the lower edge of row 0
     az_res: float  # rad
     el_res: float  # rad
@@ -95,14 +96,20 @@ class RangeImage:
         """(N,) bool: the scan saw past each point (sensor-frame points)."""
         return seen_through_mask(points_sensor, [(np.eye(4), self)], params)
 
+    def widened(self) -> "RangeImage":
+        """The same image in float32 (exact: every float16 is a float32), for an image asked many
+        times (the recent views): the test reads float32, and the conversion is then made once."""
+        ground = None if self.ground is None else self.ground.astype(np.float32)
+        return dataclasses.replace(self, ranges=self.ranges.astype(np.float32), ground=ground)
+
     def mark(self, xs, ys, zs, candidates: np.ndarray, removed: np.ndarray, T_world_sensor: np.ndarray,
              params: VisibilityParams) -> None:
         """Set ``removed`` at the ``candidates`` (indices into the world coordinates ``xs``, ``ys``,
         ``zs``) that this image, taken at ``T_world_sensor``, saw through (:mod:`flockmap.mapping.range_kernels`)."""
-        ground = _NO_GROUND if self.ground is None else self.ground.astype(np.float32)  # float16 -> 32 is exact
+        ground = _NO_GROUND if self.ground is None else self.ground.astype(np.float32, copy=False)
         range_kernels.mark_seen_through(
             xs, ys, zs, candidates, removed, np.ascontiguousarray(T_world_sensor[:3, 3], dtype=np.float64),
-            np.ascontiguousarray(T_world_sensor[:3, :3].T, dtype=np.float64), self.ranges.astype(np.float32),
+            np.ascontiguousarray(T_world_sensor[:3, :3].T, dtype=np.float64), self.ranges.astype(np.float32, copy=False),
             self.el0, self.az_res, self.el_res, params.min_range, params.max_range, params.margin_m,
             params.margin_frac, ground, params.bin_range_m, np.radians(params.bin_azimuth_deg),
             params.ground_margin_m, params.low_height_m)

@@ -190,3 +190,34 @@ def test_a_coarse_pass_that_settles_off_cannot_pull_a_good_guess_away():
     trans, rot = se3.pose_error(T1, result.T_target_source)
     assert trans < 0.03 and rot < 0.2, (trans, rot)
     assert (odom.coarse_passes, odom.coarse_chosen) == (1, 0)
+
+
+@pytest.mark.parametrize(("n", "voxel"), [(1, 0.5), (7, 0.5), (30_000, 0.5), (30_000, 0.05), (100_000, 0.2)])
+def test_downsampling_equals_open3ds_voxel_down_sample(n, voxel):
+    """The compiled downsampling gives Open3D's centroids to the bit (a scan, a sparse cloud where
+    every point is its own voxel, a single point), in first-come voxel order; far-flung points
+    beyond its packed keys go to Open3D itself."""
+    import open3d as o3d
+
+    from flockmap.registration.voxel import downsample
+
+    rng = np.random.default_rng(n)
+    pts = rng.normal(size=(n, 3)) * (20.0, 20.0, 2.0) + (300.0, -40.0, 1.0)
+    got = downsample(pts, voxel)
+    ref = np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(voxel).points)
+    assert got.shape == ref.shape
+    np.testing.assert_array_equal(got[np.lexsort(got.T)], ref[np.lexsort(ref.T)])
+    far = np.concatenate([pts[:5], [[3e5, 0.0, 0.0]]])  # 3e5 m / 0.05 m is past 2^21 voxels
+    np.testing.assert_array_equal(np.sort(downsample(far, 0.05), axis=0), np.sort(far, axis=0))
+
+
+def test_range_crop_keeps_the_points_in_the_band_in_order():
+    from flockmap.registration.voxel import crop_range
+
+    rng = np.random.default_rng(2)
+    pts = rng.normal(size=(5000, 3)) * 40.0
+    pts[:3] = [[1.0, 0.0, 0.0], [0.0, 80.0, 0.0], [np.nan, 0.0, 0.0]]  # both bounds kept, nan dropped
+    r = np.linalg.norm(pts, axis=1)
+    np.testing.assert_array_equal(crop_range(pts, 1.0, 80.0), pts[(r >= 1.0) & (r <= 80.0)])
+    assert crop_range(pts.astype(np.float32), 1.0, 80.0).dtype == np.float64
+    assert crop_range(np.zeros((0, 3)), 1.0, 80.0).shape == (0, 3)
