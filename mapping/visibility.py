@@ -18,7 +18,8 @@ wall). So, for each keyframe:
 
 Every keyframe judges every map point near it, before and after it in time, so a parked car that
 drives off is removed by the later scans and a car that parks later by the earlier ones; what
-stays is what no scan ever saw through. Everything is vectorised per keyframe.
+stays is what no scan ever saw through. Each view is one compiled pass over the points near it
+(:mod:`flockmap.mapping.range_kernels`).
 
 The range test is blind right above the ground: the eroded image holds the ground's nearer
 return from the row below, so the lowest part of a car or a pedestrian that has gone survives.
