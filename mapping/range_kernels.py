@@ -4,7 +4,9 @@
 same work took several array passes per scan (trigonometry, a sort of pixel keys, gathers) and was
 a third of a LiDAR frame's time: on the 100 m world (28k returns a scan, 3.2k registered points,
 ten views asked per frame) the range image of a scan took 2.1 ms and the moving-point tests 4.2 ms
-a frame. One compiled pass per scan and per view does each point once, in float64.
+a frame. One compiled pass per scan and per view does each point once, in the numpy version's
+float32 arithmetic, operation for operation (numba's float32 atan2 and asin are numpy's to the
+bit), so the images and verdicts are those of the numpy version.
 
 The functions are compiled on first use and cached beside this file (``cache=True``); they release
 the GIL, so the map's final removal judges views on several threads.
@@ -17,48 +19,56 @@ import math
 import numpy as np
 from numba import njit
 
-_TWO_PI = 2.0 * math.pi
+
+
+_F = np.float32
+_TWO_PI_F = np.float32(2.0 * math.pi)
 
 
 @njit(cache=True, nogil=True)
-def _azimuth(x: float, y: float) -> float:
+def _spherical(x, y, z):
+    """(range, elevation, azimuth in [0, 2 pi)) of a float32 point, in float32 (the arithmetic of
+    the numpy version these loops replaced, operation for operation: the simulator's rays lie on
+    pixel edges, and a different rounding moves them to the neighbouring pixel)."""
+    r = np.sqrt(x * x + y * y + z * z)
+    e = math.asin(min(_F(1.0), max(_F(-1.0), z / max(r, _F(1e-12)))))
     a = math.atan2(y, x)
-    return a + _TWO_PI if a < 0.0 else a
+    if a < _F(0.0):
+        a = a + _TWO_PI_F
+    return r, e, a
 
 
 @njit(cache=True, nogil=True)
 def range_image(points: np.ndarray, az_res: float, el_res: float, cols: int, window: int):
-    """(image, el0) of sensor-frame ``points`` (N, 3): the nearest return per (elevation row,
-    azimuth column) pixel, row 0 starting at the lowest return's elevation ``el0``, then eroded
+    """(image, el0) of sensor-frame float32 ``points`` (N, 3): the nearest return per (elevation
+    row, azimuth column) pixel, row 0 starting at the lowest return's elevation ``el0``, then eroded
     with a ``window`` x ``window`` minimum filter (wrapping in azimuth, nothing beyond the first and
     last rows); inf where no return is near. ``(empty (0, cols), 0.0)`` when no point has a range."""
     n = points.shape[0]
-    r = np.empty(n)
-    az = np.empty(n)
-    el = np.empty(n)
-    el_lo, el_hi, m = np.inf, -np.inf, 0
+    r = np.empty(n, dtype=np.float32)
+    az = np.empty(n, dtype=np.float32)
+    el = np.empty(n, dtype=np.float32)
+    el_lo, el_hi, m = _F(np.inf), _F(-np.inf), 0
     for i in range(n):
-        x, y, z = points[i, 0], points[i, 1], points[i, 2]
-        ri = math.sqrt(x * x + y * y + z * z)
-        if not ri > 0.0:
+        ri, e, a = _spherical(points[i, 0], points[i, 1], points[i, 2])
+        if not ri > _F(0.0):
             continue
-        e = math.asin(min(1.0, max(-1.0, z / ri)))
-        r[m], az[m], el[m] = ri, _azimuth(x, y), e
+        r[m], el[m], az[m] = ri, e, a
         el_lo, el_hi = min(el_lo, e), max(el_hi, e)
         m += 1
     if m == 0:
-        return np.full((0, cols), np.inf), 0.0
-    rows = int(math.floor((el_hi - el_lo) / el_res)) + 1
-    img = np.full((rows, cols), np.inf)
+        return np.full((0, cols), np.inf, dtype=np.float32), 0.0
+    rows = int(math.floor(np.float64(el_hi - el_lo) / el_res)) + 1
+    img = np.full((rows, cols), np.inf, dtype=np.float32)
     for i in range(m):
-        row = min(rows - 1, max(0, int(math.floor((el[i] - el_lo) / el_res))))
-        col = int(math.floor(az[i] / az_res)) % cols
+        row = min(rows - 1, max(0, int(math.floor(np.float64(el[i] - el_lo) / el_res))))
+        col = int(math.floor(np.float64(az[i]) / az_res)) % cols
         if r[i] < img[row, col]:
             img[row, col] = r[i]
     half = window // 2
     if half > 0:
         img = _erode(img, half)
-    return img, el_lo
+    return img, np.float64(el_lo)
 
 
 @njit(cache=True, nogil=True)
@@ -86,43 +96,44 @@ def _erode(img: np.ndarray, half: int) -> np.ndarray:
 def mark_seen_through(xs, ys, zs, candidates, removed, center, R_sensor_world, ranges, el0, az_res, el_res,
                       min_range, max_range, margin_m, margin_frac, ground, bin_range, bin_az, ground_margin,
                       low_height) -> None:
-    """Set ``removed[i]`` for each candidate index ``i`` whose world point (``xs``, ``ys``, ``zs``)
-    the view (at ``center``, rotated by ``R_sensor_world``) saw through; candidates already removed
-    are skipped. The range test: within [``min_range``, ``max_range``] of the sensor, in the image's
-    rows, and its pixel's (eroded) range beyond the point's by more than ``margin_m + margin_frac *
-    range``. The ground test (``ground``: (2, rings, sectors) lowest and highest z of bins that saw
-    bare ground, nan: no say; an empty array: none): in a bin at least ``min_range`` away
-    horizontally, more than ``ground_margin`` above its highest return and less than
-    ``low_height`` above its lowest."""
+    """Set ``removed[i]`` for each candidate index ``i`` whose world point (float32 ``xs``, ``ys``,
+    ``zs``) the view (at float32 ``center``, rotated by float32 ``R_sensor_world``) saw through;
+    candidates already removed are skipped. The range test: within [``min_range``, ``max_range``]
+    of the sensor, in the image's rows, and its pixel's (eroded) range beyond the point's by more
+    than ``margin_m + margin_frac * range``. The ground test (``ground``: (2, rings, sectors) lowest
+    and highest z of bins that saw bare ground, nan: no say; an empty array: none): in a bin at
+    least ``min_range`` away horizontally, more than ``ground_margin`` above its highest return and
+    less than ``low_height`` above its lowest. Float32 throughout, as in :func:`_spherical`."""
     rows, cols = ranges.shape
-    max_r2, min_r2 = max_range * max_range, min_range * min_range
+    max_r2 = _F(max_range * max_range)
+    el0_f, min_r, max_r = _F(el0), _F(min_range), _F(max_range)
+    margin, frac, bin_r = _F(margin_m), _F(margin_frac), _F(bin_range)
+    g_margin, low = _F(ground_margin), _F(low_height)
     use_ground = ground.shape[1] > 0
     rings, sectors = ground.shape[1], ground.shape[2]
+    R = R_sensor_world
     for c in range(candidates.shape[0]):
         i = candidates[c]
         if removed[i]:
             continue
         dx, dy, dz = xs[i] - center[0], ys[i] - center[1], zs[i] - center[2]
-        r2 = dx * dx + dy * dy + dz * dz
-        if r2 > max_r2:
+        if not dx * dx + dy * dy + dz * dz <= max_r2:
             continue
-        x = R_sensor_world[0, 0] * dx + R_sensor_world[0, 1] * dy + R_sensor_world[0, 2] * dz
-        y = R_sensor_world[1, 0] * dx + R_sensor_world[1, 1] * dy + R_sensor_world[1, 2] * dz
-        z = R_sensor_world[2, 0] * dx + R_sensor_world[2, 1] * dy + R_sensor_world[2, 2] * dz
-        a = _azimuth(x, y)
-        if r2 >= min_r2:
-            r = math.sqrt(r2)
-            row = int(math.floor((math.asin(min(1.0, max(-1.0, z / r))) - el0) / el_res))
-            if 0 <= row < rows:
-                measured = ranges[row, int(math.floor(a / az_res)) % cols]
-                if measured < np.inf and measured > r + margin_m + margin_frac * r:
-                    removed[i] = True
-                    continue
+        x = R[0, 0] * dx + R[0, 1] * dy + R[0, 2] * dz
+        y = R[1, 0] * dx + R[1, 1] * dy + R[1, 2] * dz
+        z = R[2, 0] * dx + R[2, 1] * dy + R[2, 2] * dz
+        r, e, a = _spherical(x, y, z)
+        row = int(math.floor(np.float64(e - el0_f) / el_res))
+        if 0 <= row < rows and min_r <= r <= max_r:
+            measured = ranges[row, int(math.floor(np.float64(a) / az_res)) % cols]
+            if measured < np.inf and measured > (r + margin) + frac * r:
+                removed[i] = True
+                continue
         if use_ground:
-            rho = math.sqrt(x * x + y * y)
-            ring = int(math.floor(rho / bin_range))
-            if rho >= min_range and ring < rings:
-                sector = int(math.floor(a / bin_az)) % sectors
+            rho = np.sqrt(x * x + y * y)
+            ring = int(math.floor(rho / bin_r))
+            if rho >= min_r and ring < rings:
+                sector = int(math.floor(np.float64(a) / bin_az)) % sectors
                 lo, hi = ground[0, ring, sector], ground[1, ring, sector]
-                if z > hi + ground_margin and z < lo + low_height:  # nan: both false
+                if z > hi + g_margin and z < lo + low:  # nan: both false
                     removed[i] = True

@@ -85,7 +85,7 @@ class RangeImage:
         az_res, el_res = np.radians(params.azimuth_res_deg), np.radians(params.elevation_res_deg)
         cols = int(np.ceil(2.0 * np.pi / az_res))
         pts = np.ascontiguousarray(points_sensor, dtype=np.float64)
-        img, el0 = range_kernels.range_image(pts, az_res, el_res, cols, int(params.window) | 1)
+        img, el0 = range_kernels.range_image(pts.astype(np.float32), az_res, el_res, cols, int(params.window) | 1)
         if len(img) == 0:
             return RangeImage(np.full((1, cols), np.inf, dtype=np.float16), 0.0, az_res, el_res)
         ground = None
@@ -109,8 +109,8 @@ class RangeImage:
         ``zs``) that this image, taken at ``T_world_sensor``, saw through (:mod:`flockmap.mapping.range_kernels`)."""
         ground = _NO_GROUND if self.ground is None else self.ground.astype(np.float32, copy=False)
         range_kernels.mark_seen_through(
-            xs, ys, zs, candidates, removed, np.ascontiguousarray(T_world_sensor[:3, 3], dtype=np.float64),
-            np.ascontiguousarray(T_world_sensor[:3, :3].T, dtype=np.float64), self.ranges.astype(np.float32, copy=False),
+            xs, ys, zs, candidates, removed, np.ascontiguousarray(T_world_sensor[:3, 3], dtype=np.float32),
+            np.ascontiguousarray(T_world_sensor[:3, :3].T, dtype=np.float32), self.ranges.astype(np.float32, copy=False),
             self.el0, self.az_res, self.el_res, params.min_range, params.max_range, params.margin_m,
             params.margin_frac, ground, params.bin_range_m, np.radians(params.bin_azimuth_deg),
             params.ground_margin_m, params.low_height_m)

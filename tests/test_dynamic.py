@@ -213,22 +213,26 @@ def test_grid_indexed_removal_equals_every_view_against_every_point(monkeypatch,
 
 
 def _reference_image(points_sensor, p):
-    """The range image by its definition, in plain numpy (np.minimum.at, scipy's minimum filter)."""
+    """The range image by its definition, in plain numpy (np.minimum.at, scipy's minimum filter),
+    in the float32 arithmetic the compiled loops keep (the simulator's rays lie on pixel edges)."""
     from scipy.ndimage import minimum_filter
 
     az_res, el_res = np.radians(p.azimuth_res_deg), np.radians(p.elevation_res_deg)
     cols = int(np.ceil(2 * np.pi / az_res))
-    r = np.linalg.norm(points_sensor, axis=1)
-    pts, r = points_sensor[r > 0], r[r > 0]
-    az = np.mod(np.arctan2(pts[:, 1], pts[:, 0]), 2 * np.pi)
-    el = np.arcsin(pts[:, 2] / r)
-    rows = int(np.floor((el.max() - el.min()) / el_res)) + 1
-    row = np.clip(np.floor((el - el.min()) / el_res).astype(int), 0, rows - 1)
+    pts = np.asarray(points_sensor, dtype=np.float32)
+    r = np.sqrt(pts[:, 0] ** 2 + pts[:, 1] ** 2 + pts[:, 2] ** 2)
+    pts, r = pts[r > 0], r[r > 0]
+    az = np.arctan2(pts[:, 1], pts[:, 0])
+    az[az < 0] += 2 * np.pi
+    el = np.arcsin(np.clip(pts[:, 2] / r, -1, 1))
+    el0 = float(el.min())
+    rows = int(np.floor((el.max() - el0) / el_res)) + 1
+    row = np.clip(np.floor((el - el0) / el_res).astype(int), 0, rows - 1)
     col = np.floor(az / az_res).astype(int) % cols
-    img = np.full(rows * cols, np.inf)
+    img = np.full(rows * cols, np.inf, dtype=np.float32)
     np.minimum.at(img, row * cols + col, r)
     img = minimum_filter(img.reshape(rows, cols), size=p.window, mode=("constant", "wrap"), cval=np.inf)
-    return img.astype(np.float16), el.min()
+    return img.astype(np.float16), el0
 
 
 def _reference_seen_through(image, local, p):
