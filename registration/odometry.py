@@ -52,7 +52,7 @@ from flockmap.geometry import se3
 from flockmap.registration.information import conditioning
 from flockmap.registration.result import RegistrationResult
 from flockmap.registration.threshold import AdaptiveThreshold
-from flockmap.registration.voxel import crop_range, downsample
+from flockmap.registration.voxel import crop_range, voxel_centroids
 from flockmap.ranges import Count, Fraction, NonNegative, NonNegativeInt, Positive
 
 
@@ -121,7 +121,7 @@ class LidarOdometry:
         """Range crop and downsampling; the covariances follow on first use (:class:`PreparedScan`)."""
         p = self.params
         cropped = crop_range(np.asarray(points_sensor, dtype=np.float64), p.min_range, p.max_range)
-        source = downsample(cropped, p.voxel_size) if len(cropped) else np.zeros((0, 3))
+        source = voxel_centroids(cropped, p.voxel_size) if len(cropped) else np.zeros((0, 3))
         return PreparedScan(cropped, source, p.covariance_neighbours, self.threads)
 
     def register(self, scan: PreparedScan, T_world_sensor_guess: np.ndarray) -> RegistrationResult:

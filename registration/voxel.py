@@ -73,10 +73,21 @@ def to_o3d(points: np.ndarray, normals: np.ndarray | None = None) -> o3d.geometr
 
 
 def downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
-    """Voxel-grid downsampling, the centroid per voxel: Open3D's ``voxel_down_sample`` to the bit
-    (its grid, from the bounding box's minimum less half a voxel, and its sums in point order),
-    in one compiled pass over a hash table, the voxels in the order their first points come.
-    Measured on a 28k-point scan at 0.5 m: 0.39 ms against Open3D's 1.03 ms with its conversions."""
+    """Voxel-grid downsampling (centroid per voxel) through Open3D, in Open3D's voxel order."""
+    if len(points) == 0:
+        return points
+    return np.asarray(to_o3d(points).voxel_down_sample(voxel_size).points)
+
+
+def voxel_centroids(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """:func:`downsample`'s centroids to the bit (Open3D's grid, from the bounding box's minimum
+    less half a voxel, and its sums in point order) from one compiled pass over a hash table, but
+    with the voxels in the order their first points come: the per-scan path's (0.37 ms against
+    Open3D's 1.03 ms with its conversions, a 28k-point scan at 0.5 m; most of the old cost was
+    numpy's ``(N, 3).min(axis=0)``, 0.96 ms, against 0.06 ms column by column). The keyframes keep
+    Open3D's order: the voxel map keeps the first point of each of its voxels, so the order picks
+    which point stays, and the scan order moved the ghost fraction at 30% moving returns up by
+    0.09-0.17 points on the five seeds of the 50 m world."""
     if len(points) == 0:
         return points
     pts = np.ascontiguousarray(points, dtype=np.float64)

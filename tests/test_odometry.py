@@ -193,13 +193,13 @@ def test_a_coarse_pass_that_settles_off_cannot_pull_a_good_guess_away():
 
 
 @pytest.mark.parametrize(("n", "voxel"), [(1, 0.5), (7, 0.5), (30_000, 0.5), (30_000, 0.05), (100_000, 0.2)])
-def test_downsampling_equals_open3ds_voxel_down_sample(n, voxel):
+def test_compiled_voxel_centroids_equal_open3ds_voxel_down_sample(n, voxel):
     """The compiled downsampling gives Open3D's centroids to the bit (a scan, a sparse cloud where
     every point is its own voxel, a single point), in first-come voxel order; far-flung points
     beyond its packed keys go to Open3D itself."""
     import open3d as o3d
 
-    from flockmap.registration.voxel import downsample
+    from flockmap.registration.voxel import voxel_centroids as downsample
 
     rng = np.random.default_rng(n)
     pts = rng.normal(size=(n, 3)) * (20.0, 20.0, 2.0) + (300.0, -40.0, 1.0)
