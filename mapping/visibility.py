@@ -119,15 +119,13 @@ class RangeImage:
 _NO_GROUND = np.zeros((2, 0, 0), dtype=np.float32)
 
 
-def _bin_index(points: np.ndarray, params: VisibilityParams, rings: int, sectors: int, az: np.ndarray | None = None):
-    """(flat bin index, inside) of sensor-frame points in the horizontal polar grid (``az``: their
-    azimuths in [0, 2 pi) when already computed)."""
+def _bin_index(points: np.ndarray, params: VisibilityParams, rings: int, sectors: int):
+    """(flat bin index, inside) of sensor-frame points in the horizontal polar grid (the test's
+    side of it is :func:`flockmap.mapping.range_kernels.mark_seen_through`)."""
     x, y = points[:, 0], points[:, 1]
     rho = np.sqrt(x * x + y * y)
     ring = np.floor(rho / params.bin_range_m).astype(np.int64)
-    if az is None:
-        az = _azimuth(x, y)
-    sector = np.floor(az / np.radians(params.bin_azimuth_deg)).astype(np.int64) % sectors
+    sector = np.floor(_azimuth(x, y) / np.radians(params.bin_azimuth_deg)).astype(np.int64) % sectors
     inside = (rho >= params.min_range) & (ring < rings)
     return np.where(inside, ring * sectors + sector, 0), inside
 

@@ -92,9 +92,7 @@ def voxel_centroids(points: np.ndarray, voxel_size: float) -> np.ndarray:
         return points
     pts = np.ascontiguousarray(points, dtype=np.float64)
     out, fits = _voxel_centroids(pts, float(voxel_size))
-    if not fits:  # farther apart than the packed keys reach: Open3D's own
-        return np.asarray(to_o3d(pts).voxel_down_sample(voxel_size).points)
-    return out
+    return out if fits else downsample(pts, voxel_size)  # farther apart than the packed keys reach: Open3D's
 
 
 @njit(cache=True, nogil=True)

@@ -69,15 +69,23 @@ def test_biases_are_estimated_from_pose_updates():
     assert trans < 0.01
 
 
+def _shifted_updates(ekf, shift: np.ndarray, steps) -> list:
+    """Predict through the circle's IMU and update with ``shift`` times the true pose, one 0.1 s
+    step per ``k`` in ``steps`` (ending at (k + 1) * 0.1 s); the outcomes."""
+    outcomes = []
+    for k in steps:
+        t = (k + 1) * 0.1
+        ekf.predict(circle_imu(k * 0.1, t), t)
+        outcomes.append(ekf.update(shift @ circle_state(t)[0], R_MEAS))
+    return outcomes
+
+
 def _settled_on_the_circle(outliers: str, updates: int = 20) -> PoseEkf:
     """The filter after ``updates`` exact pose updates on the circle (0.1 s apart)."""
     ekf = make_ekf(outliers=outliers)
     T0, v0 = circle_state(0.0)
     ekf.initialize(0.0, T0, v_world=v0)
-    for k in range(updates):
-        t = (k + 1) * 0.1
-        ekf.predict(circle_imu(k * 0.1, t), t)
-        ekf.update(circle_state(t)[0], R_MEAS)
+    _shifted_updates(ekf, np.eye(4), range(updates))
     return ekf
 
 
@@ -95,11 +103,7 @@ def test_nis_gate_rejects_a_bad_registration_and_keeps_the_state():
 def test_repeated_rejections_reanchor_on_odometry():
     ekf = _settled_on_the_circle("reject", updates=10)
     shift = se3.make_T(t=[2.0, 0.0, 0.0])
-    outcomes = []
-    for k in range(10, 14):
-        t = (k + 1) * 0.1
-        ekf.predict(circle_imu(k * 0.1, t), t)
-        outcomes.append(ekf.update(shift @ circle_state(t)[0], R_MEAS))
+    outcomes = _shifted_updates(ekf, shift, range(10, 14))
     assert [o.accepted for o in outcomes] == [False, False, False, True] and outcomes[-1].reanchored
     assert se3.pose_error(shift @ circle_state(1.4)[0], ekf.T_world_imu)[0] < 1e-6
 
@@ -135,11 +139,7 @@ def test_a_persistent_offset_is_followed_without_reanchoring():
     left after 2 s, 0.05 m after 5 s, 0.013 m after 8 s)."""
     ekf = _settled_on_the_circle("downweight")
     shift = se3.make_T(t=[0.5, 0.0, 0.0])
-    outcomes = []
-    for k in range(20, 100):
-        t = (k + 1) * 0.1
-        ekf.predict(circle_imu(k * 0.1, t), t)
-        outcomes.append(ekf.update(shift @ circle_state(t)[0], R_MEAS))
+    outcomes = _shifted_updates(ekf, shift, range(20, 100))
     assert outcomes[0].downweighted and not any(o.reanchored for o in outcomes)
     assert not outcomes[-1].downweighted  # inside the gate again
     assert se3.pose_error(shift @ circle_state(10.0)[0], ekf.T_world_imu)[0] < 0.03

@@ -199,16 +199,16 @@ def test_compiled_voxel_centroids_equal_open3ds_voxel_down_sample(n, voxel):
     beyond its packed keys go to Open3D itself."""
     import open3d as o3d
 
-    from flockmap.registration.voxel import voxel_centroids as downsample
+    from flockmap.registration.voxel import voxel_centroids
 
     rng = np.random.default_rng(n)
     pts = rng.normal(size=(n, 3)) * (20.0, 20.0, 2.0) + (300.0, -40.0, 1.0)
-    got = downsample(pts, voxel)
+    got = voxel_centroids(pts, voxel)
     ref = np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(voxel).points)
     assert got.shape == ref.shape
     np.testing.assert_array_equal(got[np.lexsort(got.T)], ref[np.lexsort(ref.T)])
     far = np.concatenate([pts[:5], [[3e5, 0.0, 0.0]]])  # 3e5 m / 0.05 m is past 2^21 voxels
-    np.testing.assert_array_equal(np.sort(downsample(far, 0.05), axis=0), np.sort(far, axis=0))
+    np.testing.assert_array_equal(np.sort(voxel_centroids(far, 0.05), axis=0), np.sort(far, axis=0))
 
 
 def test_range_crop_keeps_the_points_in_the_band_in_order():
