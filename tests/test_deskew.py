@@ -172,3 +172,31 @@ def test_screw_power_matches_the_matrix_exponential():
         ref = np.array([scipy.linalg.expm(a * np.real(scipy.linalg.logm(T))) for a in alpha])
         np.testing.assert_allclose(se3.screw_power(T, alpha), ref, atol=1e-9)
     np.testing.assert_allclose(se3.screw_power(T, [-1.0, 0.0, 1.0]), [se3.inv(T), np.eye(4), T], atol=1e-12)
+
+
+def test_deskew_with_poses_matches_per_point_interpolation_and_reuses_no_stale_times():
+    """The compiled pass against the definition (each point at the pose interpolated at its own
+    time, se3.interpolate), for a fresh time pattern, the same pattern again (remembered), and the
+    remembered array changed in place (it must not be taken for the pattern it was)."""
+    rng = np.random.default_rng(11)
+    points = rng.uniform(-30.0, 30.0, (500, 3))
+    knot_times = np.linspace(-0.1, 0.0, 6)
+    T_now_knot = np.array([se3.from_rotvec_translation(np.array([0.0, 0.02, 0.3]) * s, np.array([8.0, 0.5, 0.1]) * s)
+                           for s in knot_times])
+    times = np.round(rng.uniform(-0.1, 0.0, len(points)), 3)  # a few hundred distinct firing times
+
+    def reference(t_points):
+        out = np.empty_like(points)
+        for m, (p, s) in enumerate(zip(points, t_points)):
+            j = int(np.clip(np.searchsorted(knot_times, s, side="right") - 1, 0, len(knot_times) - 2))
+            alpha = (s - knot_times[j]) / (knot_times[j + 1] - knot_times[j])
+            T = se3.interpolate(T_now_knot[j], T_now_knot[j + 1], np.array([alpha]))[0]
+            out[m] = se3.transform_points(T, p[None])[0]
+        return out
+
+    for _ in range(2):
+        np.testing.assert_allclose(deskew_with_poses(points, times, knot_times, T_now_knot), reference(times),
+                                   rtol=0, atol=1e-12)
+    times[:250] = -0.05  # the same array object, other times
+    np.testing.assert_allclose(deskew_with_poses(points, times, knot_times, T_now_knot), reference(times),
+                               rtol=0, atol=1e-12)
