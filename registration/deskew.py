@@ -16,9 +16,6 @@ applied to the points in one compiled pass.
 
 from __future__ import annotations
 
-import threading
-from collections import deque
-
 import numpy as np
 from numba import njit
 
@@ -49,7 +46,7 @@ def deskew_with_poses(points_sensor: np.ndarray, point_times: np.ndarray, knot_t
     # per interval the rotation R_j exp(alpha log(R_j^T R_j+1)), as se3.interpolate, its log once
     log_k = se3.so3_log(np.einsum("kji,kjl->kil", R_k[:-1], R_k[1:])).reshape(-1, 3)  # one batched call
     # each point's pose once per distinct firing time: a sweep's points share a few thousand
-    s, index = _distinct_times.of(np.asarray(point_times, dtype=np.float64).reshape(-1))
+    s, index = _distinct(np.asarray(point_times, dtype=np.float64).reshape(-1))
     j = np.clip(np.searchsorted(knot_times, s, side="right") - 1, 0, len(knot_times) - 2)
     alpha = (s - knot_times[j]) / (knot_times[j + 1] - knot_times[j])
     R = R_k[j] @ se3.so3_exp_batch(alpha[:, None] * log_k[j])  # T_sensor(t)_sensor(t + s)
@@ -57,29 +54,52 @@ def deskew_with_poses(points_sensor: np.ndarray, point_times: np.ndarray, knot_t
     return _apply(np.ascontiguousarray(points_sensor, dtype=np.float64), index, R, t)
 
 
-class _DistinctTimes:
-    """``np.unique(times, return_inverse=True)``, remembered for the last few time arrays: a
-    sensor that fires in a fixed pattern (the simulator's sweeps, an Ouster's columns) gives
-    every sweep the same point times, and comparing them (0.01 ms a 28k-point sweep) costs far
-    less than sorting them again (0.7 ms). Exact either way; safe across threads."""
-
-    def __init__(self, size: int = 4):
-        self._recent: deque = deque(maxlen=size)  # (times copy, distinct, inverse)
-        self._lock = threading.Lock()
-
-    def of(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        with self._lock:
-            for known, s, index in self._recent:
-                if known.shape == times.shape and np.array_equal(known, times):
-                    return s, index
-        s, index = np.unique(times, return_inverse=True)
-        index = index.reshape(-1)
-        with self._lock:
-            self._recent.append((times.copy(), s, index))
-        return s, index
+def _distinct(times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(times, return_inverse=True)`` (finite float64 times) by hashing instead of
+    sorting the points: a sweep has a few thousand distinct firing times among tens of thousands
+    of points (28k points: 0.7 ms -> 0.1 ms). Only the distinct values are sorted."""
+    canonical = np.ascontiguousarray(times, dtype=np.float64) + 0.0  # -0.0 -> 0.0: equal values, one key
+    first, inverse = _first_occurrences(canonical.view(np.int64))
+    values = canonical[first]
+    order = np.argsort(values, kind="stable")
+    rank = np.empty(len(order), dtype=np.int64)
+    rank[order] = np.arange(len(order))
+    return values[order], rank[inverse]
 
 
-_distinct_times = _DistinctTimes()
+@njit(cache=True, nogil=True)
+def _first_occurrences(bits):
+    """(index of each distinct value's first point, in first-seen order; each point's distinct
+    value's number) of int64 keys, by open addressing (Fibonacci hashing)."""
+    n = bits.shape[0]
+    shift = 64
+    size = 1
+    while size < 2 * n:
+        size *= 2
+        shift -= 1
+    slot_point = np.full(size, -1, dtype=np.int64)  # first point whose key took the slot
+    slot_id = np.empty(size, dtype=np.int64)
+    first = np.empty(n, dtype=np.int64)
+    inverse = np.empty(n, dtype=np.int64)
+    mask = np.uint64(size - 1)
+    u = 0
+    for m in range(n):
+        key = bits[m]
+        h = (np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(shift) if shift < 64 else np.uint64(0)
+        while True:
+            p = slot_point[h]
+            if p < 0:
+                slot_point[h] = m
+                slot_id[h] = u
+                first[u] = m
+                inverse[m] = u
+                u += 1
+                break
+            if bits[p] == key:
+                inverse[m] = slot_id[h]
+                break
+            h = (h + np.uint64(1)) & mask
+    return first[:u], inverse
 
 
 @njit(cache=True, nogil=True)

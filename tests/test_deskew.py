@@ -174,10 +174,9 @@ def test_screw_power_matches_the_matrix_exponential():
     np.testing.assert_allclose(se3.screw_power(T, [-1.0, 0.0, 1.0]), [se3.inv(T), np.eye(4), T], atol=1e-12)
 
 
-def test_deskew_with_poses_matches_per_point_interpolation_and_reuses_no_stale_times():
-    """The compiled pass against the definition (each point at the pose interpolated at its own
-    time, se3.interpolate), for a fresh time pattern, the same pattern again (remembered), and the
-    remembered array changed in place (it must not be taken for the pattern it was)."""
+def test_deskew_with_poses_matches_per_point_interpolation():
+    """The compiled pass against the definition: each point at the pose interpolated at its own
+    time (se3.interpolate), for two time patterns."""
     rng = np.random.default_rng(11)
     points = rng.uniform(-30.0, 30.0, (500, 3))
     knot_times = np.linspace(-0.1, 0.0, 6)
@@ -194,9 +193,25 @@ def test_deskew_with_poses_matches_per_point_interpolation_and_reuses_no_stale_t
             out[m] = se3.transform_points(T, p[None])[0]
         return out
 
-    for _ in range(2):
-        np.testing.assert_allclose(deskew_with_poses(points, times, knot_times, T_now_knot), reference(times),
-                                   rtol=0, atol=1e-12)
-    times[:250] = -0.05  # the same array object, other times
     np.testing.assert_allclose(deskew_with_poses(points, times, knot_times, T_now_knot), reference(times),
                                rtol=0, atol=1e-12)
+    times[:250] = -0.05
+    np.testing.assert_allclose(deskew_with_poses(points, times, knot_times, T_now_knot), reference(times),
+                               rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("times", [
+    np.round(np.random.default_rng(2).uniform(-0.1, 0.0, 5000), 4),  # repeated firing times, any order
+    np.random.default_rng(3).uniform(-1.0, 1.0, 1000),  # all distinct
+    np.random.default_rng(4).permutation(np.repeat(np.arange(7.0), 100)),
+    np.array([0.0, -0.0, 1e-300, -0.0, 0.0]),  # -0.0 equals 0.0, as in np.unique
+    np.array([3.0]),
+    np.zeros(0),
+], ids=["repeated", "distinct", "seven", "signed-zero", "one", "empty"])
+def test_distinct_times_are_numpys_unique(times):
+    from flockmap.registration.deskew import _distinct
+
+    values, inverse = _distinct(times)
+    expected, expected_inverse = np.unique(times, return_inverse=True)
+    np.testing.assert_array_equal(values, expected)
+    np.testing.assert_array_equal(inverse, expected_inverse.reshape(-1))
