@@ -67,10 +67,13 @@ class RecentViews:
             return np.zeros(len(points_world), dtype=bool)
         return seen_through_mask(points_world, views, self.params)
 
-    def remember(self, t: float, T_world_sensor: np.ndarray, points_sensor: np.ndarray) -> None:
-        """Keep this scan's range image (at ``T_world_sensor``) and forget those too old to be asked."""
+    def remember(self, t: float, T_world_sensor: np.ndarray, points_sensor: np.ndarray, sweep=None) -> None:
+        """Keep this scan's range image (at ``T_world_sensor``) and forget those too old to be asked.
+        ``sweep``: a deskewed sweep's :class:`~flockmap.registration.deskew.Sweep` (its rays'
+        origins), or None."""
+        times, origins = (None, None) if sweep is None else (sweep.point_times, sweep.origins)
         self._views.append((float(t), np.array(T_world_sensor, dtype=np.float64),
-                            RangeImage.from_points(points_sensor, self.params).widened()))
+                            RangeImage.from_points(points_sensor, self.params, times, origins).widened()))
         while len(self._views) > 1 and self._views[0][0] < t - self.horizon_s:
             self._views.pop(0)
 

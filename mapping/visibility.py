@@ -79,19 +79,36 @@ class RangeImage:
     az_res: float  # rad
     el_res: float  # rad
     ground: np.ndarray | None = None  # (2, rings, sectors) float16 lowest / highest z per bare-ground bin, nan: no say
+    origins: np.ndarray | None = None  # (cols, 3) float32: where a motion-distorted sweep's sensor was per column
 
     @staticmethod
-    def from_points(points_sensor: np.ndarray, params: VisibilityParams) -> "RangeImage":
+    def from_points(points_sensor: np.ndarray, params: VisibilityParams, point_times: np.ndarray | None = None,
+                    origins: np.ndarray | None = None) -> "RangeImage":
+        """The image of a scan's points (sensor frame). A motion-distorted sweep, deskewed into this
+        frame, gives ``point_times`` (N,) s and ``origins`` (K, 4) ``[t, x, y, z]``, the sensor's
+        origin at those times (K >= 2, increasing t): every ray then starts where the sensor was
+        when it fired. Rays from the frame's origin instead pass up to a sweep's travel (1 m at
+        10 m/s) beside the real ones, and static points near every occluding edge read as seen
+        through (measured on the motion-distorted 100 m world below)."""
         az_res, el_res = np.radians(params.azimuth_res_deg), np.radians(params.elevation_res_deg)
         cols = int(np.ceil(2.0 * np.pi / az_res))
         pts = np.ascontiguousarray(points_sensor, dtype=np.float64)
-        img, el0 = range_kernels.range_image(pts.astype(np.float32), az_res, el_res, cols, int(params.window) | 1)
+        sweep = point_times is not None and origins is not None
+        if sweep:
+            knots = np.ascontiguousarray(origins, dtype=np.float64)
+            args = (np.ascontiguousarray(point_times, dtype=np.float32), knots[:, 0].copy(), knots[:, 1:].copy())
+        else:
+            args = (range_kernels.NO_TIMES, range_kernels.NO_KNOTS, range_kernels.NO_ORIGINS)
+        img, el0, column_origins = range_kernels.range_image(pts.astype(np.float32), az_res, el_res, cols,
+                                                             int(params.window) | 1, *args)
         if len(img) == 0:
             return RangeImage(np.full((1, cols), np.inf, dtype=np.float16), 0.0, az_res, el_res)
         ground = None
         if params.ground_test:
             ground = _ground_bins(pts[np.einsum("ij,ij->i", pts, pts) > 0], params)
-        return RangeImage(img.astype(np.float16), float(el0), az_res, el_res, ground)
+        if not sweep:
+            return RangeImage(img.astype(np.float16), float(el0), az_res, el_res, ground)
+        return RangeImage(img.astype(np.float16), float(el0), az_res, el_res, ground, column_origins)
 
     def seen_through(self, points_sensor: np.ndarray, params: VisibilityParams) -> np.ndarray:
         """(N,) bool: the scan saw past each point (sensor-frame points)."""
@@ -103,17 +120,19 @@ class RangeImage:
         ground = None if self.ground is None else self.ground.astype(np.float32)
         return dataclasses.replace(self, ranges=self.ranges.astype(np.float32), ground=ground)
 
+
     def mark(self, xs, ys, zs, candidates: np.ndarray, removed: np.ndarray, T_world_sensor: np.ndarray,
              params: VisibilityParams) -> None:
         """Set ``removed`` at the ``candidates`` (indices into the world coordinates ``xs``, ``ys``,
         ``zs``) that this image, taken at ``T_world_sensor``, saw through (:mod:`flockmap.mapping.range_kernels`)."""
         ground = _NO_GROUND if self.ground is None else self.ground.astype(np.float32, copy=False)
+        origins = range_kernels.NO_COLUMN_ORIGINS if self.origins is None else self.origins
         range_kernels.mark_seen_through(
             xs, ys, zs, candidates, removed, np.ascontiguousarray(T_world_sensor[:3, 3], dtype=np.float32),
             np.ascontiguousarray(T_world_sensor[:3, :3].T, dtype=np.float32), self.ranges.astype(np.float32, copy=False),
             self.el0, self.az_res, self.el_res, params.min_range, params.max_range, params.margin_m,
             params.margin_frac, ground, params.bin_range_m, np.radians(params.bin_azimuth_deg),
-            params.ground_margin_m, params.low_height_m)
+            params.ground_margin_m, params.low_height_m, origins)
 
 
 _NO_GROUND = np.zeros((2, 0, 0), dtype=np.float32)

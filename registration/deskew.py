@@ -16,6 +16,8 @@ applied to the points in one compiled pass.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from numba import njit
 
@@ -26,12 +28,35 @@ from flockmap.geometry import se3
 CONSTANT_VELOCITY_KNOTS = 21
 
 
+@dataclass(frozen=True)
+class Sweep:
+    """A motion-distorted sweep after deskewing: when each point fired and where the sensor was
+    then, in the frame of the scan's timestamp (the rays' origins, for the visibility tests)."""
+
+    point_times: np.ndarray  # (N,) s from the scan's timestamp, one per point
+    origins: np.ndarray  # (K, 4) [t, x, y, z]: the sensor's origin at K >= 2 increasing times
+
+    @staticmethod
+    def of(point_times: np.ndarray, knot_times: np.ndarray, T_now_knot: np.ndarray) -> "Sweep":
+        return Sweep(np.asarray(point_times, dtype=np.float64),
+                     np.column_stack([np.asarray(knot_times, dtype=np.float64), T_now_knot[:, :3, 3]]))
+
+    def subset(self, index: np.ndarray) -> "Sweep":
+        return Sweep(self.point_times[index], self.origins)
+
+
+def constant_velocity_knots(T_prev_curr: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """(knot times, ``T_now_knot``) of the constant-velocity screw over the interval ``dt`` before
+    the timestamp (``T_prev_curr``: ``T_sensor(t - dt)_sensor(t)``), for :func:`deskew_with_poses`."""
+    alpha = np.linspace(-1.0, 0.0, CONSTANT_VELOCITY_KNOTS)
+    return alpha * dt, se3.screw_power(T_prev_curr, alpha)
+
+
 def deskew(points_sensor: np.ndarray, point_times: np.ndarray, T_prev_curr: np.ndarray, dt: float) -> np.ndarray:
     """``points_sensor`` (N, 3), point ``i`` measured ``point_times[i]`` seconds after the scan's
     timestamp (negative: before), in the frame of the scan's timestamp. ``T_prev_curr`` is the
     motion of one interval of ``dt`` seconds (``T_sensor(t - dt)_sensor(t)``)."""
-    alpha = np.linspace(-1.0, 0.0, CONSTANT_VELOCITY_KNOTS)
-    return deskew_with_poses(points_sensor, point_times, alpha * dt, se3.screw_power(T_prev_curr, alpha))
+    return deskew_with_poses(points_sensor, point_times, *constant_velocity_knots(T_prev_curr, dt))
 
 
 def deskew_with_poses(points_sensor: np.ndarray, point_times: np.ndarray, knot_times: np.ndarray,

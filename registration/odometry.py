@@ -49,6 +49,7 @@ os.environ.setdefault("GOMP_SPINCOUNT", "10000")
 import small_gicp  # noqa: E402
 
 from flockmap.geometry import se3
+from flockmap.registration.deskew import Sweep
 from flockmap.registration.information import conditioning
 from flockmap.registration.result import RegistrationResult
 from flockmap.registration.threshold import AdaptiveThreshold
@@ -87,6 +88,7 @@ class PreparedScan:
     source_points: np.ndarray  # Nx3 sensor frame, at voxel_size: what is registered and mapped
     covariance_neighbours: int = 10
     num_threads: int = 1
+    sweep: Sweep | None = None  # of ``points``: a deskewed motion-distorted sweep's times and origins
 
     @property
     def empty(self) -> bool:
@@ -117,12 +119,15 @@ class LidarOdometry:
         self.coarse_passes = 0  # registrations that ran the coarse pass (the prediction was uncertain)
         self.coarse_chosen = 0  # ... and whose result came through it
 
-    def prepare(self, points_sensor: np.ndarray) -> PreparedScan:
-        """Range crop and downsampling; the covariances follow on first use (:class:`PreparedScan`)."""
+    def prepare(self, points_sensor: np.ndarray, sweep: Sweep | None = None) -> PreparedScan:
+        """Range crop and downsampling; the covariances follow on first use (:class:`PreparedScan`).
+        ``sweep``: the points' times and origins when they were deskewed (cropped with them)."""
         p = self.params
-        cropped = crop_range(np.asarray(points_sensor, dtype=np.float64), p.min_range, p.max_range)
+        cropped, kept = crop_range(np.asarray(points_sensor, dtype=np.float64), p.min_range, p.max_range,
+                                   return_index=True)
         source = voxel_centroids(cropped, p.voxel_size) if len(cropped) else np.zeros((0, 3))
-        return PreparedScan(cropped, source, p.covariance_neighbours, self.threads)
+        return PreparedScan(cropped, source, p.covariance_neighbours, self.threads,
+                            None if sweep is None else sweep.subset(kept))
 
     def register(self, scan: PreparedScan, T_world_sensor_guess: np.ndarray) -> RegistrationResult:
         """VGICP of the scan onto the local map, from the guess (coarse first when it is uncertain)."""

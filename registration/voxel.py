@@ -141,9 +141,12 @@ def _voxel_centroids(points, voxel):
     return out, True
 
 
-def crop_range(points: np.ndarray, min_range: float, max_range: float) -> np.ndarray:
-    """The points (float64, order kept) whose distance from the origin is in [min_range, max_range]."""
-    return _crop_range(np.ascontiguousarray(points, dtype=np.float64), float(min_range) ** 2, float(max_range) ** 2)
+def crop_range(points: np.ndarray, min_range: float, max_range: float, return_index: bool = False):
+    """The points (float64, order kept) whose distance from the origin is in [min_range, max_range]
+    (and, with ``return_index``, their indices)."""
+    kept, index = _crop_range(np.ascontiguousarray(points, dtype=np.float64), float(min_range) ** 2,
+                              float(max_range) ** 2)
+    return (kept, index) if return_index else kept
 
 
 @njit(cache=True, nogil=True)
@@ -156,9 +159,11 @@ def _crop_range(points, min_r2, max_r2):  # one pass: numpy's mask and gather to
         keep[i] = min_r2 <= r2 <= max_r2
         m += keep[i]
     out = np.empty((m, 3))
+    index = np.empty(m, dtype=np.int64)
     j = 0
     for i in range(n):
         if keep[i]:
             out[j] = points[i]
+            index[j] = i
             j += 1
-    return out
+    return out, index

@@ -21,3 +21,13 @@ def require(path: Path) -> Path:
     if not path.exists():
         pytest.skip(f"real data file missing: {path}")
     return path
+
+
+def simulate_motion_distorted(tmp_path_factory, frames: int) -> Path:
+    """``flockmap simulate --size 50 --seed 3 --frames N --motion-distortion`` into a fresh folder."""
+    from flockmap.cli import main
+
+    out = tmp_path_factory.mktemp("md") / "sim"
+    assert main(["simulate", "--size", "50", "--seed", "3", "--frames", str(frames), "--motion-distortion",
+                 "--out", str(out), "--no-progress"]) == 0
+    return out

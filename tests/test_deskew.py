@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import simulate_motion_distorted
 from fingerprint import assert_fingerprint
 from flockmap.cli import main
 from flockmap.config import load_config
@@ -54,10 +55,7 @@ def test_without_motion_distortion_the_output_is_unchanged(tmp_path):
 
 @pytest.fixture(scope="module")
 def distorted(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("md") / "sim"
-    assert main(["simulate", "--size", "50", "--seed", "3", "--frames", "12", "--motion-distortion",
-                 "--out", str(out), "--no-progress"]) == 0
-    return out
+    return simulate_motion_distorted(tmp_path_factory, 12)
 
 
 def test_rolling_sweep_times_run_in_azimuth_order_over_one_period(distorted, tmp_path):

@@ -50,7 +50,7 @@ from flockmap.mapping.keyframes import KeyframeSelector
 from flockmap.mapping.moving_points import DelayedScans, RecentViews
 from flockmap.mapping.visibility import RangeImage, VisibilityParams, seen_through_mask
 from flockmap.mapping.voxel_map import VoxelMap
-from flockmap.registration.deskew import deskew, deskew_with_poses
+from flockmap.registration.deskew import Sweep, constant_velocity_knots, deskew_with_poses
 from flockmap.registration.ground import GroundParams, ground_alignment, ground_returns
 from flockmap.registration.odometry import LidarOdometry, OdometryParams
 
@@ -167,9 +167,10 @@ class LidarMapper(FrameLog):
         # The filter runs on the sensor's clock (stamp jitter removed); the trajectory keeps the
         # caller's stamps, which name the frames.
         t_sensor = self._scan_clock.correct(t)
+        sweep = None
         if point_times is not None:
-            pts = self._deskew(pts, point_times, t_sensor, samples)
-        scan = self._odom.prepare(pts)
+            pts, sweep = self._deskew(pts, point_times, t_sensor, samples)
+        scan = self._odom.prepare(pts, sweep)
         self.stats.empty_scans += int(scan.empty)
         T_registered = None
         if self._ekf is None:
@@ -288,7 +289,7 @@ class LidarMapper(FrameLog):
         v = self._visibility
         # the recent views serve the registration's filter and the delayed insertion's tests
         if v.enabled and (self._filters_registration() or v.odometry_map_delay_s > 0) and not scan.empty:
-            self._recent.remember(t, T_world_sensor, scan.points)
+            self._recent.remember(t, T_world_sensor, scan.points, scan.sweep)
         delayed = v.odometry_map_delay_s > 0 and self._odom.map.size() > 0
         self._odom.update_map(scan, T_world_sensor, insert=not delayed)
         if not delayed:
@@ -314,20 +315,22 @@ class LidarMapper(FrameLog):
         T = np.array(T_world_sensor, dtype=np.float64)
         if self._backend is None:
             if self._map_keyframes.is_keyframe(T):
-                self._background.submit(functools.partial(self._add_map_scan, scan.points, T))
+                self._background.submit(functools.partial(self._add_map_scan, scan.points, T, scan.sweep))
         elif self._backend.is_keyframe(T, scan.source_points):
-            self._background.submit(functools.partial(self._add_keyframe, len(self._poses), scan.points, T))
+            self._background.submit(functools.partial(self._add_keyframe, len(self._poses), scan.points, T,
+                                                      scan.sweep))
 
-    def _add_map_scan(self, points_sensor: np.ndarray, T_world_sensor: np.ndarray) -> None:
+    def _add_map_scan(self, points_sensor: np.ndarray, T_world_sensor: np.ndarray, sweep: Sweep | None) -> None:
         """Without a back end: the scan into the voxel map at its pose, and its view."""
         self._vmap.integrate(se3.transform_points(T_world_sensor, points_sensor))
-        self._add_view(points_sensor, T_world_sensor)
+        self._add_view(points_sensor, sweep, T_world_sensor)
 
-    def _add_keyframe(self, frame_index: int, points_sensor: np.ndarray, T_world_sensor: np.ndarray) -> None:
+    def _add_keyframe(self, frame_index: int, points_sensor: np.ndarray, T_world_sensor: np.ndarray,
+                      sweep: Sweep | None) -> None:
         backend = self._backend
         closed = backend.add_keyframe(frame_index, T_world_sensor, points_sensor)
         key = len(backend.keyframes) - 1
-        self._add_view(points_sensor)
+        self._add_view(points_sensor, sweep)
         if not self._map_stale:
             self._vmap.integrate(backend.keyframe_points_world(key))
         backend.mark_keyframe_mapped(key)
@@ -339,17 +342,19 @@ class LidarMapper(FrameLog):
             backend.mark_map_rebuilt()
             self.stats.map_rebuilds += 1
 
-    def _deskew(self, pts: np.ndarray, point_times, t: float, samples) -> np.ndarray:
+    def _deskew(self, pts: np.ndarray, point_times, t: float, samples) -> tuple[np.ndarray, Sweep | None]:
         """``config.preprocess.deskew``: with the IMU, the filter's nominal state propagated through
         the frame's samples (its velocity and bias estimates) gives the sensor's poses inside the
-        sweep; without one (or through an IMU gap), the last frame-to-frame motion."""
+        sweep; without one (or through an IMU gap), the last frame-to-frame motion. Returns the
+        points in the frame of ``t`` and the sweep (where each ray started, for the visibility
+        tests), or the points as given and None."""
         s = np.asarray(point_times, dtype=np.float64).reshape(-1)
         if len(s) != len(pts) or not np.isfinite(s).all():
             raise MapperInputError(f"point_times must be {len(pts)} finite seconds (one per point), got shape "
                                    f"{np.shape(point_times)}")
         mode = self.config.preprocess.deskew
         if mode == "none":
-            return pts
+            return pts, None
         if mode == "imu" and self.use_imu and samples is not None and self._ekf is not None:
             knots = self._ekf.sweep_poses(samples, t, max_imu_gap=self._clock.max_gap)
             if knots is not None:
@@ -357,16 +362,18 @@ class LidarMapper(FrameLog):
                 T_now_knot = self._T_sensor_imu @ se3.inv(T_world_imu[-1]) @ T_world_imu @ self._T_imu_sensor
                 self.stats.deskewed += 1
                 self.stats.deskewed_imu += 1
-                return deskew_with_poses(pts, s, times - t, T_now_knot)
+                return deskew_with_poses(pts, s, times - t, T_now_knot), Sweep.of(s, times - t, T_now_knot)
         if len(self._poses) < 2:
-            return pts  # no motion estimate yet
+            return pts, None  # no motion estimate yet
         dt = self._sensor_stamps[-1] - self._sensor_stamps[-2]
         self.stats.deskewed += 1
-        return deskew(pts, s, se3.relative(self._poses[-2], self._poses[-1]), dt)
+        knot_times, T_now_knot = constant_velocity_knots(se3.relative(self._poses[-2], self._poses[-1]), dt)
+        return deskew_with_poses(pts, s, knot_times, T_now_knot), Sweep.of(s, knot_times, T_now_knot)
 
-    def _add_view(self, points_sensor: np.ndarray, T_world_sensor: np.ndarray | None = None) -> None:
+    def _add_view(self, points_sensor: np.ndarray, sweep: Sweep | None,
+                  T_world_sensor: np.ndarray | None = None) -> None:
         if self._visibility.enabled:
-            self._views.append(RangeImage.from_points(points_sensor, self._visibility))
+            self._views.append(RangeImage.from_points(points_sensor, self._visibility, *_sweep_args(sweep)))
             if T_world_sensor is not None:
                 self._view_poses.append(T_world_sensor.copy())
 
@@ -417,3 +424,8 @@ class LidarMapper(FrameLog):
         if self._map_stale:
             self._rebuild_map()
         return self._vmap.points
+
+
+def _sweep_args(sweep: Sweep | None) -> tuple:
+    """``(point_times, origins)`` for :meth:`RangeImage.from_points` (both None: one origin)."""
+    return (None, None) if sweep is None else (sweep.point_times, sweep.origins)
