@@ -43,7 +43,7 @@ def _spherical(x, y, z):
 
 @njit(cache=True, nogil=True)
 def _rough_azimuth(x, y) -> float:
-    """Azimuth in [0, 2 pi) within 2e-5 rad (a polynomial atan, no libm call): only to pick a
+    """Azimuth in [0, 2 pi) within 2e-6 rad (a polynomial atan, no libm call): only to pick a
     motion-distorted view's column origin, never for a pixel that is read."""
     ax, ay = abs(np.float64(x)), abs(np.float64(y))
     big, small = max(ax, ay), min(ax, ay)
