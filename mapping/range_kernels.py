@@ -26,7 +26,8 @@ _TWO_PI_F = np.float32(2.0 * math.pi)
 # a sweep taken at one instant: no times, every ray from the frame's origin (pass these)
 NO_TIMES = np.zeros(0, dtype=np.float32)
 NO_COLUMN_ORIGINS = np.zeros((0, 3), dtype=np.float32)
-SWEEP_ITERATIONS = 2  # column lookups of a motion-distorted view's test (mark_seen_through)
+SWEEP_ITERATIONS = 2  # origin updates of a motion-distorted view's test at most (mark_seen_through)
+_SWEEP_TOL = np.float32(0.02)  # m, an origin update this small ends them (a ray 2 cm off at most)
 NO_KNOTS = np.zeros(2, dtype=np.float64)
 NO_ORIGINS = np.zeros((2, 3), dtype=np.float64)
 
@@ -39,26 +40,6 @@ def _spherical(x, y, z):
     r = np.sqrt(x * x + y * y + z * z)
     e = math.asin(min(_F(1.0), max(_F(-1.0), z / max(r, _F(1e-12)))))
     return r, e, _azimuth(x, y)
-
-
-@njit(cache=True, nogil=True)
-def _rough_azimuth(x, y) -> float:
-    """Azimuth in [0, 2 pi) within 2e-6 rad (a polynomial atan, no libm call): only to pick a
-    motion-distorted view's column origin, never for a pixel that is read."""
-    ax, ay = abs(np.float64(x)), abs(np.float64(y))
-    big, small = max(ax, ay), min(ax, ay)
-    if big == 0.0:
-        return 0.0
-    q = small / big
-    q2 = q * q
-    a = q * (0.99997726 + q2 * (-0.33262347 + q2 * (0.19354346 + q2 * (-0.11643287 + q2 * (0.05265332 - q2 * 0.01172120)))))
-    if ay > ax:
-        a = 0.5 * math.pi - a
-    if x < 0.0:
-        a = math.pi - a
-    if y < 0.0:
-        a = 2.0 * math.pi - a
-    return a
 
 
 @njit(cache=True, nogil=True)
@@ -191,10 +172,12 @@ def mark_seen_through(xs, ys, zs, candidates, removed, center, R_sensor_world, r
     A motion-distorted view (``origins``: its column origins, :func:`range_image`; (0, 3): none):
     the point is judged along the ray from where the sensor was when it swept the point's column
     (its pixel and range). That column depends on the origin, so it is found by fixed-point
-    iteration (:data:`SWEEP_ITERATIONS` times): the column of the ray from the frame's origin
-    gives an origin, the ray from there a better column, and so on. Each step shrinks the
-    column's error by the sweep's travel per radian over the range (a 10 m/s, 10 Hz spinning
-    sensor at 5 m: 0.03); one step left a pole's flank 7 cm off its ray in a test."""
+    iteration: the ray from a guessed origin gives a column, that column's origin a better ray,
+    up to :data:`SWEEP_ITERATIONS` times or until the origin moves by at most 2 cm. The guess is
+    the origin the previous candidate settled on (a scan's points come in sweep order, so mostly
+    one step does); each step shrinks the origin's error by the sweep's travel per radian over
+    the range (a 10 m/s, 10 Hz spinning sensor at 5 m: 0.03). In a test with a sweep four times
+    as fast, one step from the frame's origin left a pole's flank 7 cm off its ray."""
     rows, cols = ranges.shape
     max_r2 = _F(max_range * max_range)
     el0_f, min_r, max_r = _F(el0), _F(min_range), _F(max_range)
@@ -203,6 +186,7 @@ def mark_seen_through(xs, ys, zs, candidates, removed, center, R_sensor_world, r
     use_ground = ground.shape[1] > 0
     sweep = origins.shape[0] > 0
     inv_az = 1.0 / az_res
+    ox = oy = oz = _F(0.0)  # the sweep's origin for the next candidate (the frame's, at first)
     rings, sectors = ground.shape[1], ground.shape[2]
     R = R_sensor_world
     for c in range(candidates.shape[0]):
@@ -215,16 +199,15 @@ def mark_seen_through(xs, ys, zs, candidates, removed, center, R_sensor_world, r
         x = R[0, 0] * dx + R[0, 1] * dy + R[0, 2] * dz
         y = R[1, 0] * dx + R[1, 1] * dy + R[1, 2] * dz
         z = R[2, 0] * dx + R[2, 1] * dy + R[2, 2] * dz
-        ox = oy = oz = _F(0.0)
-        if sweep:
-            a = _rough_azimuth(x, y)
+        if sweep:  # from the origin the previous candidate settled on (neighbours share columns)
+            r, e, a = _spherical(x - ox, y - oy, z - oz)
             for _ in range(SWEEP_ITERATIONS):
                 k = min(int(a * inv_az), cols - 1)  # a >= 0: int() floors
-                if not origins[k, 0] == origins[k, 0]:  # nan: a column without returns, this origin stays
-                    break
-                ox, oy, oz = origins[k, 0], origins[k, 1], origins[k, 2]
-                a = _rough_azimuth(x - ox, y - oy)
-            r, e, a = _spherical(x - ox, y - oy, z - oz)
+                nx, ny, nz = origins[k, 0], origins[k, 1], origins[k, 2]
+                if not nx == nx or abs(nx - ox) + abs(ny - oy) + abs(nz - oz) <= _SWEEP_TOL:
+                    break  # nan: a column without returns, this origin stays
+                ox, oy, oz = nx, ny, nz
+                r, e, a = _spherical(x - ox, y - oy, z - oz)
             a_here = _azimuth(x, y) if use_ground else a
         else:
             r, e, a = _spherical(x, y, z)

@@ -122,15 +122,3 @@ def test_static_points_of_a_motion_distorted_world_are_not_seen_through(distorte
     assert from_origin > 0.003  # the scene does show the effect
     assert along_sweep < 0.001 and along_sweep < from_origin / 5
 
-
-def test_the_rough_azimuth_is_within_two_microradians():
-    from flockmap.mapping.range_kernels import _rough_azimuth
-
-    xy = np.vstack([np.random.default_rng(8).normal(size=(20000, 2)),
-                    [[1, 0], [0, 1], [-1, 0], [0, -1], [1, 1], [-1, -1], [1e-30, -1]]]).astype(np.float32)
-    rough = np.array([_rough_azimuth(x, y) for x, y in xy])
-    exact = np.mod(np.arctan2(xy[:, 1].astype(np.float64), xy[:, 0].astype(np.float64)), 2 * np.pi)
-    gap = np.abs(rough - exact)
-    assert np.all(np.minimum(gap, 2 * np.pi - gap) < 2e-6)
-    assert np.all((rough >= 0) & (rough < 2 * np.pi))
-    assert _rough_azimuth(np.float32(0.0), np.float32(0.0)) == 0.0
