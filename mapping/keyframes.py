@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from flockmap.geometry import se3
+from flockmap.registration.int_hash import KeySet
 from flockmap.registration.voxel import voxel_keys
 
 
@@ -22,18 +23,19 @@ class KeyframeSelector:
         self.min_overlap = min_overlap
         self.overlap_voxel = overlap_voxel
         self._T_last: np.ndarray | None = None
-        self._keys_last: np.ndarray | None = None
+        self._keys_last: KeySet | None = None  # the last keyframe's occupied voxels
         self.last_overlap: float | None = None  # of the last pose tested against a scan
 
     def _keys(self, T_world_sensor: np.ndarray, points_sensor: np.ndarray) -> np.ndarray:
-        return np.unique(voxel_keys(se3.transform_points(T_world_sensor, points_sensor), self.overlap_voxel))
+        """The world voxel key of every point (repeats included)."""
+        return voxel_keys(se3.transform_points(T_world_sensor, points_sensor), self.overlap_voxel)
 
     def overlap(self, T_world_sensor: np.ndarray, points_sensor: np.ndarray) -> float:
         """Fraction of the scan's occupied voxels that the last keyframe's scan also occupies."""
         if self._keys_last is None or len(points_sensor) == 0:
             return 1.0
-        keys = self._keys(T_world_sensor, points_sensor)
-        return float(np.isin(keys, self._keys_last, assume_unique=True).mean())
+        occupied, shared = self._keys_last.shared(self._keys(T_world_sensor, points_sensor))
+        return shared / occupied
 
     def is_keyframe(self, T_world_sensor: np.ndarray, points_sensor: np.ndarray | None = None) -> bool:
         """True for the first pose and every pose far enough from the last keyframe (it then becomes the last)."""
@@ -49,5 +51,5 @@ class KeyframeSelector:
                 return False
         self._T_last = T_world_sensor.copy()
         if use_overlap:
-            self._keys_last = self._keys(T_world_sensor, points_sensor)
+            self._keys_last = KeySet(self._keys(T_world_sensor, points_sensor))
         return True

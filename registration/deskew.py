@@ -22,6 +22,7 @@ import numpy as np
 from numba import njit
 
 from flockmap.geometry import se3
+from flockmap.registration.int_hash import first_occurrences
 
 #: poses of the constant-velocity screw per interval ``dt``, interpolated between (the chord of an
 #: arc 1/20 as long deviates from it 400x less: 0.1 mm on a 0.3 rad, 1.2 m turn)
@@ -84,47 +85,12 @@ def _distinct(times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     sorting the points: a sweep has a few thousand distinct firing times among tens of thousands
     of points (28k points: 0.7 ms -> 0.1 ms). Only the distinct values are sorted."""
     canonical = np.ascontiguousarray(times, dtype=np.float64) + 0.0  # -0.0 -> 0.0: equal values, one key
-    first, inverse = _first_occurrences(canonical.view(np.int64))
+    first, inverse = first_occurrences(canonical.view(np.int64))
     values = canonical[first]
     order = np.argsort(values, kind="stable")
     rank = np.empty(len(order), dtype=np.int64)
     rank[order] = np.arange(len(order))
     return values[order], rank[inverse]
-
-
-@njit(cache=True, nogil=True)
-def _first_occurrences(bits):
-    """(index of each distinct value's first point, in first-seen order; each point's distinct
-    value's number) of int64 keys, by open addressing (Fibonacci hashing)."""
-    n = bits.shape[0]
-    shift = 64
-    size = 1
-    while size < 2 * n:
-        size *= 2
-        shift -= 1
-    slot_point = np.full(size, -1, dtype=np.int64)  # first point whose key took the slot
-    slot_id = np.empty(size, dtype=np.int64)
-    first = np.empty(n, dtype=np.int64)
-    inverse = np.empty(n, dtype=np.int64)
-    mask = np.uint64(size - 1)
-    u = 0
-    for m in range(n):
-        key = bits[m]
-        h = (np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(shift) if shift < 64 else np.uint64(0)
-        while True:
-            p = slot_point[h]
-            if p < 0:
-                slot_point[h] = m
-                slot_id[h] = u
-                first[u] = m
-                inverse[m] = u
-                u += 1
-                break
-            if bits[p] == key:
-                inverse[m] = slot_id[h]
-                break
-            h = (h + np.uint64(1)) & mask
-    return first[:u], inverse
 
 
 @njit(cache=True, nogil=True)

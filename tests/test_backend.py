@@ -203,3 +203,18 @@ def test_loop_refinement_keeps_the_start_that_fits_best():
     trans, rot = se3.pose_error(T_true, best.T_target_source)
     assert trans < 0.02 and rot < 0.1, (trans, rot)
     assert check.fitness > 0.9
+
+
+def test_keyset_counts_shared_distinct_keys_as_numpy_does():
+    from flockmap.registration.int_hash import KeySet
+
+    rng = np.random.default_rng(12)
+    last = rng.integers(0, 5000, 3000)
+    s = KeySet(np.unique(last))
+    for keys in (rng.integers(0, 8000, 4000), np.repeat(rng.integers(0, 10, 5), 7), np.zeros(0, dtype=np.int64),
+                 np.array([2**62, 3, 2**62])):
+        distinct = np.unique(keys)
+        assert s.shared(keys) == (len(distinct), int(np.isin(distinct, last).sum()))
+    assert KeySet(np.zeros(0, dtype=np.int64)).shared(np.arange(4)) == (4, 0)
+    with pytest.raises(ValueError, match="non-negative"):
+        KeySet(np.array([-1]))

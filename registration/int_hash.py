@@ -1,0 +1,105 @@
+"""Compiled open-addressing hash tables of int64 keys (numba): distinct keys and membership.
+
+Fibonacci hashing into a power-of-two table at most half full, linear probing. Exact (integer
+keys); what numpy does by sorting (``np.unique``, ``np.isin``) in one pass instead.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+
+
+@njit(cache=True, nogil=True)
+def _size(n: int):
+    """(table size, hash shift): the smallest power of two at least ``2 n`` (and 2)."""
+    shift, size = 63, 2
+    while size < 2 * n:
+        size *= 2
+        shift -= 1
+    return size, shift
+
+
+@njit(cache=True, nogil=True)
+def first_occurrences(keys):
+    """(index of each distinct key's first occurrence, in first-seen order; per key, the number of
+    its distinct key in that order)."""
+    n = keys.shape[0]
+    size, shift = _size(n)
+    slot_point = np.full(size, -1, dtype=np.int64)  # first index whose key took the slot
+    slot_id = np.empty(size, dtype=np.int64)
+    first = np.empty(n, dtype=np.int64)
+    inverse = np.empty(n, dtype=np.int64)
+    mask = np.uint64(size - 1)
+    u = 0
+    for m in range(n):
+        key = keys[m]
+        h = (np.uint64(key) * _GOLDEN) >> np.uint64(shift)
+        while True:
+            p = slot_point[h]
+            if p < 0:
+                slot_point[h] = m
+                slot_id[h] = u
+                first[u] = m
+                inverse[m] = u
+                u += 1
+                break
+            if keys[p] == key:
+                inverse[m] = slot_id[h]
+                break
+            h = (h + np.uint64(1)) & mask
+    return first[:u], inverse
+
+
+class KeySet:
+    """A set of distinct non-negative int64 keys (voxel keys), asked how many of some keys it holds."""
+
+    def __init__(self, keys: np.ndarray):
+        self.keys = np.ascontiguousarray(keys, dtype=np.int64)
+        if len(self.keys) and self.keys.min() < 0:
+            raise ValueError("KeySet holds non-negative keys only (-1 marks an empty slot)")
+        self._table = _table(self.keys)
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def shared(self, keys: np.ndarray) -> tuple[int, int]:
+        """(distinct keys among ``keys``, how many of those the set holds)."""
+        keys = np.ascontiguousarray(keys, dtype=np.int64)
+        first, _ = first_occurrences(keys)
+        return len(first), int(_count_in(self._table, keys[first]))
+
+
+@njit(cache=True, nogil=True)
+def _table(keys):
+    size, shift = _size(keys.shape[0])
+    table = np.full(size, -1, dtype=np.int64)
+    mask = np.uint64(size - 1)
+    for key in keys:
+        h = (np.uint64(key) * _GOLDEN) >> np.uint64(shift)
+        while table[h] >= 0 and table[h] != key:
+            h = (h + np.uint64(1)) & mask
+        table[h] = key
+    return table
+
+
+@njit(cache=True, nogil=True)
+def _count_in(table, keys) -> int:
+    size = table.shape[0]
+    shift = 64
+    s = size
+    while s > 1:
+        s //= 2
+        shift -= 1
+    mask = np.uint64(size - 1)
+    hits = 0
+    for key in keys:
+        h = (np.uint64(key) * _GOLDEN) >> np.uint64(shift)
+        while table[h] >= 0:
+            if table[h] == key:
+                hits += 1
+                break
+            h = (h + np.uint64(1)) & mask
+    return hits
