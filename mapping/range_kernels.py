@@ -8,6 +8,10 @@ a frame. One compiled pass per scan and per view does each point once, in the nu
 float32 arithmetic, operation for operation (numba's float32 atan2 and asin are numpy's to the
 bit), so the images and verdicts are those of the numpy version.
 
+A motion-distorted sweep (deskewed, with per-point times) takes a second path in both: its rays
+start where the sensor was when each point fired (:func:`range_image`, :func:`mark_seen_through`).
+Scans without times never touch it, so their arithmetic stays the plain one above.
+
 The functions are compiled on first use and cached beside this file (``cache=True``); they release
 the GIL, so the map's final removal judges views on several threads.
 """
@@ -19,17 +23,15 @@ import math
 import numpy as np
 from numba import njit
 
-
-
 _F = np.float32
 _TWO_PI_F = np.float32(2.0 * math.pi)
 # a sweep taken at one instant: no times, every ray from the frame's origin (pass these)
 NO_TIMES = np.zeros(0, dtype=np.float32)
+NO_KNOTS = np.zeros(2, dtype=np.float64)
+NO_ORIGINS = np.zeros((2, 3), dtype=np.float64)
 NO_COLUMN_ORIGINS = np.zeros((0, 3), dtype=np.float32)
 SWEEP_ITERATIONS = 2  # origin updates of a motion-distorted view's test at most (mark_seen_through)
 _SWEEP_TOL = np.float32(0.02)  # m, an origin update this small ends them (a ray 2 cm off at most)
-NO_KNOTS = np.zeros(2, dtype=np.float64)
-NO_ORIGINS = np.zeros((2, 3), dtype=np.float64)
 
 
 @njit(cache=True, nogil=True)
