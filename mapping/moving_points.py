@@ -71,9 +71,8 @@ class RecentViews:
         """Keep this scan's range image (at ``T_world_sensor``) and forget those too old to be asked.
         ``sweep``: a deskewed sweep's :class:`~flockmap.registration.deskew.Sweep` (its rays'
         origins), or None."""
-        times, origins = (None, None) if sweep is None else (sweep.point_times, sweep.origins)
         self._views.append((float(t), np.array(T_world_sensor, dtype=np.float64),
-                            RangeImage.from_points(points_sensor, self.params, times, origins).widened()))
+                            RangeImage.from_points(points_sensor, self.params, sweep).widened()))
         while len(self._views) > 1 and self._views[0][0] < t - self.horizon_s:
             self._views.pop(0)
 

@@ -45,6 +45,7 @@ import numpy as np
 from scipy.ndimage import maximum_filter
 
 from flockmap.mapping import range_kernels
+from flockmap.registration.deskew import Sweep
 from flockmap.ranges import Count, NonNegative, Positive
 
 
@@ -82,21 +83,18 @@ class RangeImage:
     origins: np.ndarray | None = None  # (cols, 3) float32: where a motion-distorted sweep's sensor was per column
 
     @staticmethod
-    def from_points(points_sensor: np.ndarray, params: VisibilityParams, point_times: np.ndarray | None = None,
-                    origins: np.ndarray | None = None) -> "RangeImage":
+    def from_points(points_sensor: np.ndarray, params: VisibilityParams, sweep: Sweep | None = None) -> "RangeImage":
         """The image of a scan's points (sensor frame). A motion-distorted sweep, deskewed into this
-        frame, gives ``point_times`` (N,) s and ``origins`` (K, 4) ``[t, x, y, z]``, the sensor's
-        origin at those times (K >= 2, increasing t): every ray then starts where the sensor was
-        when it fired. Rays from the frame's origin instead pass up to a sweep's travel (1 m at
+        frame, gives its :class:`~flockmap.registration.deskew.Sweep` (each point's time, the
+        sensor's origin at the knots): every ray then starts where the sensor was when it fired. Rays from the frame's origin instead pass up to a sweep's travel (1 m at
         10 m/s) beside the real ones, and static points near every occluding edge read as seen
         through (measured on the motion-distorted 100 m world below)."""
         az_res, el_res = np.radians(params.azimuth_res_deg), np.radians(params.elevation_res_deg)
         cols = int(np.ceil(2.0 * np.pi / az_res))
         pts = np.ascontiguousarray(points_sensor, dtype=np.float64)
-        sweep = point_times is not None and origins is not None
-        if sweep:
-            knots = np.ascontiguousarray(origins, dtype=np.float64)
-            args = (np.ascontiguousarray(point_times, dtype=np.float32), knots[:, 0].copy(), knots[:, 1:].copy())
+        if sweep is not None:
+            knots = np.ascontiguousarray(sweep.origins, dtype=np.float64)
+            args = (np.ascontiguousarray(sweep.point_times, dtype=np.float32), knots[:, 0].copy(), knots[:, 1:].copy())
         else:
             args = (range_kernels.NO_TIMES, range_kernels.NO_KNOTS, range_kernels.NO_ORIGINS)
         img, el0, column_origins = range_kernels.range_image(pts.astype(np.float32), az_res, el_res, cols,
@@ -106,9 +104,8 @@ class RangeImage:
         ground = None
         if params.ground_test:
             ground = _ground_bins(pts[np.einsum("ij,ij->i", pts, pts) > 0], params)
-        if not sweep:
-            return RangeImage(img.astype(np.float16), float(el0), az_res, el_res, ground)
-        return RangeImage(img.astype(np.float16), float(el0), az_res, el_res, ground, column_origins)
+        return RangeImage(img.astype(np.float16), float(el0), az_res, el_res, ground,
+                          None if sweep is None else column_origins)
 
     def seen_through(self, points_sensor: np.ndarray, params: VisibilityParams) -> np.ndarray:
         """(N,) bool: the scan saw past each point (sensor-frame points)."""
@@ -119,7 +116,6 @@ class RangeImage:
         times (the recent views): the test reads float32, and the conversion is then made once."""
         ground = None if self.ground is None else self.ground.astype(np.float32)
         return dataclasses.replace(self, ranges=self.ranges.astype(np.float32), ground=ground)
-
 
     def mark(self, xs, ys, zs, candidates: np.ndarray, removed: np.ndarray, T_world_sensor: np.ndarray,
              params: VisibilityParams) -> None:

@@ -57,19 +57,16 @@ class KeySet:
     """A set of distinct non-negative int64 keys (voxel keys), asked how many of some keys it holds."""
 
     def __init__(self, keys: np.ndarray):
-        self.keys = np.ascontiguousarray(keys, dtype=np.int64)
-        if len(self.keys) and self.keys.min() < 0:
+        keys = np.ascontiguousarray(keys, dtype=np.int64)
+        if len(keys) and keys.min() < 0:
             raise ValueError("KeySet holds non-negative keys only (-1 marks an empty slot)")
-        self._table = _table(self.keys)
-
-    def __len__(self) -> int:
-        return len(self.keys)
+        self._table, self._shift = _table(keys)
 
     def shared(self, keys: np.ndarray) -> tuple[int, int]:
         """(distinct keys among ``keys``, how many of those the set holds)."""
         keys = np.ascontiguousarray(keys, dtype=np.int64)
         first, _ = first_occurrences(keys)
-        return len(first), int(_count_in(self._table, keys[first]))
+        return len(first), int(_count_in(self._table, self._shift, keys[first]))
 
 
 @njit(cache=True, nogil=True)
@@ -82,18 +79,12 @@ def _table(keys):
         while table[h] >= 0 and table[h] != key:
             h = (h + np.uint64(1)) & mask
         table[h] = key
-    return table
+    return table, shift
 
 
 @njit(cache=True, nogil=True)
-def _count_in(table, keys) -> int:
-    size = table.shape[0]
-    shift = 64
-    s = size
-    while s > 1:
-        s //= 2
-        shift -= 1
-    mask = np.uint64(size - 1)
+def _count_in(table, shift, keys) -> int:
+    mask = np.uint64(table.shape[0] - 1)
     hits = 0
     for key in keys:
         h = (np.uint64(key) * _GOLDEN) >> np.uint64(shift)

@@ -54,7 +54,7 @@ def _moving_sweep(pole: bool = False):
 def test_a_sweep_image_holds_the_ranges_from_where_the_sensor_was():
     points, origin, sweep = _moving_sweep()
     p = dataclasses.replace(VisibilityParams(), window=1, ground_test=False)
-    image = RangeImage.from_points(points, p, sweep.point_times, sweep.origins)
+    image = RangeImage.from_points(points, p, sweep)
     rays = points - origin  # the ray of each return, from the sensor at its time
     r = np.linalg.norm(rays, axis=1)
     row = np.floor((np.arcsin(rays[:, 2] / r) - image.el0) / image.el_res).astype(int)
@@ -74,11 +74,11 @@ def test_a_sweep_image_holds_the_ranges_from_where_the_sensor_was():
 def test_along_the_sweep_the_pole_and_wall_stay_and_free_space_is_free():
     """Another scan's points all around the pole (static, mostly sides this sweep did not see) and
     just behind the wall: none is seen through along the sweep's own rays (the rays from the
-    frame's origin pass the pole up to 11 degrees off them; with one column lookup instead of
-    two, the pole's far flank was). Points in the free space before the wall are."""
+    frame's origin pass the pole up to 11 degrees off them; judged from the previous point's
+    origin without updating it, the pole's flanks are). Points in the free space before the wall are."""
     points, _, sweep = _moving_sweep(pole=True)
     p = dataclasses.replace(VisibilityParams(), ground_test=False)
-    rolled = RangeImage.from_points(points, p, sweep.point_times, sweep.origins)
+    rolled = RangeImage.from_points(points, p, sweep)
     ang = np.radians(np.arange(0.0, 360.0, 5.0))
     z = np.arange(-0.5, 0.6, 0.25)
     a, zz = np.meshgrid(ang, z)
@@ -109,7 +109,7 @@ def test_static_points_of_a_motion_distorted_world_are_not_seen_through(distorte
                                         f.timestamp - before.timestamp)
         points = deskew_with_poses(f.points, f.point_times, *knots)
         sweep = Sweep.of(f.point_times, *knots)
-        views = [RangeImage.from_points(points, p), RangeImage.from_points(points, p, sweep.point_times, sweep.origins)]
+        views = [RangeImage.from_points(points, p), RangeImage.from_points(points, p, sweep)]
         for lag in (2, 5):
             g, g_before = frames[k + lag], frames[k + lag - 1]
             knots_g = constant_velocity_knots(se3.relative(g_before.T_world_sensor_gt, g.T_world_sensor_gt),

@@ -373,7 +373,7 @@ class LidarMapper(FrameLog):
     def _add_view(self, points_sensor: np.ndarray, sweep: Sweep | None,
                   T_world_sensor: np.ndarray | None = None) -> None:
         if self._visibility.enabled:
-            self._views.append(RangeImage.from_points(points_sensor, self._visibility, *_sweep_args(sweep)))
+            self._views.append(RangeImage.from_points(points_sensor, self._visibility, sweep))
             if T_world_sensor is not None:
                 self._view_poses.append(T_world_sensor.copy())
 
@@ -424,8 +424,3 @@ class LidarMapper(FrameLog):
         if self._map_stale:
             self._rebuild_map()
         return self._vmap.points
-
-
-def _sweep_args(sweep: Sweep | None) -> tuple:
-    """``(point_times, origins)`` for :meth:`RangeImage.from_points` (both None: one origin)."""
-    return (None, None) if sweep is None else (sweep.point_times, sweep.origins)
