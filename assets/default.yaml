@@ -79,6 +79,7 @@ map:  # The exported voxel map (LiDAR).
     odometry_filter: true  # register and map only the scan points in space that no scan lags_s earlier saw free (after an IMU prediction only)
     lags_s: [0.2, 0.5, 1.0, 2.0]  # (> 0) s, the ages of the earlier scans odometry_filter asks
     odometry_map_delay_s: 0.5  # (>= 0) s, the odometry's local map takes each scan this late, without what the scans lags_s before and up to this after it saw through; 0: at once
+    scan_window_s: 5.0  # (>= 0) s, a keyframe's points join the map only once every scan this close to it in time (before and after) has judged them, without those one saw through; 0: at once, judged by the keyframes' views only
     azimuth_res_deg: 0.5  # (> 0) deg, range image columns
     elevation_res_deg: 1.0  # (> 0) deg, range image rows
     window: 3  # (>= 1) pixels, the minimum filter's width (odd): the nearest return of the neighbourhood

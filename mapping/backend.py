@@ -170,7 +170,8 @@ class LoopClosingBackend(KeyframeGraph):
 
     def stored_nbytes(self) -> int:
         """Bytes of what the keyframes keep: their points, descriptors and the occupied voxels."""
-        return (sum(k.points.nbytes + (k.place.nbytes if k.place is not None else 0) for k in self.keyframes)
+        return (sum(k.points.nbytes + (k.place.nbytes if k.place is not None else 0)
+                    + (k.seen_through.nbytes if k.seen_through is not None else 0) for k in self.keyframes)
                 + self.scan_db.nbytes + self._occupied.keys.nbytes)
 
     # -- loops: what is LiDAR's own (the acceptance path is KeyframeGraph._search_loops) --------

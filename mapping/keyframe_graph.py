@@ -41,6 +41,8 @@ class Keyframe:
     place: Any = None  # the subclass's place descriptor (Scan Context, ORB features)
     revisit_of: int | None = None  # LiDAR: the earlier keyframe whose place this one revisits (it keeps only
     #                                the points that add to the map and is no loop target); None: it keeps its scan
+    admitted: bool = False  # LiDAR: its points joined the map (after the scans around it judged them)
+    seen_through: np.ndarray | None = None  # LiDAR: indices of its points kept out of the map (a scan near it saw through them)
 
 
 @dataclass
@@ -187,12 +189,17 @@ class KeyframeGraph:
         T = self.graph.pose(key) if optimized else kf.T_world_kf_odom
         return se3.transform_points(T, kf.points.astype(np.float64))
 
-    def map_chunks(self, optimized: bool = True, max_points: int = 500_000):
+    def map_chunks(self, optimized: bool = True, max_points: int = 500_000, admitted: bool = False):
         """The points of :meth:`map_points` a few keyframes at a time (each chunk at most about
-        ``max_points``), so a map rebuild never holds every keyframe's points at once."""
+        ``max_points``), so a map rebuild never holds every keyframe's points at once.
+        ``admitted``: only the keyframes admitted to the map, without their points kept out of it."""
         parts, n = [], 0
         for kf in self.keyframes:
+            if admitted and not kf.admitted:
+                continue
             parts.append(self.keyframe_points_world(kf.key, optimized))
+            if admitted and kf.seen_through is not None:
+                parts[-1] = np.delete(parts[-1], kf.seen_through, axis=0)
             n += len(parts[-1])
             if n >= max_points:
                 yield np.concatenate(parts)

@@ -27,6 +27,7 @@ import dataclasses
 import numpy as np
 
 from flockmap.mapping.visibility import RangeImage, VisibilityParams, seen_through_mask
+from flockmap.registration.voxel import VoxelSet, voxel_keys
 
 
 class RecentViews:
@@ -67,6 +68,11 @@ class RecentViews:
             return np.zeros(len(points_world), dtype=bool)
         return seen_through_mask(points_world, views, self.params)
 
+    def around(self, t: float, window_s: float) -> list[tuple[np.ndarray, RangeImage]]:
+        """The views of the remembered scans within ``window_s`` of ``t`` (before and after), but the
+        scan at ``t`` itself."""
+        return [(T, image) for t_v, T, image in self._views if t_v != t and abs(t_v - t) <= window_s]
+
     def remember(self, t: float, T_world_sensor: np.ndarray, points_sensor: np.ndarray, sweep=None) -> None:
         """Keep this scan's range image (at ``T_world_sensor``) and forget those too old to be asked.
         ``sweep``: a deskewed sweep's :class:`~flockmap.registration.deskew.Sweep` (its rays'
@@ -78,11 +84,12 @@ class RecentViews:
 
 
 class DelayedScans:
-    """Scans waiting ``delay_s`` before they join the odometry's local map (FIFO)."""
+    """What waits ``delay_s`` for the scans after it (FIFO): scans before they join the odometry's
+    local map, map keyframes before they join the voxel map."""
 
     def __init__(self, delay_s: float):
         self.delay_s = float(delay_s)
-        self._pending: list[tuple[float, object, np.ndarray]] = []  # (t, PreparedScan, T_world_sensor)
+        self._pending: list[tuple[float, object, np.ndarray]] = []  # (t, a PreparedScan or a keyframe, T_world_sensor)
 
     def __len__(self) -> int:
         return len(self._pending)
@@ -98,3 +105,35 @@ class DelayedScans:
         out, self._pending = self._pending[:n], self._pending[n:]
         return out
 
+
+
+class KeyframeJudge:
+    """The points a keyframe brings to the map, judged by the scans around it (``scan_window_s``).
+
+    The final removal asks only the keyframes' views (a scan every 2.5 m or so), and a pedestrian's
+    trail beside a wall is seen through by few of them: on the 50 m world at 30% moving returns
+    (seed 4), 19% of the pedestrians' mapped voxels survived it, against 4% of the cars'. Every
+    scan is a view while it is recent (:class:`RecentViews`), so a keyframe waits until the scans
+    ``scan_window_s`` after it have been taken, and the points that one of the scans within that
+    window (before and after) saw through stay out of the map; the keyframe keeps them (the loop
+    search and the ghost count see the keyframe as it was taken). Only the points in voxels that
+    no admitted point holds yet are asked: the others cannot change the map, whose voxels keep
+    their first point (31% of a keyframe's points at 30% moving returns, 15% in a static world).
+    Measured with the final poses (seeds 2 / 4): ghosts 5.3 / 6.9% -> 3.3 / 4.2% with a 5 s
+    window (1 s: 4.0 / 5.4%; 10 s: 3.0 / 3.9%), and the static world of seed 4 loses 23 (1 s: 0)
+    of its 123,212 map voxels.
+    """
+
+    def __init__(self, params: VisibilityParams, voxel_size: float):
+        self.params = dataclasses.replace(params, ground_test=False)  # the scans' views carry no ground bins
+        self._admitted = VoxelSet(voxel_size)  # voxels (front-end frame) that an admitted point holds
+
+    def admit(self, points_world: np.ndarray, views: list[tuple[np.ndarray, RangeImage]]) -> np.ndarray:
+        """(N,) bool: the points (in the views' world frame) that no view saw through; they are admitted."""
+        keys = voxel_keys(points_world, self._admitted.voxel_size)
+        keep = np.ones(len(points_world), dtype=bool)
+        asked = np.flatnonzero(~self._admitted.contains(keys))
+        if views and len(asked):
+            keep[asked[seen_through_mask(points_world[asked], views, self.params)]] = False
+        self._admitted.add(keys[keep])
+        return keep

@@ -55,6 +55,7 @@ class VisibilityParams:
     odometry_filter: bool = True  # register and map only the scan points in space that no scan lags_s earlier saw free (after an IMU prediction only)
     lags_s: Annotated[tuple[Positive, ...], MinLen(1)] = (0.2, 0.5, 1.0, 2.0)  # s, the ages of the earlier scans odometry_filter asks
     odometry_map_delay_s: NonNegative = 0.5  # s, the odometry's local map takes each scan this late, without what the scans lags_s before and up to this after it saw through; 0: at once
+    scan_window_s: NonNegative = 5.0  # s, a keyframe's points join the map only once every scan this close to it in time (before and after) has judged them, without those one saw through; 0: at once, judged by the keyframes' views only
     azimuth_res_deg: Positive = 0.5  # deg, range image columns
     elevation_res_deg: Positive = 1.0  # deg, range image rows
     window: Count = 3  # pixels, the minimum filter's width (odd): the nearest return of the neighbourhood

@@ -122,10 +122,9 @@ def _plane(x0: float, ys: np.ndarray, zs: np.ndarray) -> np.ndarray:
     return np.column_stack([np.full(y.size, x0), y.ravel(), z.ravel()])
 
 
-def test_removal_deletes_a_trail_seen_through_and_keeps_the_wall():
-    """A wall 20 m ahead; a car stood 8 m ahead when keyframe 0 was taken and has gone when
-    keyframe 1 (0.5 m farther back) looks: its points go, the wall's and a pole's stay."""
-    p = VisibilityParams()
+def _car_scene():
+    """(wall, car, pole, the wall's part behind the car, ground, the ground's part behind the car),
+    sensor frame of keyframe 0: a wall 20 m ahead, a car's rear face 8 m ahead, a thin pole."""
     wall = _plane(20.0, np.arange(-8.0, 8.0, 0.1), np.arange(-1.5, 3.0, 0.1))
     car = _plane(8.0, np.arange(-1.0, 1.0, 0.05), np.arange(-1.2, 0.0, 0.05))  # its rear face, sensor frame
     pole = _plane(12.0, np.array([3.0, 3.02]), np.arange(-1.5, 3.0, 0.05))  # thin, beside the trail
@@ -133,6 +132,14 @@ def test_removal_deletes_a_trail_seen_through_and_keeps_the_wall():
     gx, gy = np.meshgrid(np.arange(2.0, 20.0, 0.1), np.arange(-8.0, 8.0, 0.1))
     ground = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, -1.8)])
     g_shadow = (ground[:, 0] > 8.0) & (np.abs(ground[:, 1]) < 1.2 * ground[:, 0] / 8.0)  # behind the car
+    return wall, car, pole, shadow, ground, g_shadow
+
+
+def test_removal_deletes_a_trail_seen_through_and_keeps_the_wall():
+    """A wall 20 m ahead; a car stood 8 m ahead when keyframe 0 was taken and has gone when
+    keyframe 1 (0.5 m farther back) looks: its points go, the wall's and a pole's stay."""
+    p = VisibilityParams()
+    wall, car, pole, shadow, ground, g_shadow = _car_scene()
     T0 = np.eye(4)
     T1 = se3.make_T(t=(-0.5, 0.0, 0.0))
     scan0 = np.concatenate([wall[~shadow], ground[~g_shadow], car, pole])
@@ -146,6 +153,53 @@ def test_removal_deletes_a_trail_seen_through_and_keeps_the_wall():
     assert not removed[n_static + n_car:].any()  # the pole stays
     # without the later view nothing is seen through
     assert not seen_through_mask(map_points, views[:1], p).any()
+
+
+def test_keyframe_judge_keeps_out_what_a_later_scan_saw_through_and_asks_only_new_voxels():
+    """The scene above, judged at admission: the car that the keyframe saw and the scan after it
+    saw through stays out of the map, the wall, the ground and the pole go in. A point in a voxel
+    that an admitted point holds is not asked (it cannot change the map), even where seen through."""
+    from flockmap.mapping.moving_points import KeyframeJudge
+
+    p = VisibilityParams()
+    wall, car, pole, shadow, ground, g_shadow = _car_scene()
+    T1 = se3.make_T(t=(-0.5, 0.0, 0.0))
+    keyframe = np.concatenate([wall[~shadow], ground[~g_shadow], car, pole])
+    later = (T1, RangeImage.from_points(se3.transform_points(se3.inv(T1), np.concatenate([wall, ground, pole])), p))
+    n_wall, n_car = int((~shadow).sum()) + int((~g_shadow).sum()), len(car)
+
+    judge = KeyframeJudge(p, voxel_size=0.2)
+    keep = judge.admit(keyframe, [later])
+    assert keep[:n_wall].all() and keep[n_wall + n_car:].all()  # the wall, the ground and the pole go in
+    assert (~keep[n_wall:n_wall + n_car]).mean() > 0.95  # the car stays out
+    assert judge.admit(keyframe, []).all()  # no view: nothing is seen through
+
+    first = KeyframeJudge(p, voxel_size=0.2)
+    assert first.admit(car, []).all()  # the car's voxels admitted (no later scan yet)
+    assert first.admit(car, [later]).all()  # asked again in the same voxels: not asked, kept
+
+
+@pytest.mark.parametrize("backend", [True, False], ids=["keyframes", "no-backend"])
+def test_the_scan_window_removes_ghosts_and_leaves_the_trajectory(dyn_dir, backend):
+    """``map.visibility.scan_window_s``: the map keyframes wait for the scans around them, which
+    keep the points they saw through out of the map. The map feeds nothing back to the front end,
+    so the trajectory is the same to the bit; the movers the map took (integrated) are the same,
+    and fewer of them survive (40 scans, 30% moving returns)."""
+    from flockmap.datasets.registry import open_dataset
+    from flockmap.pipeline import run_dataset
+
+    runs = {}
+    for window in (0.0, 2.0):
+        cfg = load_config(overrides={"backend": {"enabled": backend}, "odometry": {"num_threads": 1},
+                                     "map": {"visibility": {"scan_window_s": window}}})
+        runs[window] = run_dataset(open_dataset(dyn_dir, cfg.dataset), cfg, progress=False)
+    before, after = runs[0.0], runs[2.0]
+    np.testing.assert_array_equal(before.trajectory.poses, after.trajectory.poses)
+    assert before.stats.scan_window_removed == 0 and after.stats.scan_window_removed > 100, after.stats
+    g0, g1 = before.ghosts, after.ghosts
+    assert g0["integrated_voxels"] == g1["integrated_voxels"] > 100
+    assert g1["surviving_voxels"] < 0.8 * g0["surviving_voxels"], (g0, g1)
+    assert len(after.voxel_map) < len(before.voxel_map)
 
 
 def test_cli_run_on_a_dynamic_simulation_reports_ghost_fraction(dyn_dir, tmp_path):

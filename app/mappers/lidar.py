@@ -47,7 +47,7 @@ from flockmap.mapping.backend import BackendParams, LoopClosingBackend
 from flockmap.mapping.background import InOrder
 from flockmap.mapping.ground_map import GroundHeightMap
 from flockmap.mapping.keyframes import KeyframeSelector
-from flockmap.mapping.moving_points import DelayedScans, RecentViews
+from flockmap.mapping.moving_points import DelayedScans, KeyframeJudge, RecentViews
 from flockmap.mapping.visibility import RangeImage, VisibilityParams, seen_through_mask
 from flockmap.mapping.voxel_map import VoxelMap
 from flockmap.registration.deskew import Sweep, constant_velocity_knots, deskew_with_poses
@@ -76,6 +76,7 @@ class FrameStats:
     ground_updates: int = 0  # frames whose ground fixed height, roll and pitch (config ground)
     ground_rejections: int = 0  # ground measurements the NIS gate refused
     seen_through_removed: int = 0  # map points the last map build removed as seen through (moving objects)
+    scan_window_removed: int = 0  # keyframe points kept out of the map: a scan near them in time saw through them (map.visibility.scan_window_s)
     nis: list[float] = field(default_factory=list)
 
 
@@ -138,8 +139,12 @@ class LidarMapper(FrameLog):
                                            self._ground.map_radius)
         self._views: list[RangeImage] = []  # per map keyframe (backend keyframe), with visibility removal
         v = self._visibility
-        self._recent = RecentViews(v.lags_s, v, 1.5 * max(v.lags_s) + v.odometry_map_delay_s)  # recent scans' views
+        self._recent = RecentViews(v.lags_s, v, max(1.5 * max(v.lags_s) + v.odometry_map_delay_s,
+                                                    2.0 * v.scan_window_s))  # recent scans' views
         self._delayed = DelayedScans(v.odometry_map_delay_s)  # scans waiting to join the odometry's local map
+        self._judge = KeyframeJudge(v, cfg.map.voxel_size)  # map keyframes' points against the scans around them
+        self._awaiting = DelayedScans(v.scan_window_s)  # map keyframes waiting for the scans after them
+        self._keyframes_submitted = 0
         self._view_poses: list[np.ndarray] = []  # without a back end: the poses they entered the map at
         self._map_stale = False  # a loop closure moved keyframes: rebuild the voxel map before reading it
         # the map's keyframes (back end, voxel map, views) on a second thread, in order (config map.background)
@@ -186,8 +191,9 @@ class LidarMapper(FrameLog):
         # the newest increment of the error, never the whole. That holds when the filter's NIS gate
         # refused the registration too: a frozen sensor repeating its last sweep registers where
         # that sweep was taken, and putting it at the prediction would smear a stale copy ahead.
-        self._grow_local_map(scan, T_world_sensor if T_registered is None else T_registered, t_sensor)
-        self._map(scan, T_world_sensor)
+        T_local = T_world_sensor if T_registered is None else T_registered
+        self._grow_local_map(scan, T_local, t_sensor)
+        self._map(scan, T_world_sensor, T_local, t_sensor)
         return self._log(t, T_world_sensor, t_start)
 
     def _start(self, t: float, samples) -> None:
@@ -288,7 +294,8 @@ class LidarMapper(FrameLog):
         alone otherwise). The first scan goes in at once (nothing to register against otherwise)."""
         v = self._visibility
         # the recent views serve the registration's filter and the delayed insertion's tests
-        if v.enabled and (self._filters_registration() or v.odometry_map_delay_s > 0) and not scan.empty:
+        if v.enabled and (self._filters_registration() or v.odometry_map_delay_s > 0 or self._judging()) \
+                and not scan.empty:
             self._recent.remember(t, T_world_sensor, scan.points, scan.sweep)
         delayed = v.odometry_map_delay_s > 0 and self._odom.map.size() > 0
         self._odom.update_map(scan, T_world_sensor, insert=not delayed)
@@ -308,21 +315,64 @@ class LidarMapper(FrameLog):
                     scan_j = dataclasses.replace(scan_j, source_points=scan_j.source_points[~moving])
             self._odom.insert(scan_j, T_j)
 
-    def _map(self, scan, T_world_sensor: np.ndarray) -> None:
+    def _map(self, scan, T_world_sensor: np.ndarray, T_local: np.ndarray, t: float) -> None:
         """Whether the scan is a keyframe is settled here; what a keyframe does (the back end's
         loop search, the voxel map, its view) runs on the background thread, in order
-        (:mod:`flockmap.mapping.background`): nothing in it feeds the front end back."""
+        (:mod:`flockmap.mapping.background`): nothing in it feeds the front end back. With
+        ``map.visibility.scan_window_s``, a keyframe's points join the voxel map once the scans
+        that long after it are in (:class:`~flockmap.mapping.moving_points.KeyframeJudge`), judged in
+        the frame of the recent views (``T_local``, the pose its scan entered the local map at)."""
         T = np.array(T_world_sensor, dtype=np.float64)
         if self._backend is None:
             if self._map_keyframes.is_keyframe(T):
                 self._background.submit(functools.partial(self._add_map_scan, scan.points, T, scan.sweep))
+                if self._judging():
+                    self._awaiting.push(t, (scan.points, T), T_local)
         elif self._backend.is_keyframe(T, scan.source_points):
             self._background.submit(functools.partial(self._add_keyframe, len(self._poses), scan.points, T,
                                                       scan.sweep))
+            if self._judging():
+                self._awaiting.push(t, self._keyframes_submitted, T_local)
+            self._keyframes_submitted += 1
+        self._admit_due(t)
+
+    def _judging(self) -> bool:
+        """``map.visibility.scan_window_s`` applies: map keyframes wait for the scans around them."""
+        v = self._visibility
+        return v.enabled and v.scan_window_s > 0
+
+    def _admit_due(self, t_now: float) -> None:
+        """The waiting keyframes whose window has passed at ``t_now`` (all: ``inf``), to the
+        background thread with the views of the scans around them."""
+        for t_k, payload, T_local in self._awaiting.due(t_now):
+            views = self._recent.around(t_k, self._visibility.scan_window_s)
+            self._background.submit(functools.partial(self._admit, payload, T_local, views))
+
+    def _admit(self, payload, T_local: np.ndarray, views) -> None:
+        """A keyframe (its key; without a back end, its points and map pose) into the voxel map,
+        without the points that one of ``views`` saw through."""
+        if self._backend is None:
+            points_sensor, T = payload
+            keep = self._judge.admit(se3.transform_points(T_local, points_sensor), views)
+            self.stats.scan_window_removed += int(len(keep) - keep.sum())
+            self._vmap.integrate(se3.transform_points(T, points_sensor[keep]))
+            return
+        backend, key = self._backend, payload
+        kf = backend.keyframes[key]
+        keep = self._judge.admit(se3.transform_points(T_local, kf.points.astype(np.float64)), views)
+        if not keep.all():
+            kf.seen_through = np.flatnonzero(~keep).astype(np.int32)
+            self.stats.scan_window_removed += len(kf.seen_through)
+        kf.admitted = True
+        if not self._map_stale:
+            self._vmap.integrate(backend.keyframe_points_world(key)[keep])
+        backend.mark_keyframe_mapped(key)
 
     def _add_map_scan(self, points_sensor: np.ndarray, T_world_sensor: np.ndarray, sweep: Sweep | None) -> None:
-        """Without a back end: the scan into the voxel map at its pose, and its view."""
-        self._vmap.integrate(se3.transform_points(T_world_sensor, points_sensor))
+        """Without a back end: the scan's view, and the scan into the voxel map at its pose (at once,
+        or after the scans around it: :meth:`_admit`)."""
+        if not self._judging():
+            self._vmap.integrate(se3.transform_points(T_world_sensor, points_sensor))
         self._add_view(points_sensor, sweep, T_world_sensor)
 
     def _add_keyframe(self, frame_index: int, points_sensor: np.ndarray, T_world_sensor: np.ndarray,
@@ -331,9 +381,11 @@ class LidarMapper(FrameLog):
         closed = backend.add_keyframe(frame_index, T_world_sensor, points_sensor)
         key = len(backend.keyframes) - 1
         self._add_view(points_sensor, sweep)
-        if not self._map_stale:
-            self._vmap.integrate(backend.keyframe_points_world(key))
-        backend.mark_keyframe_mapped(key)
+        if not self._judging():
+            backend.keyframes[key].admitted = True
+            if not self._map_stale:
+                self._vmap.integrate(backend.keyframe_points_world(key))
+            backend.mark_keyframe_mapped(key)
         if closed and backend.map_needs_rebuild:
             # The voxel map is stale: rebuilt from the graph when next read (map_points) or at the
             # end, not now (nothing in the run reads it, and every rebuild is the whole map's
@@ -393,7 +445,7 @@ class LidarMapper(FrameLog):
     def _rebuild_map(self) -> None:
         """The voxel map from every keyframe at the graph's current poses, without what was seen through."""
         self._vmap = VoxelMap(self.config.map.voxel_size)
-        for chunk in self._backend.map_chunks():  # a few keyframes at a time: the peak stays the map's
+        for chunk in self._backend.map_chunks(admitted=True):  # a few keyframes at a time: the peak stays the map's
             self._vmap.integrate(chunk)
         self._remove_seen_through()
         self._backend.mark_map_rebuilt()
@@ -402,6 +454,7 @@ class LidarMapper(FrameLog):
     # --------------------------------------------------------------------------------- the end
     def _close(self, traj: Trajectory) -> RunResult:
         t_start = time.perf_counter()
+        self._admit_due(np.inf)  # the last keyframes, judged by the scans there are after them
         self._background.close()  # the keyframes still queued (their time counts as the run's)
         self._busy += time.perf_counter() - t_start
         odometry = None
