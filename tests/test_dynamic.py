@@ -210,7 +210,7 @@ def test_cli_run_on_a_dynamic_simulation_reports_ghost_fraction(dyn_dir, tmp_pat
     assert m["integrated_voxels"] > 100
     assert 0.0 <= m["ghost_fraction"] < 1.0  # some trails were seen through in 4 s
     assert m["surviving_voxels"] == round(m["ghost_fraction"] * m["integrated_voxels"])
-    assert m["seen_through_removed"] > 0
+    assert m["seen_through_removed"] > 0 and m["scan_window_removed"] > 0
     odo = report["odometry"]
     assert odo["moving_points_dropped"] > 100 and odo["moving_points_unmapped"] > 100, odo
 

@@ -93,7 +93,8 @@ def write_lidar_run(out_dir: str | Path, result: RunResult, cfg: FlockmapConfig,
     report = _run_report(out_dir, result, cfg, dataset_name, cfg.map.voxel_size)
     map_path = result.voxel_map.write_ply(out_dir / "map.ply")
     report["map"] = {"points": len(result.voxel_map), "path": str(map_path),
-                     "seen_through_removed": result.stats.seen_through_removed}
+                     "seen_through_removed": result.stats.seen_through_removed,
+                     "scan_window_removed": result.stats.scan_window_removed}
     if result.ghosts is not None:  # the data labels its moving objects (flockmap.evaluation.ghosts)
         report["map"].update(result.ghosts)
     report["odometry"] = {
