@@ -27,7 +27,8 @@ import dataclasses
 import numpy as np
 
 from flockmap.mapping.visibility import RangeImage, VisibilityParams, seen_through_mask
-from flockmap.registration.voxel import VoxelSet, voxel_keys
+from flockmap.registration.int_hash import KeySet
+from flockmap.registration.voxel import voxel_keys
 
 
 class RecentViews:
@@ -118,19 +119,22 @@ class KeyframeJudge:
     window (before and after) saw through stay out of the map; the keyframe keeps them (the loop
     search and the ghost count see the keyframe as it was taken). Only the points in voxels that
     no admitted point holds yet are asked: the others cannot change the map, whose voxels keep
-    their first point (31% of a keyframe's points at 30% moving returns, 15% in a static world).
-    Measured with the final poses (seeds 2 / 4): ghosts 5.3 / 6.9% -> 3.3 / 4.2% with a 5 s
-    window (1 s: 4.0 / 5.4%; 10 s: 3.0 / 3.9%), and the static world of seed 4 loses 23 (1 s: 0)
-    of its 123,212 map voxels.
+    their first point (31% of a keyframe's points at 30% moving returns, 22% on the static 150 m
+    world). With the defaults (seeds 0-4 at 30%): ghosts 4.7 / 4.6 / 5.3 / 4.9 / 6.9% ->
+    2.9 / 3.2 / 3.3 / 3.2 / 4.3%; a 2 s window gives 3.6 / 5.0% on seeds 2 / 4, 10 s 3.1 / 4.0%.
+    A static world loses under 0.03% of its map voxels. The cost grows with the window: each
+    asked point faces about ten views a second of it (a keyframe of the 150 m world: 3.2k points,
+    99 views, 24 ms of one core).
     """
 
     def __init__(self, params: VisibilityParams, voxel_size: float):
         self.params = dataclasses.replace(params, ground_test=False)  # the scans' views carry no ground bins
-        self._admitted = VoxelSet(voxel_size)  # voxels (front-end frame) that an admitted point holds
+        self.voxel_size = float(voxel_size)
+        self._admitted = KeySet()  # voxels (front-end frame) that an admitted point holds
 
     def admit(self, points_world: np.ndarray, views: list[tuple[np.ndarray, RangeImage]]) -> np.ndarray:
         """(N,) bool: the points (in the views' world frame) that no view saw through; they are admitted."""
-        keys = voxel_keys(points_world, self._admitted.voxel_size)
+        keys = voxel_keys(points_world, self.voxel_size)
         keep = np.ones(len(points_world), dtype=bool)
         asked = np.flatnonzero(~self._admitted.contains(keys))
         if views and len(asked):

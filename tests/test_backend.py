@@ -218,3 +218,22 @@ def test_keyset_counts_shared_distinct_keys_as_numpy_does():
     assert KeySet(np.zeros(0, dtype=np.int64)).shared(np.arange(4)) == (4, 0)
     with pytest.raises(ValueError, match="non-negative"):
         KeySet(np.array([-1]))
+
+
+def test_keyset_grows_by_insertion_and_answers_membership_as_numpy_does():
+    """Keys added batch by batch (repeats, keys already held, the table doubling past half full)
+    give the membership and the size of the union that numpy's set operations give."""
+    from flockmap.registration.int_hash import KeySet
+
+    rng = np.random.default_rng(13)
+    s, held = KeySet(), np.zeros(0, dtype=np.int64)
+    for n in (0, 1, 3, 50, 1000, 20000, 7):
+        batch = np.concatenate([rng.integers(0, 2**40, n), held[: n // 2], rng.integers(0, 4, 3)])
+        s.add(batch)
+        held = np.union1d(held, batch)
+        probe = np.concatenate([rng.integers(0, 2**40, 500), held[::7]])
+        np.testing.assert_array_equal(s.contains(probe), np.isin(probe, held))
+        assert len(s) == len(held)
+    assert not KeySet().contains(np.arange(3)).any()
+    with pytest.raises(ValueError, match="non-negative"):
+        s.add(np.array([5, -2]))
