@@ -70,7 +70,7 @@ class KeySet:
         """(distinct keys among ``keys``, how many of those the set holds)."""
         keys = np.ascontiguousarray(keys, dtype=np.int64)
         first, _ = first_occurrences(keys)
-        return len(first), int(_count_in(self._table, self._shift, keys[first]))
+        return len(first), int(np.count_nonzero(self.contains(keys[first])))
 
     def contains(self, keys: np.ndarray) -> np.ndarray:
         """(N,) bool: each key is in the set."""
@@ -145,15 +145,3 @@ def _table(keys):
     return table, shift
 
 
-@njit(cache=True, nogil=True)
-def _count_in(table, shift, keys) -> int:
-    mask = np.uint64(table.shape[0] - 1)
-    hits = 0
-    for key in keys:
-        h = (np.uint64(key) * _GOLDEN) >> np.uint64(shift)
-        while table[h] >= 0:
-            if table[h] == key:
-                hits += 1
-                break
-            h = (h + np.uint64(1)) & mask
-    return hits
