@@ -57,11 +57,13 @@ class KeySet:
     """A set of distinct non-negative int64 keys (voxel keys): membership, shared counts and
     insertion. The table doubles when it would be more than half full, so a set that grows by a
     keyframe at a time is rebuilt a logarithmic number of times (a sorted array, ``VoxelSet``,
-    copies itself at every insertion: 5.7 ms to add a keyframe's 15k keys to 300k, 0.3 ms here)."""
+    copies itself at every insertion: adding 15k random keys to 300k took 4.3 ms there and 0.46 ms
+    here, asking for them 3.5 and 0.30 ms, in one process)."""
 
     def __init__(self, keys: np.ndarray | None = None):
-        self._table, self._shift = _table(_checked(np.zeros(0, dtype=np.int64) if keys is None else keys))
-        self._n = int(np.count_nonzero(self._table >= 0))
+        self._table, self._shift, self._n = np.full(2, -1, dtype=np.int64), 63, 0  # _size(0)
+        if keys is not None:
+            self.add(keys)
 
     def __len__(self) -> int:
         return self._n
@@ -130,18 +132,3 @@ def _member(table, shift, keys, out) -> None:
                 break
             h = (h + np.uint64(1)) & mask
         out[i] = found
-
-
-@njit(cache=True, nogil=True)
-def _table(keys):
-    size, shift = _size(keys.shape[0])
-    table = np.full(size, -1, dtype=np.int64)
-    mask = np.uint64(size - 1)
-    for key in keys:
-        h = (np.uint64(key) * _GOLDEN) >> np.uint64(shift)
-        while table[h] >= 0 and table[h] != key:
-            h = (h + np.uint64(1)) & mask
-        table[h] = key
-    return table, shift
-
-

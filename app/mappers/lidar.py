@@ -357,15 +357,21 @@ class LidarMapper(FrameLog):
             self.stats.scan_window_removed += int(len(keep) - keep.sum())
             self._vmap.integrate(se3.transform_points(T, points_sensor[keep]))
             return
-        backend, key = self._backend, payload
-        kf = backend.keyframes[key]
+        kf = self._backend.keyframes[payload]
         keep = self._judge.admit(se3.transform_points(T_local, kf.points.astype(np.float64)), views)
         if not keep.all():
             kf.seen_through = np.flatnonzero(~keep).astype(np.int32)
             self.stats.scan_window_removed += len(kf.seen_through)
-        kf.admitted = True
+        self._map_keyframe(payload, keep)
+
+    def _map_keyframe(self, key: int, keep: np.ndarray | None = None) -> None:
+        """Back-end keyframe ``key`` (its points where ``keep``; None: all) into the voxel map at its
+        graph pose, unless the map is stale (then the rebuild takes it)."""
+        backend = self._backend
+        backend.keyframes[key].admitted = True
         if not self._map_stale:
-            self._vmap.integrate(backend.keyframe_points_world(key)[keep])
+            points = backend.keyframe_points_world(key)
+            self._vmap.integrate(points if keep is None else points[keep])
         backend.mark_keyframe_mapped(key)
 
     def _add_map_scan(self, points_sensor: np.ndarray, T_world_sensor: np.ndarray, sweep: Sweep | None) -> None:
@@ -382,10 +388,7 @@ class LidarMapper(FrameLog):
         key = len(backend.keyframes) - 1
         self._add_view(points_sensor, sweep)
         if not self._judging():
-            backend.keyframes[key].admitted = True
-            if not self._map_stale:
-                self._vmap.integrate(backend.keyframe_points_world(key))
-            backend.mark_keyframe_mapped(key)
+            self._map_keyframe(key)
         if closed and backend.map_needs_rebuild:
             # The voxel map is stale: rebuilt from the graph when next read (map_points) or at the
             # end, not now (nothing in the run reads it, and every rebuild is the whole map's
