@@ -27,6 +27,7 @@ import dataclasses
 import numpy as np
 
 from flockmap.mapping.visibility import RangeImage, VisibilityParams, seen_through_mask
+from flockmap.registration.deskew import Sweep
 from flockmap.registration.int_hash import KeySet
 from flockmap.registration.voxel import voxel_keys
 
@@ -40,7 +41,8 @@ class RecentViews:
         self.lags_s = tuple(sorted(float(s) for s in lags_s))
         self.horizon_s = 1.5 * self.lags_s[-1] if horizon_s is None else float(horizon_s)
         self.params = dataclasses.replace(params, ground_test=False)  # measured: the bins add 0.1% recall
-        self._views: list[tuple[float, np.ndarray, RangeImage]] = []  # (t, T_world_sensor, image), oldest first
+        # [t, T_world_sensor, image or None, (points, sweep) until the image is made], oldest first
+        self._views: list[list] = []
 
     def __len__(self) -> int:
         return len(self._views)
@@ -58,7 +60,7 @@ class RecentViews:
                 i = int(ok[np.argmin(np.abs(dt[ok] - off))])
                 if i not in chosen:
                     chosen.append(i)
-        return [(self._views[i][1], self._views[i][2]) for i in chosen]
+        return [(self._views[i][1], self._image(i)) for i in chosen]
 
     def moving(self, points_world: np.ndarray, t: float, offsets_s=None) -> np.ndarray:
         """(N,) bool: the world points (taken at ``t``) that a scan at one of the offsets saw through
@@ -72,16 +74,31 @@ class RecentViews:
     def around(self, t: float, window_s: float) -> list[tuple[np.ndarray, RangeImage]]:
         """The views of the remembered scans within ``window_s`` of ``t`` (before and after), but the
         scan at ``t`` itself."""
-        return [(T, image) for t_v, T, image in self._views if t_v != t and abs(t_v - t) <= window_s]
+        return [(v[1], self._image(i)) for i, v in enumerate(self._views) if v[0] != t and abs(v[0] - t) <= window_s]
 
     def remember(self, t: float, T_world_sensor: np.ndarray, points_sensor: np.ndarray, sweep=None) -> None:
-        """Keep this scan's range image (at ``T_world_sensor``) and forget those too old to be asked.
+        """Keep this scan (at ``T_world_sensor``) as a view and forget those too old to be asked.
         ``sweep``: a deskewed sweep's :class:`~flockmap.registration.deskew.Sweep` (its rays'
-        origins), or None."""
-        self._views.append((float(t), np.array(T_world_sensor, dtype=np.float64),
-                            RangeImage.from_points(points_sensor, self.params, sweep).widened()))
+        origins), or None. The range image is made when a test first asks the view: a static
+        scene's scans are mostly never asked (:class:`MoverGate`). Until then the view keeps the
+        points in float32, which is what the image is made from."""
+        if sweep is not None:  # the image reads the times in float32 too
+            sweep = Sweep(np.asarray(sweep.point_times, dtype=np.float32), sweep.origins)
+        self._views.append([float(t), np.array(T_world_sensor, dtype=np.float64), None,
+                            (np.asarray(points_sensor, dtype=np.float32), sweep)])
         while len(self._views) > 1 and self._views[0][0] < t - self.horizon_s:
             self._views.pop(0)
+
+    def _image(self, i: int) -> RangeImage:
+        view = self._views[i]
+        if view[2] is None:
+            points, sweep = view[3]
+            view[2], view[3] = RangeImage.from_points(points, self.params, sweep).widened(), None
+        return view[2]
+
+    def images_made(self) -> int:
+        """How many of the remembered views have their range image (for tests and diagnostics)."""
+        return sum(v[2] is not None for v in self._views)
 
 
 class DelayedScans:
@@ -141,3 +158,44 @@ class KeyframeJudge:
             keep[asked[seen_through_mask(points_world[asked], views, self.params)]] = False
         self._admitted.add(keys[keep])
         return keep
+
+
+class MoverGate:
+    """Whether the scene has moving objects now: the per-scan moving-point tests (the odometry's
+    filter, the delayed local map, the keyframes' scan window and views) run only then.
+
+    Every ``probe_s`` seconds, the scan's registered points (at its registered pose) are tested
+    against the scan ``probe_s`` before it; when at least ``threshold`` of them lie where that scan
+    saw through, movers are about, and the gate stays open ``hold_s`` past that probe. A static
+    scene thus pays one range image and one test of the registered points per probe, not the
+    images of every scan and the tests of every scan and keyframe (the motion-distorted 100 m
+    world: 12.4 against 21.9 ms a scan). Measured (the 0.5 s view, fraction of a scan's registered
+    points flagged): static worlds p99 0.3%, max 1.0%; 30% moving returns min 1.2%, median 4.3%;
+    2% (six movers in the 50 m world) above 0.5% in 39% of the scans. The gate is open from the
+    start until the first probe (a scan with one ``probe_s / 2`` older). A view asked later (the
+    gate opened) has its image made then, so the scans and keyframes still waiting are judged as
+    if it had been open all along.
+    """
+
+    def __init__(self, probe_s: float, threshold: float, hold_s: float):
+        self.probe_s, self.threshold, self.hold_s = float(probe_s), float(threshold), float(hold_s)
+        self._open_until = np.inf  # until the first probe
+        self._last_probe = -np.inf
+        self.probes = 0
+        self.positive = 0
+
+    def probe_due(self, t: float) -> bool:
+        return t - self._last_probe >= self.probe_s - 1e-9
+
+    def observe(self, t: float, flagged_fraction: float) -> None:
+        """One probe at ``t``: the fraction of the scan's points a ``probe_s`` older scan saw through."""
+        self._last_probe = t
+        self.probes += 1
+        if flagged_fraction >= self.threshold:
+            self.positive += 1
+            self._open_until = t + self.hold_s
+        elif self.probes == 1:
+            self._open_until = t  # open from the start until the first probe has seen nothing
+
+    def open(self, t: float) -> bool:
+        return t <= self._open_until

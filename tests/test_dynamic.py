@@ -202,6 +202,40 @@ def test_the_scan_window_removes_ghosts_and_leaves_the_trajectory(dyn_dir, backe
     assert len(after.voxel_map) < len(before.voxel_map)
 
 
+@pytest.fixture(scope="module")
+def static_dir(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("static") / "sim"
+    simulate(load_config(overrides={"simulator": {"seed": SEED}}).simulator, out, max_frames=FRAMES, progress=False)
+    return out
+
+
+def test_the_mover_gate_closes_in_a_static_scene_and_stays_open_among_movers(dyn_dir, static_dir):
+    """``map.visibility.movers_gate``: the probe (the registered points against the scan 0.5 s
+    older) finds nothing in the static world, so after the first probe no scan or keyframe is
+    tested and no keyframe view is made; the trajectory is the ungated run's within a millimetre.
+    Among movers (30% of the returns) it opens at the first probe and stays open: the run is the
+    ungated one to the bit."""
+    from flockmap.datasets.registry import open_dataset
+    from flockmap.pipeline import run_dataset
+
+    def run(data, gate):
+        cfg = load_config(overrides={"odometry": {"num_threads": 1}, "map": {"visibility": {"movers_gate": gate}}})
+        return run_dataset(open_dataset(data, cfg.dataset), cfg, progress=False)
+
+    gated, always = run(static_dir, True), run(static_dir, False)
+    assert gated.stats.movers_frames <= 4 and always.stats.movers_frames == FRAMES, gated.stats
+    assert gated.stats.scan_window_removed == 0 and always.stats.scan_window_removed > 0, always.stats
+    trans = [se3.pose_error(a, b)[0] for a, b in zip(gated.trajectory.poses, always.trajectory.poses)]
+    assert max(trans) < 1e-3, max(trans)
+    # the same map, within the few points the tests take from a static world either way
+    assert abs(len(gated.voxel_map) - len(always.voxel_map)) <= 0.001 * len(always.voxel_map)
+
+    gated, always = run(dyn_dir, True), run(dyn_dir, False)
+    assert gated.stats.movers_frames == FRAMES
+    np.testing.assert_array_equal(gated.trajectory.poses, always.trajectory.poses)
+    assert gated.ghosts == always.ghosts and len(gated.voxel_map) == len(always.voxel_map)
+
+
 def test_cli_run_on_a_dynamic_simulation_reports_ghost_fraction(dyn_dir, tmp_path):
     out = tmp_path / "run"
     assert main(["run", str(dyn_dir), "--out", str(out), "--no-progress", "--no-snapshot"]) == 0
@@ -211,6 +245,7 @@ def test_cli_run_on_a_dynamic_simulation_reports_ghost_fraction(dyn_dir, tmp_pat
     assert 0.0 <= m["ghost_fraction"] < 1.0  # some trails were seen through in 4 s
     assert m["surviving_voxels"] == round(m["ghost_fraction"] * m["integrated_voxels"])
     assert m["seen_through_removed"] > 0 and m["scan_window_removed"] > 0
+    assert m["movers_frames"] == FRAMES  # the mover gate was open throughout
     odo = report["odometry"]
     assert odo["moving_points_dropped"] > 100 and odo["moving_points_unmapped"] > 100, odo
 

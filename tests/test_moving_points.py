@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from flockmap.config import load_config
 from flockmap.geometry import se3
 from flockmap.mappers.lidar import LidarMapper
-from flockmap.mapping.moving_points import DelayedScans, RecentViews
-from flockmap.mapping.visibility import VisibilityParams
+from flockmap.mapping.moving_points import DelayedScans, MoverGate, RecentViews
+from flockmap.mapping.visibility import RangeImage, VisibilityParams
 
 
 def _plane(x0: float, ys: np.ndarray, zs: np.ndarray) -> np.ndarray:
@@ -35,6 +37,41 @@ def test_recent_views_pick_the_scan_nearest_each_offset_on_its_side():
     assert len(views.views_around(2.0, [-0.2, -0.22])) == 1
     with pytest.raises(ValueError, match="lags_s"):
         RecentViews((), VisibilityParams())
+
+
+def test_recent_views_make_a_range_image_only_when_a_test_asks_for_it():
+    """The views keep their scans' points until asked; the image made then is the one made at once."""
+    rng = np.random.default_rng(1)
+    p = VisibilityParams()
+    views = RecentViews((0.5,), p, horizon_s=2.0)
+    scans = [_scan(rng) for _ in range(10)]
+    for k, scan in enumerate(scans):
+        views.remember(0.1 * k, np.eye(4), scan)
+    assert views.images_made() == 0
+    (_, image), = views.views_around(0.9, [-0.5])  # the scan at 0.4 s
+    assert views.images_made() == 1
+    eager = RangeImage.from_points(scans[4], dataclasses.replace(p, ground_test=False)).widened()
+    np.testing.assert_array_equal(image.ranges, eager.ranges)
+    assert image.el0 == eager.el0
+    assert views.views_around(0.9, [-0.5])[0][1] is image  # made once
+    assert len(views.around(0.5, 0.25)) == 4 and views.images_made() == 4  # 0.3, 0.4 (made), 0.6, 0.7 s
+
+
+def test_the_mover_gate_is_open_until_a_first_probe_sees_nothing_and_holds_after_one_that_does():
+    gate = MoverGate(probe_s=0.5, threshold=0.005, hold_s=10.0)
+    assert gate.open(0.0) and gate.probe_due(0.0)
+    gate.observe(0.3, 0.001)  # the first probe: static
+    assert gate.open(0.3) and not gate.open(0.31)
+    assert not gate.probe_due(0.7) and gate.probe_due(0.8)
+    gate.observe(0.8, 0.0049)  # below the threshold: stays closed
+    assert not gate.open(0.9)
+    gate.observe(1.3, 0.005)  # movers: open for hold_s
+    assert gate.open(1.4) and gate.open(11.3) and not gate.open(11.31)
+    gate.observe(1.8, 0.0)  # a later quiet probe does not close it early
+    assert gate.open(11.0)
+    gate.observe(5.0, 0.02)
+    assert gate.open(14.9) and not gate.open(15.1)
+    assert (gate.probes, gate.positive) == (5, 2)
 
 
 def test_delayed_scans_come_due_oldest_first_after_the_delay():

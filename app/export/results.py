@@ -94,7 +94,8 @@ def write_lidar_run(out_dir: str | Path, result: RunResult, cfg: FlockmapConfig,
     map_path = result.voxel_map.write_ply(out_dir / "map.ply")
     report["map"] = {"points": len(result.voxel_map), "path": str(map_path),
                      "seen_through_removed": result.stats.seen_through_removed,
-                     "scan_window_removed": result.stats.scan_window_removed}
+                     "scan_window_removed": result.stats.scan_window_removed,
+                     "movers_frames": result.stats.movers_frames}
     if result.ghosts is not None:  # the data labels its moving objects (flockmap.evaluation.ghosts)
         report["map"].update(result.ghosts)
     report["odometry"] = {

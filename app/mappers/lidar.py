@@ -47,7 +47,7 @@ from flockmap.mapping.backend import BackendParams, LoopClosingBackend
 from flockmap.mapping.background import InOrder
 from flockmap.mapping.ground_map import GroundHeightMap
 from flockmap.mapping.keyframes import KeyframeSelector
-from flockmap.mapping.moving_points import DelayedScans, KeyframeJudge, RecentViews
+from flockmap.mapping.moving_points import DelayedScans, KeyframeJudge, MoverGate, RecentViews
 from flockmap.mapping.visibility import RangeImage, VisibilityParams, seen_through_mask
 from flockmap.mapping.voxel_map import VoxelMap
 from flockmap.registration.deskew import Sweep, constant_velocity_knots, deskew_with_poses
@@ -77,6 +77,7 @@ class FrameStats:
     ground_rejections: int = 0  # ground measurements the NIS gate refused
     seen_through_removed: int = 0  # map points the last map build removed as seen through (moving objects)
     scan_window_removed: int = 0  # keyframe points kept out of the map: a scan near them in time saw through them (map.visibility.scan_window_s)
+    movers_frames: int = 0  # frames the moving-point tests ran for (map.visibility.movers_gate open, or no gate)
     nis: list[float] = field(default_factory=list)
 
 
@@ -137,13 +138,14 @@ class LidarMapper(FrameLog):
         self._ground = params_from(GroundParams, cfg.ground)
         self._ground_map = GroundHeightMap(self._ground.cell_size, self._ground.max_observations,
                                            self._ground.map_radius)
-        self._views: list[RangeImage] = []  # per map keyframe (backend keyframe), with visibility removal
+        self._views: list[RangeImage | None] = []  # per map keyframe (backend keyframe), with visibility removal
         v = self._visibility
         self._recent = RecentViews(v.lags_s, v, max(1.5 * max(v.lags_s) + v.odometry_map_delay_s,
                                                     2.0 * v.scan_window_s))  # recent scans' views
         self._delayed = DelayedScans(v.odometry_map_delay_s)  # scans waiting to join the odometry's local map
         self._judge = KeyframeJudge(v, cfg.map.voxel_size)  # map keyframes' points against the scans around them
         self._awaiting = DelayedScans(v.scan_window_s)  # map keyframes waiting for the scans after them
+        self._gate = MoverGate(v.movers_probe_s, v.movers_threshold, v.movers_hold_s)  # are movers about?
         self._keyframes_submitted = 0
         self._view_poses: list[np.ndarray] = []  # without a back end: the poses they entered the map at
         self._map_stale = False  # a loop closure moved keyframes: rebuild the voxel map before reading it
@@ -175,7 +177,7 @@ class LidarMapper(FrameLog):
         sweep = None
         if point_times is not None:
             pts, sweep = self._deskew(pts, point_times, t_sensor, samples)
-        scan = self._odom.prepare(pts, sweep)
+        scan = prepared = self._odom.prepare(pts, sweep)
         self.stats.empty_scans += int(scan.empty)
         T_registered = None
         if self._ekf is None:
@@ -192,6 +194,7 @@ class LidarMapper(FrameLog):
         # refused the registration too: a frozen sensor repeating its last sweep registers where
         # that sweep was taken, and putting it at the prediction would smear a stale copy ahead.
         T_local = T_world_sensor if T_registered is None else T_registered
+        self._probe_movers(prepared, T_local, t_sensor)
         self._grow_local_map(scan, T_local, t_sensor)
         self._map(scan, T_world_sensor, T_local, t_sensor)
         return self._log(t, T_world_sensor, t_start)
@@ -274,12 +277,30 @@ class LidarMapper(FrameLog):
         the hundred (LiDAR-only, motion-distorted 100 m world: the ATE went from 0.13 to 8.3 m
         after a degenerate registration); the delayed insertion, at the registered pose, still
         runs."""
-        if not self._filters_registration() or pred.constant_velocity or scan.empty:
+        if not self._filters_registration() or pred.constant_velocity or scan.empty or not self._movers(t):
             return scan
         T_world_sensor_guess = pred.T_world_imu @ self._T_imu_sensor
         moving = self._recent.moving(se3.transform_points(T_world_sensor_guess, scan.source_points), t)
         self.stats.moving_points_dropped += int(moving.sum())
         return dataclasses.replace(scan, source_points=scan.source_points[~moving])
+
+    def _movers(self, t: float) -> bool:
+        """The moving-point tests run at ``t``: movers were seen lately (``map.visibility.movers_gate``)."""
+        return not self._visibility.movers_gate or self._gate.open(t)
+
+    def _probe_movers(self, scan, T_world_sensor: np.ndarray, t: float) -> None:
+        """``map.visibility.movers_gate``: every ``movers_probe_s`` the scan's registered points (all
+        of them, before the moving-point filter, at the registered pose) against the scan that much
+        older (:class:`~flockmap.mapping.moving_points.MoverGate`)."""
+        v = self._visibility
+        if not v.enabled:
+            return
+        if v.movers_gate and not scan.empty and self._gate.probe_due(t):
+            earlier = self._recent.views_around(t, [-v.movers_probe_s])
+            if earlier:
+                points = se3.transform_points(T_world_sensor, scan.source_points)
+                self._gate.observe(t, float(seen_through_mask(points, earlier, self._recent.params).mean()))
+        self.stats.movers_frames += int(self._movers(t))
 
     def _filters_registration(self) -> bool:
         """``map.visibility.odometry_filter`` applies: with an IMU (see :meth:`_without_moving`)."""
@@ -294,8 +315,8 @@ class LidarMapper(FrameLog):
         alone otherwise). The first scan goes in at once (nothing to register against otherwise)."""
         v = self._visibility
         # the recent views serve the registration's filter and the delayed insertion's tests
-        if v.enabled and (self._filters_registration() or v.odometry_map_delay_s > 0 or self._judging()) \
-                and not scan.empty:
+        if v.enabled and (self._filters_registration() or v.odometry_map_delay_s > 0 or self._judging()
+                          or v.movers_gate) and not scan.empty:
             self._recent.remember(t, T_world_sensor, scan.points, scan.sweep)
         delayed = v.odometry_map_delay_s > 0 and self._odom.map.size() > 0
         self._odom.update_map(scan, T_world_sensor, insert=not delayed)
@@ -308,7 +329,7 @@ class LidarMapper(FrameLog):
         # from 0.022 to 0.142 m (seed 0)
         offsets = [-s for s in v.lags_s] + sorted({s for s in v.lags_s if s < delay} | {delay})
         for t_j, scan_j, T_j in self._delayed.due(t):
-            if v.enabled and not scan_j.empty:
+            if v.enabled and not scan_j.empty and self._movers(t):
                 moving = self._recent.moving(se3.transform_points(T_j, scan_j.source_points), t_j, offsets)
                 if moving.any():  # the points kept get their covariances anew, from the kept ones
                     self.stats.moving_points_unmapped += int(moving.sum())
@@ -323,14 +344,15 @@ class LidarMapper(FrameLog):
         that long after it are in (:class:`~flockmap.mapping.moving_points.KeyframeJudge`), judged in
         the frame of the recent views (``T_local``, the pose its scan entered the local map at)."""
         T = np.array(T_world_sensor, dtype=np.float64)
+        view = self._movers(t)  # a keyframe's view only while movers are about (map.visibility.movers_gate)
         if self._backend is None:
             if self._map_keyframes.is_keyframe(T):
-                self._background.submit(functools.partial(self._add_map_scan, scan.points, T, scan.sweep))
+                self._background.submit(functools.partial(self._add_map_scan, scan.points, T, scan.sweep, view))
                 if self._judging():
                     self._awaiting.push(t, (scan.points, T), T_local)
         elif self._backend.is_keyframe(T, scan.source_points):
             self._background.submit(functools.partial(self._add_keyframe, len(self._poses), scan.points, T,
-                                                      scan.sweep))
+                                                      scan.sweep, view))
             if self._judging():
                 self._awaiting.push(t, self._keyframes_submitted, T_local)
             self._keyframes_submitted += 1
@@ -344,8 +366,10 @@ class LidarMapper(FrameLog):
     def _admit_due(self, t_now: float) -> None:
         """The waiting keyframes whose window has passed at ``t_now`` (all: ``inf``), to the
         background thread with the views of the scans around them."""
+        t_gate = t_now if np.isfinite(t_now) else self._sensor_stamps[-1]
         for t_k, payload, T_local in self._awaiting.due(t_now):
-            views = self._recent.around(t_k, self._visibility.scan_window_s)
+            # no movers seen lately: nothing to judge (the gate stays open movers_hold_s, longer than the window)
+            views = self._recent.around(t_k, self._visibility.scan_window_s) if self._movers(t_gate) else []
             self._background.submit(functools.partial(self._admit, payload, T_local, views))
 
     def _admit(self, payload, T_local: np.ndarray, views) -> None:
@@ -374,19 +398,20 @@ class LidarMapper(FrameLog):
             self._vmap.integrate(points if keep is None else points[keep])
         backend.mark_keyframe_mapped(key)
 
-    def _add_map_scan(self, points_sensor: np.ndarray, T_world_sensor: np.ndarray, sweep: Sweep | None) -> None:
-        """Without a back end: the scan's view, and the scan into the voxel map at its pose (at once,
-        or after the scans around it: :meth:`_admit`)."""
+    def _add_map_scan(self, points_sensor: np.ndarray, T_world_sensor: np.ndarray, sweep: Sweep | None,
+                      view: bool) -> None:
+        """Without a back end: the scan's view (``view``), and the scan into the voxel map at its pose
+        (at once, or after the scans around it: :meth:`_admit`)."""
         if not self._judging():
             self._vmap.integrate(se3.transform_points(T_world_sensor, points_sensor))
-        self._add_view(points_sensor, sweep, T_world_sensor)
+        self._add_view(points_sensor, sweep, view, T_world_sensor)
 
     def _add_keyframe(self, frame_index: int, points_sensor: np.ndarray, T_world_sensor: np.ndarray,
-                      sweep: Sweep | None) -> None:
+                      sweep: Sweep | None, view: bool) -> None:
         backend = self._backend
         closed = backend.add_keyframe(frame_index, T_world_sensor, points_sensor)
         key = len(backend.keyframes) - 1
-        self._add_view(points_sensor, sweep)
+        self._add_view(points_sensor, sweep, view)
         if not self._judging():
             self._map_keyframe(key)
         if closed and backend.map_needs_rebuild:
@@ -425,23 +450,24 @@ class LidarMapper(FrameLog):
         knot_times, T_now_knot = constant_velocity_knots(se3.relative(self._poses[-2], self._poses[-1]), dt)
         return deskew_with_poses(pts, s, knot_times, T_now_knot), Sweep.of(s, knot_times, T_now_knot)
 
-    def _add_view(self, points_sensor: np.ndarray, sweep: Sweep | None,
+    def _add_view(self, points_sensor: np.ndarray, sweep: Sweep | None, view: bool,
                   T_world_sensor: np.ndarray | None = None) -> None:
+        """The map keyframe's view for the final seen-through removal (None: made while no movers were about)."""
         if self._visibility.enabled:
-            self._views.append(RangeImage.from_points(points_sensor, self._visibility, sweep))
+            self._views.append(RangeImage.from_points(points_sensor, self._visibility, sweep) if view else None)
             if T_world_sensor is not None:
                 self._view_poses.append(T_world_sensor.copy())
 
     def _remove_seen_through(self) -> None:
         """Drop the map points some keyframe's scan saw through (:mod:`flockmap.mapping.visibility`)."""
-        if not self._visibility.enabled or not self._views:
+        if not self._visibility.enabled or not any(v is not None for v in self._views):
             return
         if self._backend is not None:
             poses = [self._backend.graph.pose(k.key) for k in self._backend.keyframes]
         else:
             poses = self._view_poses
-        removed = seen_through_mask(self._vmap.points, list(zip(poses, self._views)), self._visibility,
-                                     num_threads=self._odom.threads)
+        views = [(T, view) for T, view in zip(poses, self._views) if view is not None]
+        removed = seen_through_mask(self._vmap.points, views, self._visibility, num_threads=self._odom.threads)
         self.stats.seen_through_removed = int(removed.sum())
         self._vmap = self._vmap.subset(~removed)
 
