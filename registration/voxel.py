@@ -109,8 +109,25 @@ def _voxel_centroids(points, voxel):
         if not (hi[d] - lo[d]) / voxel < (1 << 21) - 2:  # also false for inf and nan
             return np.empty((0, 3)), False
         lo[d] -= 0.5 * voxel
+    # The table holds a quarter as many voxels as points at first (half full), and all of them
+    # only when that overflows: sized by the points (a KITTI scan: 125k points, 11k voxels, a 4 MB
+    # table) it missed the cache at nearly every point: 8.0-8.7 against 2.8-3.5 ms (a simulated scan:
+    # 28k points, 3.2k voxels, 0.48 against 0.42-0.48 ms). The voxels keep
+    # their first-seen order either way, and the sums their point order.
+    for capacity in (n // 4, n):
+        out, done = _centroids(points, lo, voxel, capacity)
+        if done:
+            return out, True
+    return out, True  # capacity n always holds them
+
+
+@njit(cache=True, nogil=True)
+def _centroids(points, lo, voxel, capacity):
+    """(centroids, True) of the voxels (corner ``lo``) in first-seen order, or (empty, False) when
+    more than ``capacity`` of them turn up."""
+    n = points.shape[0]
     size, bits = 1, 0
-    while size < 2 * n:
+    while size < max(1024, 2 * capacity):
         size *= 2
         bits += 1
     keys = np.full(size, -1, dtype=np.int64)
@@ -127,6 +144,8 @@ def _voxel_centroids(points, voxel):
         while keys[h] != -1 and keys[h] != key:
             h = (h + 1) & (size - 1)
         if keys[h] == -1:
+            if 2 * m >= size:
+                return np.empty((0, 3)), False
             keys[h] = key
             slot_of[h] = m
             m += 1
