@@ -83,7 +83,7 @@ map:  # The exported voxel map (LiDAR).
     movers_gate: true  # the per-scan tests above (and the keyframes' views) run only while a probe sees movers (mapping/moving_points.py MoverGate); false: always
     movers_probe_s: 0.5  # (> 0) s, how often the probe tests the scan's registered points, against the scan this much older
     movers_threshold: 0.005  # (> 0, <= 1) the fraction of them that scan must have seen through to open the gate ...
-    movers_hold_s: 10.0  # (> 0) s, ... which stays open this long after the probe (at least twice scan_window_s: the keyframes waiting are judged)
+    movers_hold_s: 10.0  # (> 0) s, ... which stays open this long after the probe (what waited while it was open is judged either way)
     azimuth_res_deg: 0.5  # (> 0) deg, range image columns
     elevation_res_deg: 1.0  # (> 0) deg, range image rows
     window: 3  # (>= 1) pixels, the minimum filter's width (odd): the nearest return of the neighbourhood

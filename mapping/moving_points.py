@@ -180,6 +180,8 @@ class MoverGate:
     def __init__(self, probe_s: float, threshold: float, hold_s: float):
         self.probe_s, self.threshold, self.hold_s = float(probe_s), float(threshold), float(hold_s)
         self._open_until = np.inf  # until the first probe
+        self._first_probe = np.inf  # the gate was open from the start until then
+        self._last_positive = -np.inf
         self._last_probe = -np.inf
         self.probes = 0
         self.positive = 0
@@ -191,11 +193,19 @@ class MoverGate:
         """One probe at ``t``: the fraction of the scan's points a ``probe_s`` older scan saw through."""
         self._last_probe = t
         self.probes += 1
+        if self.probes == 1:
+            self._first_probe = t
         if flagged_fraction >= self.threshold:
             self.positive += 1
+            self._last_positive = t
             self._open_until = t + self.hold_s
         elif self.probes == 1:
             self._open_until = t  # open from the start until the first probe has seen nothing
 
     def open(self, t: float) -> bool:
         return t <= self._open_until
+
+    def open_within(self, t0: float) -> bool:
+        """Whether the gate has been open at some time since ``t0`` (up to now): what waited since
+        then (a scan for the local map, a keyframe for the map) is judged whatever ``hold_s`` is."""
+        return self._first_probe >= t0 or self._last_positive + self.hold_s >= t0

@@ -59,7 +59,7 @@ class VisibilityParams:
     movers_gate: bool = True  # the per-scan tests above (and the keyframes' views) run only while a probe sees movers (mapping/moving_points.py MoverGate); false: always
     movers_probe_s: Positive = 0.5  # s, how often the probe tests the scan's registered points, against the scan this much older
     movers_threshold: PositiveFraction = 0.005  # the fraction of them that scan must have seen through to open the gate ...
-    movers_hold_s: Positive = 10.0  # s, ... which stays open this long after the probe (at least twice scan_window_s: the keyframes waiting are judged)
+    movers_hold_s: Positive = 10.0  # s, ... which stays open this long after the probe (what waited while it was open is judged either way)
     azimuth_res_deg: Positive = 0.5  # deg, range image columns
     elevation_res_deg: Positive = 1.0  # deg, range image rows
     window: Count = 3  # pixels, the minimum filter's width (odd): the nearest return of the neighbourhood

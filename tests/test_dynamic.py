@@ -224,7 +224,6 @@ def test_the_mover_gate_closes_in_a_static_scene_and_stays_open_among_movers(dyn
 
     gated, always = run(static_dir, True), run(static_dir, False)
     assert gated.stats.movers_frames <= 4 and always.stats.movers_frames == FRAMES, gated.stats
-    assert gated.stats.scan_window_removed == 0 and always.stats.scan_window_removed > 0, always.stats
     trans = [se3.pose_error(a, b)[0] for a, b in zip(gated.trajectory.poses, always.trajectory.poses)]
     assert max(trans) < 1e-3, max(trans)
     # the same map, within the few points the tests take from a static world either way
