@@ -235,6 +235,28 @@ def test_the_mover_gate_closes_in_a_static_scene_and_stays_open_among_movers(dyn
     assert gated.ghosts == always.ghosts and len(gated.voxel_map) == len(always.voxel_map)
 
 
+def test_the_mover_gate_opens_when_movers_arrive_in_a_static_scene(dyn_dir, static_dir):
+    """The static world's first 20 scans, then the same tour's scans with movers (30% of the
+    returns) from scan 20 on: the gate shuts after the first probe and opens at the first probe
+    that sees them, so the filter and the delayed insertion take moving points out from then on."""
+    import dataclasses
+
+    from flockmap.bench.lidar import _InMemory
+    from flockmap.datasets.registry import open_dataset
+    from flockmap.pipeline import run_dataset
+
+    cfg = load_config(overrides={"odometry": {"num_threads": 1}})
+    static = list(open_dataset(static_dir, cfg.dataset))
+    dynamic = list(open_dataset(dyn_dir, cfg.dataset))
+    assert [f.timestamp for f in static] == [f.timestamp for f in dynamic]
+    frames = static[:20] + [dataclasses.replace(f, dynamic=None) for f in dynamic[20:]]
+    res = run_dataset(_InMemory(frames, open_dataset(static_dir, cfg.dataset).info), cfg, progress=False)
+    st = res.stats
+    # open for the first 4 scans, shut, open again within a probe (0.5 s) of the movers' arrival
+    assert 4 + 15 <= st.movers_frames <= 4 + 20, st.movers_frames
+    assert st.moving_points_dropped > 100 and st.moving_points_unmapped > 100, st
+
+
 def test_cli_run_on_a_dynamic_simulation_reports_ghost_fraction(dyn_dir, tmp_path):
     out = tmp_path / "run"
     assert main(["run", str(dyn_dir), "--out", str(out), "--no-progress", "--no-snapshot"]) == 0
