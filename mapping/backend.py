@@ -46,7 +46,8 @@ from flockmap.mapping.loop_acceptance import LoopCriteria, LoopMeasurement, geom
 from flockmap.mapping.scan_context import ScanContextDatabase, scan_context
 from flockmap.geometry import se3
 from flockmap.registration.registrars import RegistrationParams, register
-from flockmap.registration.voxel import VoxelSet, downsample, voxel_keys
+from flockmap.registration.int_hash import KeySet
+from flockmap.registration.voxel import downsample, voxel_keys
 from flockmap.ranges import Count, Degrees, Fraction, NonNegative, NonNegativeInt, Positive, PositiveFraction
 
 
@@ -101,7 +102,7 @@ class LoopClosingBackend(KeyframeGraph):
             correction_deg_per_m=params.loop_rot_per_m_deg, info_scale=params.loop_info_scale,
             rmse_floor=params.rmse_floor, cooldown=params.loop_cooldown,
             retry_after=params.loop_retry_after, retry_half=params.loop_submap_half)
-        self._occupied = VoxelSet(params.keyframe_voxel)  # world voxels of every stored point (at its pose then)
+        self._occupied = KeySet()  # world voxels (keyframe_voxel) of every stored point (at its pose then)
         self._occupied_at: list[np.ndarray] = []  # each keyframe's position when its points entered them
 
     # -- keyframes -------------------------------------------------------------------------------
@@ -158,21 +159,16 @@ class LoopClosingBackend(KeyframeGraph):
         """The occupied voxels of the stored keyframes' points at the graph's current poses (a few
         keyframes at a time; the newest keyframe, not stored yet, is left out)."""
         stored = self.keyframes[: len(self._occupied_at)]
-        keys, parts, n = np.zeros(0, dtype=np.int64), [], 0
-        for i, kf in enumerate(stored):
-            parts.append(voxel_keys(self.keyframe_points_world(kf.key), self.params.keyframe_voxel))
-            n += len(parts[-1])
-            if n >= 500_000 or i == len(stored) - 1:
-                keys, parts, n = np.union1d(keys, np.concatenate(parts)), [], 0
-        self._occupied = VoxelSet(self.params.keyframe_voxel)
-        self._occupied.insert(keys)
+        self._occupied = KeySet()
+        for kf in stored:
+            self._occupied.add(voxel_keys(self.keyframe_points_world(kf.key), self.params.keyframe_voxel))
         self._occupied_at = list(self.graph.positions()[: len(stored)].copy())
 
     def stored_nbytes(self) -> int:
         """Bytes of what the keyframes keep: their points, descriptors and the occupied voxels."""
         return (sum(k.points.nbytes + (k.place.nbytes if k.place is not None else 0)
                     + (k.seen_through.nbytes if k.seen_through is not None else 0) for k in self.keyframes)
-                + self.scan_db.nbytes + self._occupied.keys.nbytes)
+                + self.scan_db.nbytes + self._occupied.nbytes)
 
     # -- loops: what is LiDAR's own (the acceptance path is KeyframeGraph._search_loops) --------
 

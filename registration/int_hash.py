@@ -68,6 +68,15 @@ class KeySet:
     def __len__(self) -> int:
         return self._n
 
+    def sorted_keys(self) -> np.ndarray:
+        """The keys held, ascending."""
+        return np.sort(self._table[self._table >= 0])
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the table (at most four slots a key, at least two)."""
+        return self._table.nbytes
+
     def shared(self, keys: np.ndarray) -> tuple[int, int]:
         """(distinct keys among ``keys``, how many of those the set holds)."""
         keys = np.ascontiguousarray(keys, dtype=np.int64)

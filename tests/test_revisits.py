@@ -51,4 +51,4 @@ def test_a_second_lap_adds_little_storage_and_the_same_map():
     assert len(np.setxor1d(a, b)) < 0.005 * len(b), (len(a), len(b), len(np.setxor1d(a, b)))
     # the occupied voxels, rebuilt at the graph's poses (as after a loop that moved keyframes), are the map's
     thin._rebuild_occupied()
-    np.testing.assert_array_equal(thin._occupied.keys, a)
+    np.testing.assert_array_equal(thin._occupied.sorted_keys(), a)
