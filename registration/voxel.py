@@ -182,7 +182,7 @@ def _crop_range(points, min_r2, max_r2):  # one pass: numpy's mask and gather to
     j = 0
     for i in range(n):
         if keep[i]:
-            out[j] = points[i]
+            out[j, 0], out[j, 1], out[j, 2] = points[i, 0], points[i, 1], points[i, 2]  # a row slice: 3x slower
             index[j] = i
             j += 1
     return out, index
