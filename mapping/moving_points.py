@@ -17,7 +17,9 @@ scan ``delay_s``, then the points that the scans ``lags_s`` before it or up to t
 saw through stay out (with ground-truth poses: 84% of the moving returns, 0.04% of the static).
 
 The views are the scans' full-resolution range images (:class:`~flockmap.mapping.visibility.RangeImage`,
-the map removal's test and margins) at the poses their scans entered the local map at.
+the map removal's test and margins) at the poses their scans entered the local map at, each made
+when a test first asks for it. :class:`MoverGate` decides whether the tests run at all: a static
+scene pays for one probe every half second.
 """
 
 from __future__ import annotations

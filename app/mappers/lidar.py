@@ -289,7 +289,7 @@ class LidarMapper(FrameLog):
         return not self._visibility.movers_gate or self._gate.open(t)
 
     def _movers_since(self, t0: float) -> bool:
-        """What has waited since ``t0`` is judged: the gate has been open since then."""
+        """What has waited since ``t0`` is judged: the gate has been open at some time since then."""
         return not self._visibility.movers_gate or self._gate.open_within(t0)
 
     def _probe_movers(self, scan, T_world_sensor: np.ndarray, t: float) -> None:
