@@ -91,6 +91,11 @@ class RecentViews:
         while len(self._views) > 1 and self._views[0][0] < t - self.horizon_s:
             self._views.pop(0)
 
+    def forget_unasked(self, before_t: float) -> None:
+        """Forget the views older than ``before_t`` whose image no test has asked for (their points
+        are the bulk of the memory: 1.5 MB a 125k-point scan, against 89 KB an image)."""
+        self._views = [v for v in self._views if v[0] >= before_t or v[2] is not None]
+
     def _image(self, i: int) -> RangeImage:
         view = self._views[i]
         if view[2] is None:
@@ -176,7 +181,9 @@ class MoverGate:
     2% (six movers in the 50 m world) above 0.5% in 39% of the scans. The gate is open from the
     start until the first probe (a scan with one ``probe_s / 2`` older). A view asked later (the
     gate opened) has its image made then, so the scans and keyframes still waiting are judged as
-    if it had been open all along.
+    if it had been open all along; the caller may forget the unasked views the odometry's tests
+    no longer need while it is shut (:meth:`RecentViews.forget_unasked`), and then the keyframes
+    waiting are judged by the views there are.
     """
 
     def __init__(self, probe_s: float, threshold: float, hold_s: float):

@@ -55,6 +55,8 @@ def test_recent_views_make_a_range_image_only_when_a_test_asks_for_it():
     assert image.el0 == eager.el0
     assert views.views_around(0.9, [-0.5])[0][1] is image  # made once
     assert len(views.around(0.5, 0.25)) == 4 and views.images_made() == 4  # 0.3, 0.4 (made), 0.6, 0.7 s
+    views.forget_unasked(0.65)  # the unasked 0.0, 0.1, 0.2 and 0.5 s scans go; 0.3, 0.4, 0.6 (asked) and 0.7 s on stay
+    assert len(views) == 6 and views.images_made() == 4
 
 
 def test_the_mover_gate_is_open_until_a_first_probe_sees_nothing_and_holds_after_one_that_does():

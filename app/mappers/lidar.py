@@ -140,8 +140,8 @@ class LidarMapper(FrameLog):
                                            self._ground.map_radius)
         self._views: list[RangeImage | None] = []  # per map keyframe (backend keyframe), with visibility removal
         v = self._visibility
-        self._recent = RecentViews(v.lags_s, v, max(1.5 * max(v.lags_s) + v.odometry_map_delay_s,
-                                                    2.0 * v.scan_window_s))  # recent scans' views
+        self._odometry_horizon_s = 1.5 * max(v.lags_s) + v.odometry_map_delay_s  # what the odometry's tests ask
+        self._recent = RecentViews(v.lags_s, v, max(self._odometry_horizon_s, 2.0 * v.scan_window_s))  # recent scans' views
         self._delayed = DelayedScans(v.odometry_map_delay_s)  # scans waiting to join the odometry's local map
         self._judge = KeyframeJudge(v, cfg.map.voxel_size)  # map keyframes' points against the scans around them
         self._awaiting = DelayedScans(v.scan_window_s)  # map keyframes waiting for the scans after them
@@ -322,6 +322,10 @@ class LidarMapper(FrameLog):
         if v.enabled and (self._filters_registration() or v.odometry_map_delay_s > 0 or self._judging()
                           or v.movers_gate) and not scan.empty:
             self._recent.remember(t, T_world_sensor, scan.points, scan.sweep)
+            if v.movers_gate and not self._gate.open(t):
+                # shut: keep only the scans the odometry's tests ask (and the probe), not the scan
+                # window's 2 x 5 s; the keyframes waiting when it opens are judged by those there are
+                self._recent.forget_unasked(t - self._odometry_horizon_s)
         delayed = v.odometry_map_delay_s > 0 and self._odom.map.size() > 0
         self._odom.update_map(scan, T_world_sensor, insert=not delayed)
         if not delayed:
