@@ -156,8 +156,8 @@ class LoopClosingBackend(KeyframeGraph):
         return float(np.linalg.norm(now - np.array(self._occupied_at), axis=1).max())
 
     def _rebuild_occupied(self) -> None:
-        """The occupied voxels of the stored keyframes' points at the graph's current poses (a few
-        keyframes at a time; the newest keyframe, not stored yet, is left out)."""
+        """The occupied voxels of the stored keyframes' points at the graph's current poses (one
+        keyframe at a time; the newest keyframe, not stored yet, is left out)."""
         stored = self.keyframes[: len(self._occupied_at)]
         self._occupied = KeySet()
         for kf in stored:

@@ -188,7 +188,6 @@ class MoverGate:
 
     def __init__(self, probe_s: float, threshold: float, hold_s: float):
         self.probe_s, self.threshold, self.hold_s = float(probe_s), float(threshold), float(hold_s)
-        self._open_until = np.inf  # until the first probe
         self._first_probe = np.inf  # the gate was open from the start until then
         self._last_positive = -np.inf
         self._last_probe = -np.inf
@@ -207,14 +206,9 @@ class MoverGate:
         if flagged_fraction >= self.threshold:
             self.positive += 1
             self._last_positive = t
-            self._open_until = t + self.hold_s
-        elif self.probes == 1:
-            self._open_until = t  # open from the start until the first probe has seen nothing
 
     def open(self, t: float) -> bool:
-        return t <= self._open_until
-
-    def open_within(self, t0: float) -> bool:
-        """Whether the gate has been open at some time since ``t0`` (up to now): what waited since
-        then (a scan for the local map, a keyframe for the map) is judged whatever ``hold_s`` is."""
-        return self._first_probe >= t0 or self._last_positive + self.hold_s >= t0
+        """Open at ``t`` (now, or a time since which something waited: the gate's open spells
+        end at the first probe and ``hold_s`` after each positive one, so one that reaches past
+        ``t`` has been open at some time since ``t``: what waited is judged whatever ``hold_s`` is)."""
+        return t <= max(self._first_probe, self._last_positive + self.hold_s)

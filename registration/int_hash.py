@@ -74,7 +74,7 @@ class KeySet:
 
     @property
     def nbytes(self) -> int:
-        """Bytes of the table (at most four slots a key, at least two)."""
+        """Bytes of the table (at least two slots a key)."""
         return self._table.nbytes
 
     def shared(self, keys: np.ndarray) -> tuple[int, int]:

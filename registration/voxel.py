@@ -47,19 +47,6 @@ class VoxelSet:
             uniq, first = uniq[fresh], first[fresh]
         return first, uniq
 
-    def contains(self, keys: np.ndarray) -> np.ndarray:
-        """(N,) bool: each voxel key (from :func:`voxel_keys` at this set's size) is in the set."""
-        keys = np.asarray(keys, dtype=np.int64)
-        if len(self.keys) == 0:
-            return np.zeros(len(keys), dtype=bool)
-        pos = np.minimum(np.searchsorted(self.keys, keys), len(self.keys) - 1)
-        return self.keys[pos] == keys
-
-    def add(self, keys: np.ndarray) -> None:
-        """Insert voxel keys, any order; repeated keys and keys already in the set are skipped."""
-        uniq = np.unique(np.asarray(keys, dtype=np.int64))
-        self.insert(uniq[~self.contains(uniq)])
-
     def insert(self, sorted_new_keys: np.ndarray) -> None:
         """Insert keys returned by :meth:`new_points` (sorted, unique, absent)."""
         self.keys = np.insert(self.keys, np.searchsorted(self.keys, sorted_new_keys), sorted_new_keys)
@@ -114,11 +101,10 @@ def _voxel_centroids(points, voxel):
     # table) it missed the cache at nearly every point: 8.0-8.7 against 2.8-3.5 ms (a simulated scan:
     # 28k points, 3.2k voxels, 0.48 against 0.42-0.48 ms). The voxels keep
     # their first-seen order either way, and the sums their point order.
-    for capacity in (n // 4, n):
-        out, done = _centroids(points, lo, voxel, capacity)
-        if done:
-            return out, True
-    return out, True  # capacity n always holds them
+    out, done = _centroids(points, lo, voxel, n // 4)
+    if not done:
+        out, _ = _centroids(points, lo, voxel, n)  # room for every point: always done
+    return out, True
 
 
 @njit(cache=True, nogil=True)

@@ -74,13 +74,13 @@ def test_the_mover_gate_is_open_until_a_first_probe_sees_nothing_and_holds_after
     gate.observe(5.0, 0.02)
     assert gate.open(14.9) and not gate.open(15.1)
     assert (gate.probes, gate.positive) == (5, 2)
-    # open at some time since t0: from the start until the first probe, and after each positive one
-    assert gate.open_within(0.3) and MoverGate(0.5, 0.005, 1.0).open_within(100.0)  # no probe yet: open
-    assert gate.open_within(14.9) and not gate.open_within(15.1)
+    # asked of an earlier time t0: open at some time since t0 (from the start until the first probe, hold_s after each positive one)
+    assert gate.open(0.3) and MoverGate(0.5, 0.005, 1.0).open(100.0)  # no probe yet: open
+    assert gate.open(14.9) and not gate.open(15.1)
     quiet = MoverGate(probe_s=0.5, threshold=0.005, hold_s=2.0)
     quiet.observe(0.3, 0.0)
     quiet.observe(0.8, 0.01)  # open until 2.8
-    assert not quiet.open(3.0) and quiet.open_within(2.5) and not quiet.open_within(2.9)
+    assert not quiet.open(3.0) and quiet.open(2.5) and not quiet.open(2.9)
 
 
 def test_delayed_scans_come_due_oldest_first_after_the_delay():

@@ -285,12 +285,9 @@ class LidarMapper(FrameLog):
         return dataclasses.replace(scan, source_points=scan.source_points[~moving])
 
     def _movers(self, t: float) -> bool:
-        """The moving-point tests run at ``t``: movers were seen lately (``map.visibility.movers_gate``)."""
+        """The moving-point tests run for what has waited since ``t`` (now: for the scan at hand):
+        movers were seen lately (``map.visibility.movers_gate``; :meth:`MoverGate.open`)."""
         return not self._visibility.movers_gate or self._gate.open(t)
-
-    def _movers_since(self, t0: float) -> bool:
-        """What has waited since ``t0`` is judged: the gate has been open at some time since then."""
-        return not self._visibility.movers_gate or self._gate.open_within(t0)
 
     def _probe_movers(self, scan, T_world_sensor: np.ndarray, t: float) -> None:
         """``map.visibility.movers_gate``: every ``movers_probe_s`` the scan's registered points (all
@@ -337,7 +334,7 @@ class LidarMapper(FrameLog):
         # from 0.022 to 0.142 m (seed 0)
         offsets = [-s for s in v.lags_s] + sorted({s for s in v.lags_s if s < delay} | {delay})
         for t_j, scan_j, T_j in self._delayed.due(t):
-            if v.enabled and not scan_j.empty and self._movers_since(t_j - max(v.lags_s)):
+            if v.enabled and not scan_j.empty and self._movers(t_j - max(v.lags_s)):
                 moving = self._recent.moving(se3.transform_points(T_j, scan_j.source_points), t_j, offsets)
                 if moving.any():  # the points kept get their covariances anew, from the kept ones
                     self.stats.moving_points_unmapped += int(moving.sum())
@@ -377,7 +374,7 @@ class LidarMapper(FrameLog):
         window = self._visibility.scan_window_s
         for t_k, payload, T_local in self._awaiting.due(t_now):
             # no movers seen since the window began: nothing to judge
-            views = self._recent.around(t_k, window) if self._movers_since(t_k - window) else []
+            views = self._recent.around(t_k, window) if self._movers(t_k - window) else []
             self._background.submit(functools.partial(self._admit, payload, T_local, views))
 
     def _admit(self, payload, T_local: np.ndarray, views) -> None:
