@@ -178,8 +178,11 @@ class MoverGate:
     images of every scan and the tests of every scan and keyframe (the motion-distorted 100 m
     world: 12.4 against 21.9 ms a scan). Measured (the 0.5 s view, fraction of a scan's registered
     points flagged): static worlds p99 0.3%, max 1.0%; 30% moving returns min 1.2%, median 4.3%;
-    2% (six movers in the 50 m world) above 0.5% in 39% of the scans. The gate is open from the
-    start until the first probe (a scan with one ``probe_s / 2`` older). A view asked later (the
+    2% (six movers in the 50 m world) above 0.5% in 39% of the scans. Until the first probe (a scan
+    with one ``probe_s / 2`` older) nothing is known, and the gate is open; once it is made, its
+    verdict also covers the time before it, as each probe's covers the time after it until the
+    next, so a test that waited since the start (a delayed insertion, a keyframe's scan window)
+    runs only if that probe or a later one saw movers. A view asked later (the
     gate opened) has its image made then, so the scans and keyframes still waiting are judged as
     if it had been open all along; the caller may forget the unasked views the odometry's tests
     no longer need while it is shut (:meth:`RecentViews.forget_unasked`), and then the keyframes
@@ -188,7 +191,6 @@ class MoverGate:
 
     def __init__(self, probe_s: float, threshold: float, hold_s: float):
         self.probe_s, self.threshold, self.hold_s = float(probe_s), float(threshold), float(hold_s)
-        self._first_probe = np.inf  # the gate was open from the start until then
         self._last_positive = -np.inf
         self._last_probe = -np.inf
         self.probes = 0
@@ -201,14 +203,13 @@ class MoverGate:
         """One probe at ``t``: the fraction of the scan's points a ``probe_s`` older scan saw through."""
         self._last_probe = t
         self.probes += 1
-        if self.probes == 1:
-            self._first_probe = t
         if flagged_fraction >= self.threshold:
             self.positive += 1
             self._last_positive = t
 
     def open(self, t: float) -> bool:
-        """Open at ``t`` (now, or a time since which something waited: the gate's open spells
-        end at the first probe and ``hold_s`` after each positive one, so one that reaches past
-        ``t`` has been open at some time since ``t``: what waited is judged whatever ``hold_s`` is)."""
-        return t <= max(self._first_probe, self._last_positive + self.hold_s)
+        """Open at ``t`` (now, or a time since which something waited): before any probe, always
+        (nothing is known); after, when a positive probe's ``hold_s`` reaches past ``t``, so the
+        spell has been open at some time since ``t`` and what waited is judged whatever ``hold_s``
+        is. A first probe that saw nothing closes the time before it too."""
+        return self.probes == 0 or t <= self._last_positive + self.hold_s

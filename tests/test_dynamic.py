@@ -211,8 +211,8 @@ def static_dir(tmp_path_factory) -> Path:
 
 def test_the_mover_gate_closes_in_a_static_scene_and_stays_open_among_movers(dyn_dir, static_dir):
     """``map.visibility.movers_gate``: the probe (the registered points against the scan 0.5 s
-    older) finds nothing in the static world, so after the first probe no scan or keyframe is
-    tested and no keyframe view is made; the trajectory is the ungated run's within a millimetre.
+    older) finds nothing in the static world, so no scan or keyframe is tested after the first
+    probe, nor any whose tests waited since before it, and no keyframe view is made; the trajectory is the ungated run's within a millimetre.
     Among movers (30% of the returns) it opens at the first probe and stays open: the run is the
     ungated one to the bit."""
     from flockmap.datasets.registry import open_dataset
@@ -224,6 +224,10 @@ def test_the_mover_gate_closes_in_a_static_scene_and_stays_open_among_movers(dyn
 
     gated, always = run(static_dir, True), run(static_dir, False)
     assert gated.stats.movers_frames <= 4 and always.stats.movers_frames == FRAMES, gated.stats
+    # the first probe's verdict covers the scans before it: their delayed tests and their keyframes'
+    # scan window do not run (the ungated run takes a few static points out)
+    assert gated.stats.moving_points_unmapped == 0 and gated.stats.scan_window_removed == 0, gated.stats
+    assert always.stats.moving_points_unmapped > 0, always.stats
     trans = [se3.pose_error(a, b)[0] for a, b in zip(gated.trajectory.poses, always.trajectory.poses)]
     assert max(trans) < 1e-3, max(trans)
     # the same map, within the few points the tests take from a static world either way

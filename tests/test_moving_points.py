@@ -61,9 +61,9 @@ def test_recent_views_make_a_range_image_only_when_a_test_asks_for_it():
 
 def test_the_mover_gate_is_open_until_a_first_probe_sees_nothing_and_holds_after_one_that_does():
     gate = MoverGate(probe_s=0.5, threshold=0.005, hold_s=10.0)
-    assert gate.open(0.0) and gate.probe_due(0.0)
-    gate.observe(0.3, 0.001)  # the first probe: static
-    assert gate.open(0.3) and not gate.open(0.31)
+    assert gate.open(0.0) and gate.open(0.2) and gate.probe_due(0.0)  # nothing known yet
+    gate.observe(0.3, 0.001)  # the first probe: static, and that covers the time before it
+    assert not gate.open(0.31) and not gate.open(0.3) and not gate.open(0.0)
     assert not gate.probe_due(0.7) and gate.probe_due(0.8)
     gate.observe(0.8, 0.0049)  # below the threshold: stays closed
     assert not gate.open(0.9)
@@ -74,8 +74,8 @@ def test_the_mover_gate_is_open_until_a_first_probe_sees_nothing_and_holds_after
     gate.observe(5.0, 0.02)
     assert gate.open(14.9) and not gate.open(15.1)
     assert (gate.probes, gate.positive) == (5, 2)
-    # asked of an earlier time t0: open at some time since t0 (from the start until the first probe, hold_s after each positive one)
-    assert gate.open(0.3) and MoverGate(0.5, 0.005, 1.0).open(100.0)  # no probe yet: open
+    # asked of an earlier time t0: open at some time since t0 (hold_s after each positive one)
+    assert gate.open(0.0) and gate.open(0.3) and MoverGate(0.5, 0.005, 1.0).open(100.0)  # no probe yet: open
     assert gate.open(14.9) and not gate.open(15.1)
     quiet = MoverGate(probe_s=0.5, threshold=0.005, hold_s=2.0)
     quiet.observe(0.3, 0.0)
