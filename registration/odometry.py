@@ -19,7 +19,8 @@ says the prediction has recently been off by more than a fine voxel, a first pas
 onto a coarse voxel map (``coarse_voxel_size``, fed the same scans) with a gate that wide, and a
 second fine pass starts from its result; the fine pass from the guess and the one through the
 coarse map compete (more inliers, else the lower mean residual), so a coarse pass that settled
-off cannot pull a good guess away. At 10 Hz with an IMU that never happens; at 2 Hz (nuScenes,
+off cannot pull a good guess away. A coarse result that agrees with the fine pass from the
+guess (it moves no point within ``max_range`` by half the fine gate) needs no second fine pass. At 10 Hz with an IMU that never happens; at 2 Hz (nuScenes,
 metres between frames) it does every frame.
 
 Information: small_gicp's final Hessian ``H = sum J^T M J`` is over a right perturbation
@@ -118,6 +119,7 @@ class LidarOdometry:
         self._T_last: np.ndarray | None = None
         self.coarse_passes = 0  # registrations that ran the coarse pass (the prediction was uncertain)
         self.coarse_chosen = 0  # ... and whose result came through it
+        self.coarse_agreed = 0  # ... and whose coarse result agreed with the fine pass from the guess (no second fine pass)
 
     def prepare(self, points_sensor: np.ndarray, sweep: Sweep | None = None) -> PreparedScan:
         """Range crop and downsampling; the covariances follow on first use (:class:`PreparedScan`).
@@ -148,10 +150,19 @@ class LidarOdometry:
             coarse = self._align(self._coarse, scan.cloud, T_guess, max(thr, p.coarse_voxel_size))
             if coarse.num_inliers >= p.min_fitness * len(scan.source_points):
                 self.coarse_passes += 1
-                via_coarse = self._align(self.map, scan.cloud, coarse.T_target_source, p.map_voxel_size)
-                if _better(via_coarse, res):
-                    res = via_coarse
-                    self.coarse_chosen += 1
+                # a coarse result that moves no point within max_range by half the fine gate from
+                # the fine pass's pose starts the second fine pass in its basin, and it lands there
+                # (measured: KITTI, 0.05-0.17 m apart, landed within 1.7 mm; nuScenes up to 0.96 m,
+                # within 6 cm): the fine pass from the guess stands, one fine pass fewer
+                apart = self.threshold.model_error(se3.relative(np.asarray(res.T_target_source),
+                                                                np.asarray(coarse.T_target_source)))
+                if apart > 0.5 * p.map_voxel_size:
+                    via_coarse = self._align(self.map, scan.cloud, coarse.T_target_source, p.map_voxel_size)
+                    if _better(via_coarse, res):
+                        res = via_coarse
+                        self.coarse_chosen += 1
+                else:
+                    self.coarse_agreed += 1
         fitness = res.num_inliers / len(scan.source_points)
         if fitness < p.min_fitness:
             return _failure(T_world_sensor_guess, f"fitness {fitness:.2f} below {p.min_fitness:.2f}", fitness=fitness)
