@@ -65,7 +65,7 @@ class KeyframeGraph:
         self.graph = PoseGraph()
         self.keyframes: list[Keyframe] = []
         self.stats = BackendStats()
-        self._mapped_at: list[np.ndarray] = []  # each keyframe's position when it last entered the map
+        self._mapped_at: list[np.ndarray] = []  # each keyframe's graph pose when it last entered the map
         self._cooldown = 0  # keyframes left without loop search
         self._rejected_until: dict[int, int] = {}  # candidate key -> keyframe key before which it is skipped
 
@@ -98,7 +98,7 @@ class KeyframeGraph:
             self.graph.add_node(key, T_world_sensor)
         kf = Keyframe(key, frame_index, T_world_sensor.copy(), points, travelled, place)
         self.keyframes.append(kf)
-        self._mapped_at.append(self.graph.pose(key)[:3, 3].copy())
+        self._mapped_at.append(self.graph.pose(key).copy())
         return kf
 
     def _odometry_information(self, step_m: float) -> np.ndarray:
@@ -170,7 +170,18 @@ class KeyframeGraph:
         if not self._mapped_at:
             return 0.0
         now = self.graph.positions()[[k.key for k in self.keyframes]]
-        return float(np.linalg.norm(now - np.array(self._mapped_at), axis=1).max())
+        return float(np.linalg.norm(now - np.array(self._mapped_at)[:, :3, 3], axis=1).max())
+
+    @property
+    def map_is_current(self) -> bool:
+        """No keyframe has moved since it entered the map (or its last rebuild), to a micrometre and a
+        microradian: the map built so far is the one a rebuild would make (an odometry chain
+        without loops, whose final optimisation leaves it where it was)."""
+        for kf, T_mapped in zip(self.keyframes, self._mapped_at):
+            trans_m, rot_deg = se3.pose_error(T_mapped, self.graph.pose(kf.key))
+            if trans_m > 1e-6 or np.radians(rot_deg) > 1e-6:
+                return False
+        return True
 
     @property
     def map_needs_rebuild(self) -> bool:
@@ -179,10 +190,10 @@ class KeyframeGraph:
 
     def mark_keyframe_mapped(self, key: int) -> None:
         """Keyframe ``key`` entered the map at its current graph pose (after its own loop search)."""
-        self._mapped_at[key] = self.graph.pose(key)[:3, 3].copy()
+        self._mapped_at[key] = self.graph.pose(key).copy()
 
     def mark_map_rebuilt(self) -> None:
-        self._mapped_at = [self.graph.pose(k.key)[:3, 3].copy() for k in self.keyframes]
+        self._mapped_at = [self.graph.pose(k.key).copy() for k in self.keyframes]
 
     def keyframe_points_world(self, key: int, optimized: bool = True) -> np.ndarray:
         kf = self.keyframes[key]

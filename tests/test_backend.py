@@ -171,10 +171,12 @@ def test_the_map_is_stale_once_a_loop_moves_keyframes_more_than_the_threshold():
         xy = [(t, 0), (10, t), (10 - t * 1.1, 10), (-1, 10 - t)][side]
         graph._add_keyframe_node(k, se3.from_yaw(0.0, [xy[0], xy[1], 0.0]), np.zeros((0, 3), np.float32))
     assert graph.map_staleness_m == 0.0 and not graph.map_needs_rebuild
+    graph.finish()  # the odometry chain alone: the optimisation leaves it where it was
+    assert graph.map_is_current
     graph.add_loop(0, 39, se3.from_yaw(0.0, [0.0, 1.0, 0.0]), np.eye(6) * 1e4)
-    assert graph.map_staleness_m > 0.2 and graph.map_needs_rebuild
+    assert graph.map_staleness_m > 0.2 and graph.map_needs_rebuild and not graph.map_is_current
     graph.mark_map_rebuilt()
-    assert graph.map_staleness_m == 0.0 and not graph.map_needs_rebuild
+    assert graph.map_staleness_m == 0.0 and not graph.map_needs_rebuild and graph.map_is_current
 
 
 def test_loop_refinement_keeps_the_start_that_fits_best():

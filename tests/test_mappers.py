@@ -198,3 +198,22 @@ def test_the_filter_is_as_confident_as_its_registrations(sim_dir):
     nis = np.array(mapper.stats.nis)
     assert len(nis) == FRAMES - 1 and mapper.stats.nis_rejections == 0
     assert 0.2 < np.median(nis) < 12.0, np.median(nis)
+
+
+def test_without_loops_the_map_as_built_is_the_rebuilt_one(sim_dir):
+    """No loop in 80 scans: the final optimisation leaves every keyframe where it entered the map,
+    so ``finish`` keeps the map as built (no rebuild), and it is the rebuild's map point for point
+    (to the last bits of the poses' floats)."""
+    mapper, _ = _fed_mapper(sim_dir, flockmap.load_config())
+    mapper.finish()
+    backend = mapper._backend
+    assert backend.stats.loops_accepted == 0 and len(backend.keyframes) > 3 and backend.map_is_current
+    built = mapper.map_points().copy()
+    mapper._rebuild_map()
+    rebuilt = mapper.map_points()
+
+    def rows(p):
+        return p[np.lexsort(p.T)]
+
+    assert len(built) == len(rebuilt) > 10_000
+    np.testing.assert_allclose(rows(built), rows(rebuilt), rtol=0, atol=1e-9)  # the poses agree to 1e-15 m

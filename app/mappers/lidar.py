@@ -496,7 +496,10 @@ class LidarMapper(FrameLog):
             t_start = time.perf_counter()
             self._backend.finish()
             odometry, traj = traj, Trajectory(self._backend.reanchor(traj.poses), traj.timestamps)
-            self._rebuild_map()
+            if self._map_stale or not self._backend.map_is_current:
+                self._rebuild_map()  # the keyframes at their optimised poses
+            else:
+                self._remove_seen_through()  # no loop moved them: the map as built is the rebuilt one
             self._busy += time.perf_counter() - t_start
         else:
             t_start = time.perf_counter()
