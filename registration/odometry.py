@@ -153,10 +153,14 @@ class LidarOdometry:
                 # a coarse result that moves no point within max_range by half the fine gate from
                 # the fine pass's pose starts the second fine pass in its basin, and it lands there
                 # (measured: KITTI, 0.05-0.17 m apart, landed within 1.7 mm; nuScenes up to 0.96 m,
-                # within 6 cm): the fine pass from the guess stands, one fine pass fewer
+                # within 6 cm): the fine pass from the guess stands, one fine pass fewer. Not
+                # before the threshold has measured corrections: the first scans build the map the
+                # rest align to, and the simulated worlds' first 2 s (standing still, 21 such
+                # registrations) then picked the second pass's mm more often than chance: the
+                # ATE at 30% moving returns rose by 0.2-7% on all five seeds without this
                 apart = self.threshold.model_error(se3.relative(np.asarray(res.T_target_source),
                                                                 np.asarray(coarse.T_target_source)))
-                if apart > 0.5 * p.map_voxel_size:
+                if not self.threshold.measured or apart > 0.5 * p.map_voxel_size:
                     via_coarse = self._align(self.map, scan.cloud, coarse.T_target_source, p.map_voxel_size)
                     if _better(via_coarse, res):
                         res = via_coarse

@@ -33,6 +33,11 @@ class AdaptiveThreshold:
             self._count += 1
 
     @property
+    def measured(self) -> bool:
+        """Whether the threshold rests on recorded corrections (else it is ``initial``)."""
+        return self._count > 0
+
+    @property
     def value(self) -> float:
         if self._count == 0:
             return self.initial
