@@ -60,30 +60,36 @@ def to_o3d(points: np.ndarray, normals: np.ndarray | None = None) -> o3d.geometr
 
 
 def downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
-    """Voxel-grid downsampling (centroid per voxel) through Open3D, in Open3D's voxel order."""
-    if len(points) == 0:
-        return points
+    """Voxel-grid downsampling: Open3D's centroids (:func:`voxel_centroids`), in the order of the
+    compiled pass's hash table, scattered over the cloud as Open3D's own hash map order is. The
+    keyframes use it: the voxel map keeps the first point of each of its voxels, so the order
+    picks which point stays, and the scan's order moved the ghost fraction at 30% moving returns
+    up by 0.09-0.17 points on the five seeds of the 50 m world. Open3D's ``voxel_down_sample``
+    holds the GIL (measured with py-spy: 61% of the background thread's GIL time on KITTI, its
+    keyframes' 125k points), which stalled the front end's Python between its native calls."""
+    return voxel_centroids(points, voxel_size, order="table")
+
+
+def _open3d_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     return np.asarray(to_o3d(points).voxel_down_sample(voxel_size).points)
 
 
-def voxel_centroids(points: np.ndarray, voxel_size: float) -> np.ndarray:
+def voxel_centroids(points: np.ndarray, voxel_size: float, order: str = "scan") -> np.ndarray:
     """:func:`downsample`'s centroids to the bit (Open3D's grid, from the bounding box's minimum
     less half a voxel, and its sums in point order) from one compiled pass over a hash table, but
     with the voxels in the order their first points come: the per-scan path's (0.37 ms against
     Open3D's 1.03 ms with its conversions, a 28k-point scan at 0.5 m; most of the old cost was
-    numpy's ``(N, 3).min(axis=0)``, 0.96 ms, against 0.06 ms column by column). The keyframes keep
-    Open3D's order: the voxel map keeps the first point of each of its voxels, so the order picks
-    which point stays, and the scan order moved the ghost fraction at 30% moving returns up by
-    0.09-0.17 points on the five seeds of the 50 m world."""
+    numpy's ``(N, 3).min(axis=0)``, 0.96 ms, against 0.06 ms column by column). ``order="table"``:
+    the voxels in the hash table's slot order instead (:func:`downsample`)."""
     if len(points) == 0:
         return points
     pts = np.ascontiguousarray(points, dtype=np.float64)
-    out, fits = _voxel_centroids(pts, float(voxel_size))
-    return out if fits else downsample(pts, voxel_size)  # farther apart than the packed keys reach: Open3D's
+    out, fits = _voxel_centroids(pts, float(voxel_size), order == "table")
+    return out if fits else _open3d_downsample(pts, voxel_size)  # farther apart than the packed keys reach
 
 
 @njit(cache=True, nogil=True)
-def _voxel_centroids(points, voxel):
+def _voxel_centroids(points, voxel, table_order):
     """(centroids, True), or (empty, False) when the voxel indices would not fit 21 bits per axis."""
     n = points.shape[0]
     lo = np.full(3, np.inf)
@@ -101,16 +107,16 @@ def _voxel_centroids(points, voxel):
     # table) it missed the cache at nearly every point: 8.0-8.7 against 2.8-3.5 ms (a simulated scan:
     # 28k points, 3.2k voxels, 0.48 against 0.42-0.48 ms). The voxels keep
     # their first-seen order either way, and the sums their point order.
-    out, done = _centroids(points, lo, voxel, n // 4)
+    out, done = _centroids(points, lo, voxel, n // 4, table_order)
     if not done:
-        out, _ = _centroids(points, lo, voxel, n)  # room for every point: always done
+        out, _ = _centroids(points, lo, voxel, n, table_order)  # room for every point: always done
     return out, True
 
 
 @njit(cache=True, nogil=True)
-def _centroids(points, lo, voxel, capacity):
-    """(centroids, True) of the voxels (corner ``lo``) in first-seen order, or (empty, False) when
-    more than ``capacity`` of them turn up."""
+def _centroids(points, lo, voxel, capacity, table_order):
+    """(centroids, True) of the voxels (corner ``lo``) in first-seen order (``table_order``: in
+    the table's slot order), or (empty, False) when more than ``capacity`` of them turn up."""
     n = points.shape[0]
     size, bits = 1, 0
     while size < max(1024, 2 * capacity):
@@ -140,9 +146,17 @@ def _centroids(points, lo, voxel, capacity):
             sums[s, d] += points[i, d]
         counts[s] += 1
     out = np.empty((m, 3))
-    for s in range(m):
+    j = 0
+    for h in range(size if table_order else m):
+        if table_order:
+            if keys[h] == -1:
+                continue
+            s = slot_of[h]
+        else:
+            s = h
         for d in range(3):
-            out[s, d] = sums[s, d] / counts[s]
+            out[j, d] = sums[s, d] / counts[s]
+        j += 1
     return out, True
 
 

@@ -195,11 +195,11 @@ def test_a_coarse_pass_that_settles_off_cannot_pull_a_good_guess_away():
 @pytest.mark.parametrize(("n", "voxel"), [(1, 0.5), (7, 0.5), (30_000, 0.5), (30_000, 0.05), (100_000, 0.2)])
 def test_compiled_voxel_centroids_equal_open3ds_voxel_down_sample(n, voxel):
     """The compiled downsampling gives Open3D's centroids to the bit (a scan, a sparse cloud where
-    every point is its own voxel, a single point), in first-come voxel order; far-flung points
-    beyond its packed keys go to Open3D itself."""
+    every point is its own voxel, a single point), in first-come voxel order, or (``downsample``,
+    the keyframes') in its hash table's; far-flung points beyond its packed keys go to Open3D itself."""
     import open3d as o3d
 
-    from flockmap.registration.voxel import voxel_centroids
+    from flockmap.registration.voxel import downsample, voxel_centroids
 
     rng = np.random.default_rng(n)
     pts = rng.normal(size=(n, 3)) * (20.0, 20.0, 2.0) + (300.0, -40.0, 1.0)
@@ -207,6 +207,18 @@ def test_compiled_voxel_centroids_equal_open3ds_voxel_down_sample(n, voxel):
     ref = np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(voxel).points)
     assert got.shape == ref.shape
     np.testing.assert_array_equal(got[np.lexsort(got.T)], ref[np.lexsort(ref.T)])
+    # the keyframes' order (downsample): the same centroids in the hash table's order, scattered
+    table = downsample(pts, voxel)
+    np.testing.assert_array_equal(table[np.lexsort(table.T)], ref[np.lexsort(ref.T)])
+    if 100 < len(got) < n // 2:  # dense enough for rows of neighbouring voxels
+        # not the scan's order: on points swept row by row, the scan order's consecutive centroids
+        # are neighbours, the table's as far apart as random pairs
+        swept = pts[np.lexsort((pts[:, 0], np.floor(pts[:, 1] / voxel), np.floor(pts[:, 2] / voxel)))]
+        def step(c):
+            return np.median(np.linalg.norm(np.diff(c, axis=0), axis=1))
+        table, scan = downsample(swept, voxel), voxel_centroids(swept, voxel)
+        spread = np.median(np.linalg.norm(table - table[rng.permutation(len(table))], axis=1))
+        assert step(scan) < 0.25 * spread and step(table) > 0.5 * spread, (step(scan), step(table), spread)
     far = np.concatenate([pts[:5], [[3e5, 0.0, 0.0]]])  # 3e5 m / 0.05 m is past 2^21 voxels
     np.testing.assert_array_equal(np.sort(voxel_centroids(far, 0.05), axis=0), np.sort(far, axis=0))
 
