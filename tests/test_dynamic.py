@@ -227,6 +227,7 @@ def test_the_mover_gate_closes_in_a_static_scene_and_stays_open_among_movers(dyn
     # the first probe's verdict covers the scans before it: their delayed tests and their keyframes'
     # scan window do not run (the ungated run takes a few static points out)
     assert gated.stats.moving_points_unmapped == 0 and gated.stats.scan_window_removed == 0, gated.stats
+    assert gated.stats.seen_through_removed == 0, gated.stats  # nor are the first keyframes' views used
     assert always.stats.moving_points_unmapped > 0, always.stats
     trans = [se3.pose_error(a, b)[0] for a, b in zip(gated.trajectory.poses, always.trajectory.poses)]
     assert max(trans) < 1e-3, max(trans)

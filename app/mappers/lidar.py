@@ -138,7 +138,7 @@ class LidarMapper(FrameLog):
         self._ground = params_from(GroundParams, cfg.ground)
         self._ground_map = GroundHeightMap(self._ground.cell_size, self._ground.max_observations,
                                            self._ground.map_radius)
-        self._views: list[RangeImage | None] = []  # per map keyframe (backend keyframe), with visibility removal
+        self._views: list[tuple[float, RangeImage] | None] = []  # (time, view) per map keyframe (backend keyframe), with visibility removal
         v = self._visibility
         self._odometry_horizon_s = 1.5 * max(v.lags_s) + v.odometry_map_delay_s  # what the odometry's tests ask
         self._recent = RecentViews(v.lags_s, v, max(self._odometry_horizon_s, 2.0 * v.scan_window_s))  # recent scans' views
@@ -349,7 +349,7 @@ class LidarMapper(FrameLog):
         that long after it are in (:class:`~flockmap.mapping.moving_points.KeyframeJudge`), judged in
         the frame of the recent views (``T_local``, the pose its scan entered the local map at)."""
         T = np.array(T_world_sensor, dtype=np.float64)
-        view = self._movers(t)  # a keyframe's view only while movers are about (map.visibility.movers_gate)
+        view = t if self._movers(t) else None  # a keyframe's view only while movers are about (map.visibility.movers_gate)
         if self._backend is None:
             if self._map_keyframes.is_keyframe(T):
                 self._background.submit(functools.partial(self._add_map_scan, scan.points, T, scan.sweep, view))
@@ -404,15 +404,15 @@ class LidarMapper(FrameLog):
         backend.mark_keyframe_mapped(key)
 
     def _add_map_scan(self, points_sensor: np.ndarray, T_world_sensor: np.ndarray, sweep: Sweep | None,
-                      view: bool) -> None:
-        """Without a back end: the scan's view (``view``), and the scan into the voxel map at its pose
+                      view: float | None) -> None:
+        """Without a back end: the scan's view (made at ``view``, its time, unless None), and the scan into the voxel map at its pose
         (at once, or after the scans around it: :meth:`_admit`)."""
         if not self._judging():
             self._vmap.integrate(se3.transform_points(T_world_sensor, points_sensor))
         self._add_view(points_sensor, sweep, view, T_world_sensor)
 
     def _add_keyframe(self, frame_index: int, points_sensor: np.ndarray, T_world_sensor: np.ndarray,
-                      sweep: Sweep | None, view: bool) -> None:
+                      sweep: Sweep | None, view: float | None) -> None:
         backend = self._backend
         closed = backend.add_keyframe(frame_index, T_world_sensor, points_sensor)
         key = len(backend.keyframes) - 1
@@ -455,23 +455,26 @@ class LidarMapper(FrameLog):
         knot_times, T_now_knot = constant_velocity_knots(se3.relative(self._poses[-2], self._poses[-1]), dt)
         return deskew_with_poses(pts, s, knot_times, T_now_knot), Sweep.of(s, knot_times, T_now_knot)
 
-    def _add_view(self, points_sensor: np.ndarray, sweep: Sweep | None, view: bool,
+    def _add_view(self, points_sensor: np.ndarray, sweep: Sweep | None, view: float | None,
                   T_world_sensor: np.ndarray | None = None) -> None:
-        """The map keyframe's view for the final seen-through removal (None: made while no movers were about)."""
+        """The map keyframe's view for the final seen-through removal, with its time ``view`` (None:
+        no view, the keyframe came while no movers were about)."""
         if self._visibility.enabled:
-            self._views.append(RangeImage.from_points(points_sensor, self._visibility, sweep) if view else None)
+            self._views.append(None if view is None else (view, RangeImage.from_points(points_sensor, self._visibility, sweep)))
             if T_world_sensor is not None:
                 self._view_poses.append(T_world_sensor.copy())
 
     def _remove_seen_through(self) -> None:
-        """Drop the map points some keyframe's scan saw through (:mod:`flockmap.mapping.visibility`)."""
-        if not self._visibility.enabled or not any(v is not None for v in self._views):
+        """Drop the map points some keyframe's scan saw through (:mod:`flockmap.mapping.visibility`):
+        the views of the keyframes taken while the gate was open at some time since (a view made
+        before the first probe, which then saw no movers, nor any later one, goes unused)."""
+        if not self._visibility.enabled or not any(v is not None and self._movers(v[0]) for v in self._views):
             return
         if self._backend is not None:
             poses = [self._backend.graph.pose(k.key) for k in self._backend.keyframes]
         else:
             poses = self._view_poses
-        views = [(T, view) for T, view in zip(poses, self._views) if view is not None]
+        views = [(T, v[1]) for T, v in zip(poses, self._views) if v is not None and self._movers(v[0])]
         removed = seen_through_mask(self._vmap.points, views, self._visibility, num_threads=self._odom.threads)
         self.stats.seen_through_removed = int(removed.sum())
         self._vmap = self._vmap.subset(~removed)
