@@ -18,6 +18,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import numpy as np
 from numba import njit
 
@@ -67,17 +69,57 @@ def deskew_with_poses(points_sensor: np.ndarray, point_times: np.ndarray, knot_t
     poses at ``knot_times`` (K,) (seconds from the timestamp, increasing, K >= 2) in the sensor
     frame of the timestamp; each point takes the pose interpolated between its two knots (times
     outside the knots extrapolate the first or last interval)."""
-    knot_times = np.asarray(knot_times, dtype=np.float64)
-    R_k, t_k = T_now_knot[:, :3, :3], T_now_knot[:, :3, 3]
+    knot_times = np.ascontiguousarray(knot_times, dtype=np.float64)
+    T_now_knot = np.asarray(T_now_knot, dtype=np.float64)
+    R_k, t_k = np.ascontiguousarray(T_now_knot[:, :3, :3]), np.ascontiguousarray(T_now_knot[:, :3, 3])
     # per interval the rotation R_j exp(alpha log(R_j^T R_j+1)), as se3.interpolate, its log once
     log_k = se3.so3_log(np.einsum("kji,kjl->kil", R_k[:-1], R_k[1:])).reshape(-1, 3)  # one batched call
     # each point's pose once per distinct firing time: a sweep's points share a few thousand
     s, index = _distinct(np.asarray(point_times, dtype=np.float64).reshape(-1))
-    j = np.clip(np.searchsorted(knot_times, s, side="right") - 1, 0, len(knot_times) - 2)
-    alpha = (s - knot_times[j]) / (knot_times[j + 1] - knot_times[j])
-    R = R_k[j] @ se3.so3_exp_batch(alpha[:, None] * log_k[j])  # T_sensor(t)_sensor(t + s)
-    t = (1.0 - alpha)[:, None] * t_k[j] + alpha[:, None] * t_k[j + 1]
-    return _apply(np.ascontiguousarray(points_sensor, dtype=np.float64), index, R, t)
+    return _deskew(np.ascontiguousarray(points_sensor, dtype=np.float64), index, s, knot_times, R_k, t_k, log_k)
+
+
+@njit(cache=True, nogil=True)
+def _deskew(points, index, s, knot_times, R_k, t_k, log_k):
+    """Point ``m`` at the pose interpolated at its time ``s[index[m]]``, the poses made once per
+    distinct time ``s``, in one compiled pass. It replaced a batched exponential and stacked
+    products (0.85 ms for 28k points alone, 2.0 ms in a run, where each numpy call waited for the
+    GIL)."""
+    D, K = s.shape[0], knot_times.shape[0]
+    R = np.empty((D, 3, 3))
+    t = np.empty((D, 3))
+    E = np.empty((3, 3))
+    for d in range(D):
+        j = min(max(np.searchsorted(knot_times, s[d], side="right") - 1, 0), K - 2)
+        alpha = (s[d] - knot_times[j]) / (knot_times[j + 1] - knot_times[j])
+        wx, wy, wz = alpha * log_k[j, 0], alpha * log_k[j, 1], alpha * log_k[j, 2]
+        theta = math.sqrt(wx * wx + wy * wy + wz * wz)
+        if theta < 1e-12:
+            x = y = z = 0.0
+        else:
+            x, y, z = wx / theta, wy / theta, wz / theta
+        sn, c = math.sin(theta), 1.0 - math.cos(theta)
+        # Rodrigues, I + sin K + (1 - cos) K^2 with K the axis' skew matrix
+        E[0, 0] = 1.0 + c * (-(y * y) - z * z)
+        E[0, 1] = -sn * z + c * (x * y)
+        E[0, 2] = sn * y + c * (x * z)
+        E[1, 0] = sn * z + c * (x * y)
+        E[1, 1] = 1.0 + c * (-(x * x) - z * z)
+        E[1, 2] = -sn * x + c * (y * z)
+        E[2, 0] = -sn * y + c * (x * z)
+        E[2, 1] = sn * x + c * (y * z)
+        E[2, 2] = 1.0 + c * (-(x * x) - y * y)
+        for a in range(3):
+            for b in range(3):
+                R[d, a, b] = R_k[j, a, 0] * E[0, b] + R_k[j, a, 1] * E[1, b] + R_k[j, a, 2] * E[2, b]
+            t[d, a] = (1.0 - alpha) * t_k[j, a] + alpha * t_k[j + 1, a]
+    out = np.empty((points.shape[0], 3))
+    for m in range(points.shape[0]):
+        k = index[m]
+        x, y, z = points[m, 0], points[m, 1], points[m, 2]
+        for i in range(3):
+            out[m, i] = R[k, i, 0] * x + R[k, i, 1] * y + R[k, i, 2] * z + t[k, i]
+    return out
 
 
 def _distinct(times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -91,17 +133,3 @@ def _distinct(times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     rank = np.empty(len(order), dtype=np.int64)
     rank[order] = np.arange(len(order))
     return values[order], rank[inverse]
-
-
-@njit(cache=True, nogil=True)
-def _apply(points, index, R, t):
-    """``R[index[m]] @ points[m] + t[index[m]]`` per point ``m``; the products summed x, z, then y:
-    the order of numpy's ``einsum("nij,nj->ni")`` that this pass replaced (0.76 -> 0.11 ms for 28k
-    points), so the deskewed points are its own to the bit."""
-    out = np.empty((points.shape[0], 3))
-    for m in range(points.shape[0]):
-        k = index[m]
-        x, y, z = points[m, 0], points[m, 1], points[m, 2]
-        for i in range(3):
-            out[m, i] = ((R[k, i, 0] * x + R[k, i, 2] * z) + R[k, i, 1] * y) + t[k, i]
-    return out
