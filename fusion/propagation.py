@@ -8,7 +8,10 @@ holds over the interval that ends at it (``dts[i]``), as in :class:`flockmap.fus
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+from numba import njit
 
 from flockmap.fusion.imu import ImuSamples
 from flockmap.geometry import se3
@@ -21,25 +24,63 @@ def integrate_nominal(p: np.ndarray, v: np.ndarray, R: np.ndarray, dts: np.ndarr
     pose ``T_world_imu`` after every step is appended to it.
 
     Step ``i``: ``a_world = R_i a_i + g``, ``p += v dt + a_world dt^2 / 2``, ``v += a_world dt``,
-    ``R_{i+1} = R_i exp(w_i dt)``. Only the rotation chain is a loop (one 3x3 product per
-    sample); the exponentials and the position/velocity sums are vectorised."""
-    dts = np.asarray(dts, dtype=np.float64)
+    ``R_{i+1} = R_i exp(w_i dt)``, in one compiled loop (a frame's 20 samples: numpy's batched
+    exponential, the product chain and the sums were 30-odd calls, each waiting for the GIL while
+    the back end's thread held it)."""
+    dts = np.ascontiguousarray(dts, dtype=np.float64)
     n = len(dts)
     if n == 0:
         return p, v, R
-    dR = se3.so3_exp_batch(np.asarray(w_imu, dtype=np.float64) * dts[:, None])
-    Rs = np.empty((n + 1, 3, 3))
-    Rs[0] = R
-    for i in range(n):
-        Rs[i + 1] = Rs[i] @ dR[i]
-    a_world = np.einsum("nij,nj->ni", Rs[:-1], np.asarray(a_imu, dtype=np.float64)) + g_world
-    dt = dts[:, None]
-    vs = v + np.cumsum(a_world * dt, axis=0)  # the velocity after each step
-    v_before = np.vstack([np.asarray(v, dtype=np.float64)[None], vs[:-1]])
-    ps = p + np.cumsum(v_before * dt + (0.5 * dt * dt) * a_world, axis=0)
+    T = _integrate(np.asarray(p, dtype=np.float64), np.asarray(v, dtype=np.float64), np.ascontiguousarray(R, dtype=np.float64),
+                   dts, np.ascontiguousarray(w_imu, dtype=np.float64).reshape(n, 3),
+                   np.ascontiguousarray(a_imu, dtype=np.float64).reshape(n, 3), np.asarray(g_world, dtype=np.float64))
     if poses is not None:
-        poses.extend(se3.make_T(Rs[i + 1], ps[i]) for i in range(n))
-    return ps[-1], vs[-1], Rs[-1]
+        poses.extend(T[:n])
+    return T[n - 1, :3, 3].copy(), T[n, 0, :3].copy(), T[n - 1, :3, :3].copy()
+
+
+@njit(cache=True, nogil=True)
+def _integrate(p, v, R, dts, w, a, g):
+    """(n + 1, 4, 4): the pose after each step, then the final velocity in row ``[n, 0, :3]``."""
+    n = dts.shape[0]
+    out = np.zeros((n + 1, 4, 4))
+    Rc = R.copy()
+    pc, vc = p.copy(), v.copy()
+    E = np.empty((3, 3))
+    Rn = np.empty((3, 3))
+    aw = np.empty(3)
+    for i in range(n):
+        dt = dts[i]
+        for r in range(3):
+            aw[r] = Rc[r, 0] * a[i, 0] + Rc[r, 1] * a[i, 1] + Rc[r, 2] * a[i, 2] + g[r]
+        for r in range(3):
+            pc[r] += vc[r] * dt + 0.5 * dt * dt * aw[r]
+            vc[r] += aw[r] * dt
+        wx, wy, wz = w[i, 0] * dt, w[i, 1] * dt, w[i, 2] * dt
+        theta = math.sqrt(wx * wx + wy * wy + wz * wz)
+        if theta < 1e-12:
+            x = y = z = 0.0
+        else:
+            x, y, z = wx / theta, wy / theta, wz / theta
+        sn, c = math.sin(theta), 1.0 - math.cos(theta)
+        E[0, 0] = 1.0 + c * (-(y * y) - z * z)
+        E[0, 1] = -sn * z + c * (x * y)
+        E[0, 2] = sn * y + c * (x * z)
+        E[1, 0] = sn * z + c * (x * y)
+        E[1, 1] = 1.0 + c * (-(x * x) - z * z)
+        E[1, 2] = -sn * x + c * (y * z)
+        E[2, 0] = -sn * y + c * (x * z)
+        E[2, 1] = sn * x + c * (y * z)
+        E[2, 2] = 1.0 + c * (-(x * x) - y * y)
+        for r in range(3):
+            for k in range(3):
+                Rn[r, k] = Rc[r, 0] * E[0, k] + Rc[r, 1] * E[1, k] + Rc[r, 2] * E[2, k]
+        Rc[:, :] = Rn
+        out[i, :3, :3] = Rc
+        out[i, :3, 3] = pc
+        out[i, 3, 3] = 1.0
+    out[n, 0, :3] = vc
+    return out
 
 
 def sweep_poses(t0: float, T_world_imu0: np.ndarray, v_world0: np.ndarray, ba: np.ndarray, bg: np.ndarray,

@@ -281,3 +281,30 @@ def test_adaptive_r_tracks_the_true_measurement_noise():
     for _ in range(30):
         quiet.observe(np.full(6, 1e-4), np.eye(6) * 1e-9, np.eye(6) * 1e-2)
     np.testing.assert_allclose(quiet.scales(), [1.0, 1.0])
+
+
+def test_nominal_integration_is_the_strapdown_step_by_step():
+    """The compiled loop against the definition, one sample at a time: a_world = R a + g,
+    p += v dt + a_world dt^2 / 2, v += a_world dt, R = R exp(w dt); with the poses after each step."""
+    from flockmap.fusion.propagation import integrate_nominal
+
+    rng = np.random.default_rng(4)
+    n = 25
+    dts = rng.uniform(0.004, 0.006, n)
+    w, a = rng.normal(0.0, 0.5, (n, 3)), rng.normal([0.0, 0.0, 9.81], 1.0, (n, 3))
+    w[3] = 0.0  # a sample without rotation
+    g = np.array([0.0, 0.0, -9.81])
+    p0, v0, R0 = np.array([1.0, 2.0, 0.5]), np.array([3.0, -1.0, 0.2]), se3.so3_exp(np.array([0.1, -0.2, 0.3]))
+    poses = []
+    p1, v1, R1 = integrate_nominal(p0, v0, R0, dts, w, a, g, poses)
+    p, v, R = p0.copy(), v0.copy(), R0.copy()
+    for i in range(n):
+        a_world = R @ a[i] + g
+        p = p + v * dts[i] + 0.5 * dts[i] ** 2 * a_world
+        v = v + a_world * dts[i]
+        R = R @ se3.so3_exp(w[i] * dts[i])
+        np.testing.assert_allclose(poses[i], se3.make_T(R, p), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(p1, p, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(v1, v, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(R1, R, rtol=0, atol=1e-12)
+    assert len(poses) == n
