@@ -128,7 +128,7 @@ class LoopClosingBackend(KeyframeGraph):
         """Keep the whole scan and the Scan Context of a keyframe in a new place; of a revisit only
         the points in voxels that no stored point occupies (the points that add to the map)."""
         kf.revisit_of = self._revisited(kf)
-        keys = voxel_keys(self.keyframe_points_world(kf.key), self.params.keyframe_voxel)
+        keys = voxel_keys(kf.points, self.params.keyframe_voxel, self.graph.pose(kf.key))  # at its graph pose
         if kf.revisit_of is None:
             self.scan_db.add(kf.key, kf.place)
         else:
@@ -161,7 +161,7 @@ class LoopClosingBackend(KeyframeGraph):
         stored = self.keyframes[: len(self._occupied_at)]
         self._occupied = KeySet()
         for kf in stored:
-            self._occupied.add(voxel_keys(self.keyframe_points_world(kf.key), self.params.keyframe_voxel))
+            self._occupied.add(voxel_keys(kf.points, self.params.keyframe_voxel, self.graph.pose(kf.key)))
         self._occupied_at = list(self.graph.positions()[: len(stored)].copy())
 
     def stored_nbytes(self) -> int:

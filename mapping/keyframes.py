@@ -28,7 +28,7 @@ class KeyframeSelector:
 
     def _keys(self, T_world_sensor: np.ndarray, points_sensor: np.ndarray) -> np.ndarray:
         """The world voxel key of every point (repeats included)."""
-        return voxel_keys(se3.transform_points(T_world_sensor, points_sensor), self.overlap_voxel)
+        return voxel_keys(points_sensor, self.overlap_voxel, T_world_sensor)
 
     def overlap(self, T_world_sensor: np.ndarray, points_sensor: np.ndarray) -> float:
         """Fraction of the scan's occupied voxels that the last keyframe's scan also occupies."""

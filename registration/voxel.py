@@ -13,18 +13,46 @@ from flockmap.registration.errors import RegistrationError
 _OFFSET = 1 << 20  # +-1M voxels per axis
 
 
-def voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
-    """One int64 key per point: its voxel's integer coordinates packed 21 bits per axis.
+def voxel_keys(points: np.ndarray, voxel_size: float, T_world_points: np.ndarray | None = None) -> np.ndarray:
+    """One int64 key per point (moved by ``T_world_points`` first, when given): its voxel's
+    integer coordinates packed 21 bits per axis, in one compiled pass (numpy's transform, floor,
+    cast, bounds and shifts were ten calls, each of which waited for the GIL on a busy thread).
 
     Coordinates must lie within +-2^20 voxels of the origin (+-210 km at 0.2 m); beyond that
-    keys would collide, so it is an error.
+    keys would collide, so it is an error (as is a non-finite point).
     """
-    ijk = np.floor(points * (1.0 / voxel_size)).astype(np.int64) + _OFFSET
-    if len(ijk) and (ijk.min() < 0 or ijk.max() >= 2 * _OFFSET):
+    pts = np.asarray(points)
+    if pts.dtype != np.float32:
+        pts = np.asarray(pts, dtype=np.float64)
+    T = _IDENTITY if T_world_points is None else np.asarray(T_world_points, dtype=np.float64)
+    keys, ok = _voxel_keys(np.ascontiguousarray(pts), 1.0 / float(voxel_size), np.ascontiguousarray(T[:3, :3]),
+                           np.ascontiguousarray(T[:3, 3]))
+    if not ok:
         raise RegistrationError(
             f"points beyond +-{_OFFSET * voxel_size / 1000:.0f} km of the origin cannot be voxelised at {voxel_size} m"
         )
-    return (ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2]
+    return keys
+
+
+_IDENTITY = np.eye(4)
+
+
+@njit(cache=True, nogil=True)
+def _voxel_keys(points, inv_voxel, R, t):
+    n = points.shape[0]
+    keys = np.empty(n, dtype=np.int64)
+    top = float(2 * _OFFSET)
+    for m in range(n):
+        x, y, z = float(points[m, 0]), float(points[m, 1]), float(points[m, 2])
+        key = 0
+        for d in range(3):
+            c = R[d, 0] * x + R[d, 1] * y + R[d, 2] * z + t[d]
+            v = math.floor(c * inv_voxel) + _OFFSET
+            if not (0.0 <= v < top):  # also false for nan
+                return keys, False
+            key = (key << 21) | int(v)
+        keys[m] = key
+    return keys, True
 
 
 class VoxelSet:

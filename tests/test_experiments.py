@@ -9,6 +9,8 @@ import pytest
 
 from flockmap.cli import main
 from flockmap.experiments.fig3 import run_fig3
+from flockmap.geometry import se3
+from flockmap.registration.errors import RegistrationError
 from flockmap.registration.voxel import voxel_keys
 
 
@@ -61,6 +63,22 @@ def test_voxel_keys_refuse_coordinates_that_would_collide():
     assert len(set(voxel_keys(np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]]), 0.5))) == 3
     with pytest.raises(RegistrationError, match="km of the origin"):
         voxel_keys(np.array([[0.0, 0.0, 3.0e5]]), 0.2)
+
+
+def test_voxel_keys_are_the_packed_floor_of_each_point_moved_by_the_pose():
+    rng = np.random.default_rng(8)
+    pts = rng.uniform(-500.0, 500.0, (5000, 3))
+    ijk = np.floor(pts / 0.2).astype(np.int64) + (1 << 20)
+    np.testing.assert_array_equal(voxel_keys(pts, 0.2), (ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2])
+    T = se3.from_rotvec_translation([0.3, -0.2, 1.1], [12.0, -4.0, 0.5])
+    moved = se3.transform_points(T, pts)
+    # the same keys as the points moved first, but for a point on a voxel face by rounding
+    assert (voxel_keys(pts, 0.2, T) != voxel_keys(moved, 0.2)).mean() < 1e-3
+    np.testing.assert_array_equal(voxel_keys(pts.astype(np.float32), 0.2, T),
+                                  voxel_keys(pts.astype(np.float32).astype(np.float64), 0.2, T))
+    with pytest.raises(RegistrationError):
+        voxel_keys(np.array([[0.0, np.nan, 0.0]]), 0.2)
+    assert voxel_keys(np.zeros((0, 3)), 0.2).shape == (0,)
 
 
 def test_bench_pose_graph_cli(tmp_path, capsys):
