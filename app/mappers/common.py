@@ -214,12 +214,21 @@ class ScanClock:
 def _robust_line(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
     """(slope, intercept) of y on x: least squares, refitted without the points more than three
     median absolute deviations off the first line."""
-    slope, intercept = np.polyfit(x, y, 1)
+    slope, intercept = _line(x, y)
     r = np.abs(y - (intercept + slope * x))
     inliers = r <= 3.0 * max(float(np.median(r)), 1e-9)
     if 3 <= inliers.sum() < len(x):
-        slope, intercept = np.polyfit(x[inliers], y[inliers], 1)
-    return float(slope), float(intercept)
+        slope, intercept = _line(x[inliers], y[inliers])
+    return slope, intercept
+
+
+def _line(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """Least squares (slope, intercept) from the centred sums: ``np.polyfit(x, y, 1)``'s line
+    without its SVD (0.3 ms a scan with two fits over 100 stamps)."""
+    xm, ym = float(x.mean()), float(y.mean())
+    dx = x - xm
+    slope = float(dx @ (y - ym)) / float(dx @ dx)
+    return slope, ym - slope * xm
 
 
 def imu_rate_hz(imu: ImuSamples | None) -> float | None:
