@@ -31,7 +31,10 @@ entries (timings in the docstring of :class:`ScanContextDatabase`).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+from numba import njit
 
 from flockmap.errors import FlockmapError
 
@@ -76,25 +79,42 @@ def scan_context(points_sensor: np.ndarray, num_rings: int = 20, num_sectors: in
         if pts.size == 0:
             return np.zeros((num_rings, num_sectors), dtype=np.float32)
         raise ValueError(f"points_sensor must be Nx3, got shape {pts.shape}")
-    desc = np.zeros(num_rings * num_sectors, dtype=np.float32)
     if len(pts) == 0:
-        return desc.reshape(num_rings, num_sectors)
-    x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
-    if not (np.isfinite(x).all() and np.isfinite(y).all() and np.isfinite(z).all()):
+        return np.zeros((num_rings, num_sectors), dtype=np.float32)
+    if pts.dtype != np.float32:
+        pts = np.asarray(pts, dtype=np.float64)
+    desc, finite = _descriptor(np.ascontiguousarray(pts[:, :3]), num_rings, num_sectors, float(max_radius),
+                               float(lidar_height))
+    if not finite:
         raise ScanContextError("scan_context: the cloud holds non-finite points")
-    r = np.hypot(x, y)
-    keep = r < max_radius
-    if not keep.all():
-        x, y, z, r = x[keep], y[keep], z[keep], r[keep]
-    ring = (r * (num_rings / max_radius)).astype(np.intp)
-    np.minimum(ring, num_rings - 1, out=ring)  # float rounding just below max_radius
-    theta = np.arctan2(y, x)  # (-pi, pi]
-    theta[theta < 0.0] += 2.0 * np.pi
-    sector = (theta * (num_sectors / (2.0 * np.pi))).astype(np.intp)
-    np.minimum(sector, num_sectors - 1, out=sector)
-    height = (z + lidar_height).astype(np.float32)
-    np.maximum.at(desc, ring * num_sectors + sector, height)  # clips at 0: desc starts at 0
     return desc.reshape(num_rings, num_sectors)
+
+
+@njit(cache=True, nogil=True)
+def _descriptor(pts, num_rings, num_sectors, max_radius, lidar_height):
+    """(flat descriptor, all finite) in one compiled pass (it was a dozen numpy calls and a
+    ``maximum.at``, each of which waited for the GIL on the back end's thread: 14-16 ms a KITTI
+    keyframe there, 3.2 ms alone)."""
+    desc = np.zeros(num_rings * num_sectors, dtype=np.float32)
+    ring_scale = num_rings / max_radius
+    sector_scale = num_sectors / (2.0 * np.pi)
+    for m in range(pts.shape[0]):
+        x, y, z = float(pts[m, 0]), float(pts[m, 1]), float(pts[m, 2])
+        if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
+            return desc, False
+        r = math.hypot(x, y)
+        if not r < max_radius:
+            continue
+        ring = min(int(r * ring_scale), num_rings - 1)  # float rounding just below max_radius
+        theta = math.atan2(y, x)  # (-pi, pi]
+        if theta < 0.0:
+            theta += 2.0 * np.pi
+        sector = min(int(theta * sector_scale), num_sectors - 1)
+        height = np.float32(z + lidar_height)
+        b = ring * num_sectors + sector
+        if height > desc[b]:  # clips at 0: desc starts at 0
+            desc[b] = height
+    return desc, True
 
 
 def _check_desc(desc: np.ndarray, name: str = "desc") -> np.ndarray:
