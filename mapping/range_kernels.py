@@ -227,3 +227,31 @@ def mark_seen_through(xs, ys, zs, candidates, removed, center, R_sensor_world, r
                 lo, hi = ground[0, ring, sector], ground[1, ring, sector]
                 if z > hi + g_margin and z < lo + low:  # nan: both false
                     removed[i] = True
+
+
+@njit(cache=True, nogil=True)
+def bin_extremes(points, bin_r, bin_az, min_r, rings, sectors):
+    """(lowest z, highest z, count) per horizontal polar bin (``ring * sectors + sector``) of the
+    sensor-frame float64 ``points`` (the origin itself left out), for the ground bins of
+    :func:`flockmap.mapping.visibility._ground_bins`, in float64 as the numpy version it replaced
+    (a dozen calls and two ``ufunc.at``, each waiting for the GIL on the back end's thread)."""
+    nb = rings * sectors
+    lo = np.full(nb, np.inf)
+    hi = np.full(nb, -np.inf)
+    count = np.zeros(nb, dtype=np.int64)
+    for i in range(points.shape[0]):
+        x, y, z = points[i, 0], points[i, 1], points[i, 2]
+        if not x * x + y * y + z * z > 0.0:
+            continue
+        rho = np.sqrt(x * x + y * y)
+        ring = int(math.floor(rho / bin_r))
+        if not (rho >= min_r and ring < rings):
+            continue
+        az = math.atan2(y, x)
+        if az < 0.0:
+            az += 2.0 * np.pi
+        b = ring * sectors + int(math.floor(az / bin_az)) % sectors
+        lo[b] = min(lo[b], z)
+        hi[b] = max(hi[b], z)
+        count[b] += 1
+    return lo, hi, count

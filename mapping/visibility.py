@@ -108,7 +108,7 @@ class RangeImage:
             return RangeImage(np.full((1, cols), np.inf, dtype=np.float16), 0.0, az_res, el_res)
         ground = None
         if params.ground_test:
-            ground = _ground_bins(pts[np.einsum("ij,ij->i", pts, pts) > 0], params)
+            ground = _ground_bins(pts, params)
         return RangeImage(img.astype(np.float16), float(el0), az_res, el_res, ground,
                           None if sweep is None else column_origins)
 
@@ -139,17 +139,6 @@ class RangeImage:
 _NO_GROUND = np.zeros((2, 0, 0), dtype=np.float32)
 
 
-def _bin_index(points: np.ndarray, params: VisibilityParams, rings: int, sectors: int):
-    """(flat bin index, inside) of sensor-frame points in the horizontal polar grid (the test's
-    side of it is :func:`flockmap.mapping.range_kernels.mark_seen_through`)."""
-    x, y = points[:, 0], points[:, 1]
-    rho = np.sqrt(x * x + y * y)
-    ring = np.floor(rho / params.bin_range_m).astype(np.int64)
-    sector = np.floor(_azimuth(x, y) / np.radians(params.bin_azimuth_deg)).astype(np.int64) % sectors
-    inside = (rho >= params.min_range) & (ring < rings)
-    return np.where(inside, ring * sectors + sector, 0), inside
-
-
 def _grid_shape(params: VisibilityParams) -> tuple[int, int]:
     return int(np.ceil(params.max_range / params.bin_range_m)), int(np.ceil(360.0 / params.bin_azimuth_deg))
 
@@ -159,14 +148,9 @@ def _ground_bins(points_sensor: np.ndarray, params: VisibilityParams) -> np.ndar
     the lowest and highest z of the scan's returns, kept (else nan) only where they span at most
     ``flat_height_m``: there the scan saw bare ground and nothing standing on it."""
     rings, sectors = _grid_shape(params)
-    p = np.asarray(points_sensor, dtype=np.float64)
-    idx, inside = _bin_index(p, params, rings, sectors)
-    idx, z = idx[inside], p[inside, 2]
-    lo = np.full(rings * sectors, np.inf)
-    hi = np.full(rings * sectors, -np.inf)
-    np.minimum.at(lo, idx, z)
-    np.maximum.at(hi, idx, z)
-    count = np.bincount(idx, minlength=rings * sectors)
+    p = np.ascontiguousarray(points_sensor, dtype=np.float64)
+    lo, hi, count = range_kernels.bin_extremes(p, float(params.bin_range_m), float(np.radians(params.bin_azimuth_deg)),
+                                               float(params.min_range), rings, sectors)
     bare = (count >= params.bin_min_points) & (hi - lo <= params.flat_height_m)
     # a bin next to one with something standing in it says nothing (a wall's foot seen at grazing
     # incidence, an object straddling the bin edge): like the range image's erosion
@@ -176,13 +160,6 @@ def _ground_bins(points_sensor: np.ndarray, params: VisibilityParams) -> np.ndar
     out = np.full((2, rings * sectors), np.nan)
     out[0, bare], out[1, bare] = lo[bare], hi[bare]
     return out.reshape(2, rings, sectors).astype(np.float16)
-
-
-def _azimuth(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Azimuth in [0, 2 pi) (in place of ``np.mod``, which costs a division per point)."""
-    az = np.arctan2(y, x)
-    az[az < 0.0] += 2.0 * np.pi
-    return az
 
 
 _DIRECT_POINTS = 50_000  # at most this many points: no grid (measured: 3283 points, 4 views, 2.1 -> 1.2 ms)
