@@ -53,7 +53,8 @@ def _kiss(frames) -> tuple[Trajectory, float]:
     poses, busy = [], 0.0
     for f in frames:
         t0 = time.perf_counter()
-        kiss.register_frame(f.points, no_stamps)
+        # the per-point times when the data has them, as `compare` gives them (kiss-icp deskews)
+        kiss.register_frame(f.points, no_stamps if f.point_times is None else f.point_times)
         busy += time.perf_counter() - t0
         poses.append(np.array(kiss.last_pose, dtype=np.float64))
     return Trajectory(np.array(poses), np.array([f.timestamp for f in frames])), busy
