@@ -8,8 +8,6 @@ holds over the interval that ends at it (``dts[i]``), as in :class:`flockmap.fus
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from numba import njit
 
@@ -46,7 +44,6 @@ def _integrate(p, v, R, dts, w, a, g):
     out = np.zeros((n + 1, 4, 4))
     Rc = R.copy()
     pc, vc = p.copy(), v.copy()
-    E = np.empty((3, 3))
     Rn = np.empty((3, 3))
     aw = np.empty(3)
     for i in range(n):
@@ -56,25 +53,7 @@ def _integrate(p, v, R, dts, w, a, g):
         for r in range(3):
             pc[r] += vc[r] * dt + 0.5 * dt * dt * aw[r]
             vc[r] += aw[r] * dt
-        wx, wy, wz = w[i, 0] * dt, w[i, 1] * dt, w[i, 2] * dt
-        theta = math.sqrt(wx * wx + wy * wy + wz * wz)
-        if theta < 1e-12:
-            x = y = z = 0.0
-        else:
-            x, y, z = wx / theta, wy / theta, wz / theta
-        sn, c = math.sin(theta), 1.0 - math.cos(theta)
-        E[0, 0] = 1.0 + c * (-(y * y) - z * z)
-        E[0, 1] = -sn * z + c * (x * y)
-        E[0, 2] = sn * y + c * (x * z)
-        E[1, 0] = sn * z + c * (x * y)
-        E[1, 1] = 1.0 + c * (-(x * x) - z * z)
-        E[1, 2] = -sn * x + c * (y * z)
-        E[2, 0] = -sn * y + c * (x * z)
-        E[2, 1] = sn * x + c * (y * z)
-        E[2, 2] = 1.0 + c * (-(x * x) - y * y)
-        for r in range(3):
-            for k in range(3):
-                Rn[r, k] = Rc[r, 0] * E[0, k] + Rc[r, 1] * E[1, k] + Rc[r, 2] * E[2, k]
+        se3.compose_exp_into(Rc, w[i, 0] * dt, w[i, 1] * dt, w[i, 2] * dt, Rn)
         Rc[:, :] = Rn
         out[i, :3, :3] = Rc
         out[i, :3, 3] = pc

@@ -18,8 +18,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import math
-
 import numpy as np
 from numba import njit
 
@@ -88,30 +86,11 @@ def _deskew(points, index, s, knot_times, R_k, t_k, log_k):
     D, K = s.shape[0], knot_times.shape[0]
     R = np.empty((D, 3, 3))
     t = np.empty((D, 3))
-    E = np.empty((3, 3))
     for d in range(D):
         j = min(max(np.searchsorted(knot_times, s[d], side="right") - 1, 0), K - 2)
         alpha = (s[d] - knot_times[j]) / (knot_times[j + 1] - knot_times[j])
-        wx, wy, wz = alpha * log_k[j, 0], alpha * log_k[j, 1], alpha * log_k[j, 2]
-        theta = math.sqrt(wx * wx + wy * wy + wz * wz)
-        if theta < 1e-12:
-            x = y = z = 0.0
-        else:
-            x, y, z = wx / theta, wy / theta, wz / theta
-        sn, c = math.sin(theta), 1.0 - math.cos(theta)
-        # Rodrigues, I + sin K + (1 - cos) K^2 with K the axis' skew matrix
-        E[0, 0] = 1.0 + c * (-(y * y) - z * z)
-        E[0, 1] = -sn * z + c * (x * y)
-        E[0, 2] = sn * y + c * (x * z)
-        E[1, 0] = sn * z + c * (x * y)
-        E[1, 1] = 1.0 + c * (-(x * x) - z * z)
-        E[1, 2] = -sn * x + c * (y * z)
-        E[2, 0] = -sn * y + c * (x * z)
-        E[2, 1] = sn * x + c * (y * z)
-        E[2, 2] = 1.0 + c * (-(x * x) - y * y)
+        se3.compose_exp_into(R_k[j], alpha * log_k[j, 0], alpha * log_k[j, 1], alpha * log_k[j, 2], R[d])
         for a in range(3):
-            for b in range(3):
-                R[d, a, b] = R_k[j, a, 0] * E[0, b] + R_k[j, a, 1] * E[1, b] + R_k[j, a, 2] * E[2, b]
             t[d, a] = (1.0 - alpha) * t_k[j, a] + alpha * t_k[j + 1, a]
     out = np.empty((points.shape[0], 3))
     for m in range(points.shape[0]):

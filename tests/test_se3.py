@@ -140,3 +140,12 @@ def test_rotation_between_is_the_shortest_arc():
         angle = np.arccos(np.clip(u @ v, -1, 1))
         assert se3.rotation_angle(R) == pytest.approx(angle, abs=1e-9)  # no more turn than needed
     np.testing.assert_allclose(se3.rotation_between([0, 0, -1.0], [0, 0, 1.0]) @ [0, 0, -1.0], [0, 0, 1.0], atol=1e-12)
+
+
+def test_compiled_compose_exp_is_the_product_with_rodrigues():
+    rng = np.random.default_rng(12)
+    R = se3.so3_exp(rng.normal(size=3))
+    out = np.empty((3, 3))
+    for w in (rng.normal(size=3), np.array([1e-14, 0.0, 0.0]), np.array([0.0, 0.0, np.pi - 1e-9])):
+        se3.compose_exp_into(R, w[0], w[1], w[2], out)
+        np.testing.assert_allclose(out, R @ se3.so3_exp(w), rtol=0, atol=1e-14)

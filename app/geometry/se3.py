@@ -13,7 +13,10 @@ Conventions, used everywhere in the code base:
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+from numba import njit
 from scipy.spatial.transform import Rotation
 
 _EPS = 1e-12
@@ -48,6 +51,27 @@ def so3_exp_batch(rotvecs: np.ndarray) -> np.ndarray:
     K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = z, -y, x
     s, c = np.sin(theta)[:, None, None], (1.0 - np.cos(theta))[:, None, None]
     return np.eye(3)[None] + s * K + c * (K @ K)
+
+
+@njit(cache=True, nogil=True)
+def compose_exp_into(R, wx, wy, wz, out):
+    """``out = R @ exp([wx, wy, wz])`` (3x3, Rodrigues as :func:`so3_exp_batch`) inside compiled
+    loops: the deskewing's and the IMU integration's per-step rotation."""
+    theta = math.sqrt(wx * wx + wy * wy + wz * wz)
+    if theta < 1e-12:
+        x = y = z = 0.0
+    else:
+        x, y, z = wx / theta, wy / theta, wz / theta
+    sn, c = math.sin(theta), 1.0 - math.cos(theta)
+    # I + sin K + (1 - cos) K^2 with K the axis' skew matrix
+    e00, e01, e02 = 1.0 + c * (-(y * y) - z * z), -sn * z + c * (x * y), sn * y + c * (x * z)
+    e10, e11, e12 = sn * z + c * (x * y), 1.0 + c * (-(x * x) - z * z), -sn * x + c * (y * z)
+    e20, e21, e22 = -sn * y + c * (x * z), sn * x + c * (y * z), 1.0 + c * (-(x * x) - y * y)
+    for a in range(3):
+        r0, r1, r2 = R[a, 0], R[a, 1], R[a, 2]
+        out[a, 0] = r0 * e00 + r1 * e10 + r2 * e20
+        out[a, 1] = r0 * e01 + r1 * e11 + r2 * e21
+        out[a, 2] = r0 * e02 + r1 * e12 + r2 * e22
 
 
 def random_rotvecs(rng: np.random.Generator, n: int) -> np.ndarray:
