@@ -20,8 +20,9 @@ onto a coarse voxel map (``coarse_voxel_size``, fed the same scans) with a gate 
 second fine pass starts from its result; the fine pass from the guess and the one through the
 coarse map compete (more inliers, else the lower mean residual), so a coarse pass that settled
 off cannot pull a good guess away. A coarse result that agrees with the fine pass from the
-guess (it moves no point within ``max_range`` by half the fine gate) needs no second fine pass. At 10 Hz with an IMU that never happens; at 2 Hz (nuScenes,
-metres between frames) it does every frame.
+guess (it moves no point within ``max_range`` by half the fine gate, once the threshold rests on
+measured corrections) needs no second fine pass. At 10 Hz with an IMU the coarse pass never
+runs; at 2 Hz (nuScenes, metres between frames) it does every frame.
 
 Information: small_gicp's final Hessian ``H = sum J^T M J`` is over a right perturbation
 ``[rotation, translation]`` of ``T_world_sensor`` (``T * exp(delta)``, small_gicp's own update),

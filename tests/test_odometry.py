@@ -233,3 +233,24 @@ def test_range_crop_keeps_the_points_in_the_band_in_order():
     np.testing.assert_array_equal(crop_range(pts, 1.0, 80.0), pts[(r >= 1.0) & (r <= 80.0)])
     assert crop_range(pts.astype(np.float32), 1.0, 80.0).dtype == np.float64
     assert crop_range(np.zeros((0, 3)), 1.0, 80.0).shape == (0, 3)
+
+
+def test_a_coarse_result_that_agrees_skips_the_second_fine_pass_and_one_that_does_not_runs_it():
+    """Once the threshold rests on measured corrections (here one of 0.5 m: 1.5 m, wider than a
+    fine voxel), the coarse pass checks the fine pass from the guess: from a guess 10 cm off both
+    land together, and no second fine pass runs; from 2.5 m off the fine pass from the guess is
+    lost, the coarse result is far from it, and the fine pass through it is taken."""
+    cfg = load_config()
+    scen = build_scenario(cfg.simulator)
+    T0, T1 = scen.T_world_lidar(np.array([60, 63]) / cfg.simulator.rate_hz)
+    for offset, agreed, chosen in (([0.1, -0.05, 0.0], 1, 0), ([2.5, 1.5, 0.0], 0, 1)):
+        odom = LidarOdometry(odometry_params(cfg))
+        odom.update_map(odom.prepare(scen.scan(60).points), T0)
+        odom.threshold.update(se3.make_T(t=[0.5, 0.0, 0.0]), motion=1.0)
+        assert odom.threshold.measured and odom.threshold.value > odom.params.map_voxel_size
+        guess = T1 @ se3.from_rotvec_translation([0.0, 0.0, np.radians(3.0) if chosen else 0.0], offset)
+        result = odom.register(odom.prepare(scen.scan(63).points), guess)
+        assert result.converged, result.reason
+        trans, rot = se3.pose_error(T1, result.T_target_source)
+        assert trans < 0.03 and rot < 0.2, (offset, trans, rot)
+        assert (odom.coarse_passes, odom.coarse_agreed, odom.coarse_chosen) == (1, agreed, chosen), offset

@@ -468,13 +468,15 @@ class LidarMapper(FrameLog):
         """Drop the map points some keyframe's scan saw through (:mod:`flockmap.mapping.visibility`):
         the views of the keyframes taken while the gate was open at some time since (a view made
         before the first probe, which then saw no movers, nor any later one, goes unused)."""
-        if not self._visibility.enabled or not any(v is not None and self._movers(v[0]) for v in self._views):
+        if not self._visibility.enabled:
+            return
+        used = [(i, v[1]) for i, v in enumerate(self._views) if v is not None and self._movers(v[0])]
+        if not used:
             return
         if self._backend is not None:
-            poses = [self._backend.graph.pose(k.key) for k in self._backend.keyframes]
+            views = [(self._backend.graph.pose(self._backend.keyframes[i].key), image) for i, image in used]
         else:
-            poses = self._view_poses
-        views = [(T, v[1]) for T, v in zip(poses, self._views) if v is not None and self._movers(v[0])]
+            views = [(self._view_poses[i], image) for i, image in used]
         removed = seen_through_mask(self._vmap.points, views, self._visibility, num_threads=self._odom.threads)
         self.stats.seen_through_removed = int(removed.sum())
         self._vmap = self._vmap.subset(~removed)
