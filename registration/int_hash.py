@@ -56,7 +56,7 @@ def first_occurrences(keys):
 class KeySet:
     """A set of distinct non-negative int64 keys (voxel keys): membership, shared counts and
     insertion. The table doubles when it would be more than half full, so a set that grows by a
-    keyframe at a time is rebuilt a logarithmic number of times (a sorted array, ``VoxelSet``,
+    keyframe at a time is rebuilt a logarithmic number of times (a sorted array, as ``VoxelSet`` was,
     copies itself at every insertion: adding 15k random keys to 300k took 4.3 ms there and 0.46 ms
     here, asking for them 3.5 and 0.30 ms, in one process)."""
 

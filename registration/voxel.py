@@ -9,6 +9,7 @@ import open3d as o3d
 from numba import njit
 
 from flockmap.registration.errors import RegistrationError
+from flockmap.registration.int_hash import KeySet, first_occurrences
 
 _OFFSET = 1 << 20  # +-1M voxels per axis
 
@@ -56,28 +57,30 @@ def _voxel_keys(points, inv_voxel, R, t):
 
 
 class VoxelSet:
-    """The set of occupied voxels, as a sorted key array: membership and insertion in O(n log m)."""
+    """The set of occupied voxels, in a compiled hash set (:class:`~flockmap.registration.int_hash.KeySet`):
+    membership and insertion in O(n), whatever the map's size. It was a sorted key array, which
+    every insertion copied whole: on the motion-distorted 150 m world a keyframe's integration
+    into the exported map grew to 6 ms (28k points against a million voxels), 3.4 s of a run."""
 
     def __init__(self, voxel_size: float):
         self.voxel_size = voxel_size
-        self.keys = np.zeros(0, dtype=np.int64)
+        self._keys = KeySet()
 
     def __len__(self) -> int:
-        return len(self.keys)
+        return len(self._keys)
 
     def new_points(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(indices, keys) of the first point of every voxel that is not in the set yet."""
+        """(indices, keys) of the first point of every voxel that is not in the set yet, in
+        ascending key order (``np.unique``'s)."""
         keys = voxel_keys(points, self.voxel_size)
-        uniq, first = np.unique(keys, return_index=True)
-        if len(self.keys):
-            pos = np.minimum(np.searchsorted(self.keys, uniq), len(self.keys) - 1)
-            fresh = self.keys[pos] != uniq
-            uniq, first = uniq[fresh], first[fresh]
-        return first, uniq
+        first, _ = first_occurrences(keys)
+        first = first[~self._keys.contains(keys[first])]
+        order = np.argsort(keys[first], kind="stable")
+        return first[order], keys[first[order]]
 
-    def insert(self, sorted_new_keys: np.ndarray) -> None:
-        """Insert keys returned by :meth:`new_points` (sorted, unique, absent)."""
-        self.keys = np.insert(self.keys, np.searchsorted(self.keys, sorted_new_keys), sorted_new_keys)
+    def insert(self, new_keys: np.ndarray) -> None:
+        """Insert keys returned by :meth:`new_points`."""
+        self._keys.add(new_keys)
 
 
 def to_o3d(points: np.ndarray, normals: np.ndarray | None = None) -> o3d.geometry.PointCloud:

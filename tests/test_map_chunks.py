@@ -32,3 +32,22 @@ def test_map_chunks_are_the_map_points_in_bounded_pieces():
 
     assert len(a) == len(b) > 10_000
     np.testing.assert_array_equal(rows(a.points), rows(b.points))
+
+
+def test_voxel_map_keeps_the_first_point_of_each_voxel_in_key_order():
+    """VoxelMap against np.unique over the batches so far: each batch adds the first point of
+    every voxel no earlier batch holds, in ascending key order (the order the map's points, and so
+    the exported PLY, have)."""
+    from flockmap.registration.voxel import voxel_keys
+
+    rng = np.random.default_rng(3)
+    batches = [rng.uniform(-5, 5, (4000, 3)) + [0.7 * i, 0.0, 0.0] for i in range(6)]
+    vmap, seen, expected = VoxelMap(0.2), np.zeros(0, dtype=np.int64), []
+    for b in batches:
+        vmap.integrate(b)
+        keys, first = np.unique(voxel_keys(b, 0.2), return_index=True)
+        fresh = ~np.isin(keys, seen)
+        expected.append(b[first[fresh]])
+        seen = np.union1d(seen, keys)
+    np.testing.assert_array_equal(vmap.points, np.concatenate(expected))
+    assert len(vmap) == len(seen) and len(vmap.voxels) == len(seen)
