@@ -138,7 +138,9 @@ class LidarMapper(FrameLog):
         self._ground = params_from(GroundParams, cfg.ground)
         self._ground_map = GroundHeightMap(self._ground.cell_size, self._ground.max_observations,
                                            self._ground.map_radius)
-        self._views: list[tuple[float, RangeImage] | None] = []  # (time, view) per map keyframe (backend keyframe), with visibility removal
+        # (time, view) per map keyframe (backend keyframe), with visibility removal; a view taken before the
+        # first probe holds its scan (points, sweep) instead, imaged only if the final removal asks it
+        self._views: list[tuple[float, RangeImage | tuple] | None] = []
         v = self._visibility
         self._odometry_horizon_s = 1.5 * max(v.lags_s) + v.odometry_map_delay_s  # what the odometry's tests ask
         self._recent = RecentViews(v.lags_s, v, max(self._odometry_horizon_s, 2.0 * v.scan_window_s))  # recent scans' views
@@ -349,7 +351,9 @@ class LidarMapper(FrameLog):
         that long after it are in (:class:`~flockmap.mapping.moving_points.KeyframeJudge`), judged in
         the frame of the recent views (``T_local``, the pose its scan entered the local map at)."""
         T = np.array(T_world_sensor, dtype=np.float64)
-        view = t if self._movers(t) else None  # a keyframe's view only while movers are about (map.visibility.movers_gate)
+        # a keyframe's view only while movers are about (map.visibility.movers_gate); before the first
+        # probe's verdict (decided here, on the front end's thread) its image waits until asked
+        view = (t, self._visibility.movers_gate and self._gate.probes == 0) if self._movers(t) else None
         if self._backend is None:
             if self._map_keyframes.is_keyframe(T):
                 self._background.submit(functools.partial(self._add_map_scan, scan.points, T, scan.sweep, view))
@@ -404,15 +408,15 @@ class LidarMapper(FrameLog):
         backend.mark_keyframe_mapped(key)
 
     def _add_map_scan(self, points_sensor: np.ndarray, T_world_sensor: np.ndarray, sweep: Sweep | None,
-                      view: float | None) -> None:
-        """Without a back end: the scan's view (made at ``view``, its time, unless None), and the scan into the voxel map at its pose
+                      view: tuple[float, bool] | None) -> None:
+        """Without a back end: the scan's view (``view``: see :meth:`_add_view`), and the scan into the voxel map at its pose
         (at once, or after the scans around it: :meth:`_admit`)."""
         if not self._judging():
             self._vmap.integrate(se3.transform_points(T_world_sensor, points_sensor))
         self._add_view(points_sensor, sweep, view, T_world_sensor)
 
     def _add_keyframe(self, frame_index: int, points_sensor: np.ndarray, T_world_sensor: np.ndarray,
-                      sweep: Sweep | None, view: float | None) -> None:
+                      sweep: Sweep | None, view: tuple[float, bool] | None) -> None:
         backend = self._backend
         closed = backend.add_keyframe(frame_index, T_world_sensor, points_sensor)
         key = len(backend.keyframes) - 1
@@ -455,12 +459,22 @@ class LidarMapper(FrameLog):
         knot_times, T_now_knot = constant_velocity_knots(se3.relative(self._poses[-2], self._poses[-1]), dt)
         return deskew_with_poses(pts, s, knot_times, T_now_knot), Sweep.of(s, knot_times, T_now_knot)
 
-    def _add_view(self, points_sensor: np.ndarray, sweep: Sweep | None, view: float | None,
+    def _add_view(self, points_sensor: np.ndarray, sweep: Sweep | None, view: tuple[float, bool] | None,
                   T_world_sensor: np.ndarray | None = None) -> None:
-        """The map keyframe's view for the final seen-through removal, with its time ``view`` (None:
-        no view, the keyframe came while no movers were about)."""
+        """The map keyframe's view for the final seen-through removal. ``view``: (its time, whether
+        no probe had given a verdict yet), or None (no view: the keyframe came while no movers
+        were about)."""
         if self._visibility.enabled:
-            self._views.append(None if view is None else (view, RangeImage.from_points(points_sensor, self._visibility, sweep)))
+            if view is None:
+                self._views.append(None)
+            elif view[1]:
+                # taken before the first probe's verdict: the view is used only if a probe at some
+                # time sees movers (:meth:`_remove_seen_through`), so its image waits until asked (a
+                # static scene's first keyframes never are: KITTI's 125k-point scans, 9 ms each on
+                # the back end's busy thread)
+                self._views.append((view[0], (points_sensor, sweep)))
+            else:
+                self._views.append((view[0], RangeImage.from_points(points_sensor, self._visibility, sweep)))
             if T_world_sensor is not None:
                 self._view_poses.append(T_world_sensor.copy())
 
@@ -470,7 +484,13 @@ class LidarMapper(FrameLog):
         before the first probe, which then saw no movers, nor any later one, goes unused)."""
         if not self._visibility.enabled:
             return
-        used = [(i, v[1]) for i, v in enumerate(self._views) if v is not None and self._movers(v[0])]
+        used = []
+        for i, v in enumerate(self._views):
+            if v is None or not self._movers(v[0]):
+                continue
+            if not isinstance(v[1], RangeImage):  # taken before the first probe: imaged now
+                v = self._views[i] = (v[0], RangeImage.from_points(v[1][0], self._visibility, v[1][1]))
+            used.append((i, v[1]))
         if not used:
             return
         if self._backend is not None:
