@@ -5,8 +5,10 @@ Nominal state: position ``p`` and velocity ``v`` of the IMU in the world frame, 
 15-dim error state ``[dp, dv, dtheta, dba, dbg]`` with orientation errors on the right,
 ``R = R_nominal @ exp(dtheta)``, so orientation is handled on the manifold.
 
-Covariance prediction and the Kalman update are filterpy's ``predict``/``update`` steps (Joseph
-form); the nominal-state integration, the error injection and the NIS gate are ours.
+The Kalman update is filterpy's ``update`` (Joseph form), and so is the constant-velocity
+model's covariance step (``predict``); the IMU intervals' covariance step is compiled
+(:func:`flockmap.fusion.propagation.covariance_step`, the same ``F P F^T + Q``), as is the
+nominal-state integration; the error injection and the NIS gate are ours.
 
 An update past the NIS gate (``outliers``): "downweight" (the default) fuses it with R scaled by
 ``sqrt(NIS / gate)``, Huber's weight, so its correction stays about the gate's size; "reject"
@@ -33,7 +35,7 @@ from scipy.stats import chi2
 from flockmap.fusion.adaptive import WindowedNoiseAdapter
 from flockmap.fusion.errors import FusionError
 from flockmap.fusion.imu import GRAVITY_M_S2, ImuNoise, ImuSamples
-from flockmap.fusion.propagation import integrate_nominal, sweep_poses
+from flockmap.fusion.propagation import covariance_step, integrate_nominal, sweep_poses
 from flockmap.geometry import se3
 from flockmap.ranges import NonNegativeInt, Positive, Probability
 
@@ -154,31 +156,10 @@ class PoseEkf:
         a_all = accel - self.ba
         self.p, self.v, self.R = integrate_nominal(self.p, self.v, self.R, dts, w_all, a_all, self.g_world)
         self.omega = w_all[-1]
-        T = float(np.sum(dts))
         n, q = self.params.imu_noise, self.params.q_scale
-        w_mean, a_mean = w_all.mean(axis=0), a_all.mean(axis=0)
-        dR = se3.so3_exp(w_mean * T)
-        Ra = R0 @ se3.skew(a_mean)
-        I3 = np.eye(3)
-        F = np.eye(15)
-        F[P_, V_] = I3 * T
-        F[P_, TH_] = -0.5 * Ra * T * T
-        F[P_, BA_] = -0.5 * R0 * T * T
-        F[P_, BG_] = Ra * T**3 / 6.0
-        F[V_, TH_] = -Ra * T
-        F[V_, BA_] = -R0 * T
-        F[V_, BG_] = 0.5 * Ra * T * T
-        F[TH_, TH_] = dR.T
-        F[TH_, BG_] = -se3.right_jacobian(w_mean * T) * T
-        sa2 = (q * n.accel_noise_density) ** 2
-        Q = np.zeros((15, 15))
-        Q[P_, P_] = I3 * sa2 * T**3 / 3.0
-        Q[P_, V_] = Q[V_, P_] = I3 * sa2 * T**2 / 2.0
-        Q[V_, V_] = I3 * sa2 * T
-        Q[TH_, TH_] = I3 * (q * n.gyro_noise_density) ** 2 * T
-        Q[BA_, BA_] = I3 * (q * n.accel_bias_random_walk) ** 2 * T
-        Q[BG_, BG_] = I3 * (q * n.gyro_bias_random_walk) ** 2 * T
-        _, self.P = kf_predict(np.zeros(15), self.P, F, Q)
+        self.P = covariance_step(self.P, R0, w_all.mean(axis=0), a_all.mean(axis=0), float(np.sum(dts)),
+                                 (q * n.accel_noise_density) ** 2, (q * n.gyro_noise_density) ** 2,
+                                 (q * n.accel_bias_random_walk) ** 2, (q * n.gyro_bias_random_walk) ** 2)
 
     def _cv_step(self, dt: float) -> None:
         """Constant velocity: zero world acceleration, angular rate held."""

@@ -89,3 +89,58 @@ def sweep_poses(t0: float, T_world_imu0: np.ndarray, v_world0: np.ndarray, ba: n
     integrate_nominal(T_world_imu0[:3, 3], np.asarray(v_world0, dtype=np.float64), T_world_imu0[:3, :3], dts,
                       gyro, accel, g_world, poses)
     return times, np.array(poses)
+
+
+def covariance_step(P: np.ndarray, R0: np.ndarray, w_mean: np.ndarray, a_mean: np.ndarray, T: float,
+                    accel_var: float, gyro_var: float, accel_bias_var: float, gyro_bias_var: float) -> np.ndarray:
+    """The error state's covariance ``F P F^T + Q`` over an interval of ``T`` seconds, linearised
+    at its start (orientation ``R0``) with the mean bias-corrected rates ``w_mean`` and specific
+    force ``a_mean``; the ``*_var`` are the noise densities squared (per second). Error state
+    ``[dp, dv, dtheta, dba, dbg]``, orientation errors on the right (:mod:`flockmap.fusion.ekf`).
+
+    One compiled pass: built in numpy, F and Q were some forty small calls an interval (0.4 ms a
+    LiDAR frame on the motion-distorted 150 m world), each waiting for the GIL while the back
+    end's thread held it."""
+    return _covariance_step(np.ascontiguousarray(P, dtype=np.float64), np.ascontiguousarray(R0, dtype=np.float64),
+                            np.asarray(w_mean, dtype=np.float64), np.asarray(a_mean, dtype=np.float64), float(T),
+                            float(accel_var), float(gyro_var), float(accel_bias_var), float(gyro_bias_var))
+
+
+@njit(cache=True, nogil=True)
+def _covariance_step(P, R0, w, a, T, sa2, sg2, sba2, sbg2):
+    I3 = np.eye(3)
+    # dR = exp(w T) and the right Jacobian Jr(w T), as se3.so3_exp / se3.right_jacobian
+    phi = w * T
+    K = np.array([[0.0, -phi[2], phi[1]], [phi[2], 0.0, -phi[0]], [-phi[1], phi[0], 0.0]])
+    KK = K @ K
+    theta2 = phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2]
+    theta = np.sqrt(theta2)
+    if theta2 < 1e-16:
+        dR = I3 + K
+    else:
+        dR = I3 + (np.sin(theta) / theta) * K + ((1.0 - np.cos(theta)) / theta2) * KK
+    if theta < 1e-6:
+        Jr = I3 - 0.5 * K
+    else:
+        Jr = I3 - (1.0 - np.cos(theta)) / theta**2 * K + (theta - np.sin(theta)) / theta**3 * KK
+    Sa = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+    Ra = R0 @ Sa
+    F = np.eye(15)
+    F[0:3, 3:6] = I3 * T
+    F[0:3, 6:9] = -0.5 * Ra * T * T
+    F[0:3, 9:12] = -0.5 * R0 * T * T
+    F[0:3, 12:15] = Ra * T**3 / 6.0
+    F[3:6, 6:9] = -Ra * T
+    F[3:6, 9:12] = -R0 * T
+    F[3:6, 12:15] = 0.5 * Ra * T * T
+    F[6:9, 6:9] = dR.T
+    F[6:9, 12:15] = -Jr * T
+    Q = np.zeros((15, 15))
+    for i in range(3):
+        Q[i, i] = sa2 * T**3 / 3.0
+        Q[i, 3 + i] = Q[3 + i, i] = sa2 * T**2 / 2.0
+        Q[3 + i, 3 + i] = sa2 * T
+        Q[6 + i, 6 + i] = sg2 * T
+        Q[9 + i, 9 + i] = sba2 * T
+        Q[12 + i, 12 + i] = sbg2 * T
+    return (F @ P) @ F.T + Q

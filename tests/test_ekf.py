@@ -308,3 +308,28 @@ def test_nominal_integration_is_the_strapdown_step_by_step():
     np.testing.assert_allclose(v1, v, rtol=0, atol=1e-12)
     np.testing.assert_allclose(R1, R, rtol=0, atol=1e-12)
     assert len(poses) == n
+
+
+def test_compiled_covariance_step_is_the_numpy_one():
+    """propagation.covariance_step against F and Q built block by block in numpy with filterpy's
+    predict (what the filter did before it was compiled)."""
+    from filterpy.kalman import predict
+
+    from flockmap.fusion.propagation import covariance_step
+
+    rng = np.random.default_rng(11)
+    A = rng.normal(size=(15, 15))
+    P = A @ A.T + 15 * np.eye(15)
+    R0 = se3.so3_exp(rng.normal(size=3))
+    for w in (rng.normal(size=3), np.array([1e-9, 0.0, 0.0])):  # a turn, and next to no rotation
+        a, T, var = rng.normal(size=3) * 3, 0.1, (4e-4, 3e-5, 2e-6, 1e-7)
+        Ra, I3 = R0 @ se3.skew(a), np.eye(3)
+        F = np.eye(15)
+        F[0:3, 3:6], F[0:3, 6:9], F[0:3, 9:12], F[0:3, 12:15] = I3 * T, -0.5 * Ra * T * T, -0.5 * R0 * T * T, Ra * T**3 / 6
+        F[3:6, 6:9], F[3:6, 9:12], F[3:6, 12:15] = -Ra * T, -R0 * T, 0.5 * Ra * T * T
+        F[6:9, 6:9], F[6:9, 12:15] = se3.so3_exp(w * T).T, -se3.right_jacobian(w * T) * T
+        Q = np.zeros((15, 15))
+        Q[0:3, 0:3], Q[0:3, 3:6], Q[3:6, 0:3] = I3 * var[0] * T**3 / 3, I3 * var[0] * T**2 / 2, I3 * var[0] * T**2 / 2
+        Q[3:6, 3:6], Q[6:9, 6:9], Q[9:12, 9:12], Q[12:15, 12:15] = I3 * var[0] * T, I3 * var[1] * T, I3 * var[2] * T, I3 * var[3] * T
+        _, expected = predict(np.zeros(15), P, F, Q)
+        np.testing.assert_allclose(covariance_step(P, R0, w, a, T, *var), expected, rtol=1e-12, atol=1e-12)
