@@ -91,3 +91,21 @@ def test_orb_thresholds_map_to_the_rgbd_config_and_round_trip():
     assert over["rgbd"]["fusion"]["r_trans_floor"] == pytest.approx(2.0 * base.rgbd.fusion.r_trans_floor)
     cfg = build_config(merge(config_to_dict(base), over), "tuned")
     assert cfg.rgbd.vo.nfeatures == 812 and cfg.ekf.r_trans_floor == pytest.approx(2.0 * base.ekf.r_trans_floor)
+
+
+def test_odometry_sigma_scale_multiplies_both_back_ends_edge_sigmas():
+    import math
+
+    from flockmap.config import build_config, config_to_dict, load_config, merge
+    from flockmap.experiments.tune import overrides_for
+
+    base = load_config()
+    keys = ("odom_sigma_trans_per_m", "odom_sigma_rot_deg_per_m", "odom_sigma_trans_floor", "odom_sigma_rot_floor_deg")
+    cfg = build_config(merge(config_to_dict(base), overrides_for(("odom_sigma_scale",), np.array([math.log10(0.2)]), base)),
+                       "tuned")
+    for k in keys:
+        assert getattr(cfg.backend, k) == pytest.approx(0.2 * getattr(base.backend, k))
+        assert getattr(cfg.rgbd.backend, k) == pytest.approx(0.2 * getattr(base.rgbd.backend, k))
+    # the base value (1.0) maps back to the base config exactly
+    same = overrides_for(("odom_sigma_scale",), np.array([0.0]), base)
+    assert all(same["backend"][k] == getattr(base.backend, k) for k in keys)

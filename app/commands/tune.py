@@ -16,7 +16,7 @@ def add_parser(subparsers) -> None:
     add_dataset_args(p, data=False)
     p.add_argument("--params", default=None,
                    help="comma list from loop_threshold,loop_info_scale,robust_kernel,ekf_q_scale,ekf_r_scale,"
-                        "keyframe_dist,orb_nfeatures,orb_fast_threshold (default: the first six for LiDAR data; "
+                        "keyframe_dist,odom_sigma_scale,orb_nfeatures,orb_fast_threshold (default: the first six for LiDAR data; "
                         "ekf_q_scale,ekf_r_scale,orb_nfeatures,orb_fast_threshold for RGB-D data)")
     p.add_argument("--particles", type=int_at_least(2, 1000), default=8, help="swarm size, 2-1000 (default 8)")
     p.add_argument("--iterations", type=int_at_least(1, 1000), default=6, help="swarm iterations, 1-1000 (default 6)")

@@ -48,10 +48,14 @@ TUNABLES = {
     "ekf_q_scale": Tunable("ekf_q_scale", 1.0, 30.0, True),
     "ekf_r_scale": Tunable("ekf_r_scale", 0.25, 4.0, True),  # multiplies both R floors
     "keyframe_dist": Tunable("keyframe_dist", 1.0, 4.0, False),
+    # multiplies the odometry edges' four sigmas (both back ends); opt-in (--params): on the
+    # static simulated worlds the LiDAR defaults are 5-9x the front end's actual error
+    "odom_sigma_scale": Tunable("odom_sigma_scale", 0.05, 3.0, True),
     # RGB-D: the paper's "ORB thresholds" (rounded to integers)
     "orb_nfeatures": Tunable("orb_nfeatures", 300.0, 3000.0, True),  # rgbd.vo.nfeatures
     "orb_fast_threshold": Tunable("orb_fast_threshold", 5.0, 40.0, False),  # rgbd.vo.fast_threshold
 }
+_ODOM_SIGMAS = ("odom_sigma_trans_per_m", "odom_sigma_rot_deg_per_m", "odom_sigma_trans_floor", "odom_sigma_rot_floor_deg")
 DEFAULT_PARAMS = ("loop_threshold", "loop_info_scale", "robust_kernel", "ekf_q_scale", "ekf_r_scale", "keyframe_dist")
 RGBD_DEFAULT_PARAMS = ("ekf_q_scale", "ekf_r_scale", "orb_nfeatures", "orb_fast_threshold")
 
@@ -86,6 +90,10 @@ def overrides_for(names: tuple[str, ...], values: np.ndarray, base: FlockmapConf
                                      "r_rot_floor_deg": base.rgbd.fusion.r_rot_floor_deg * v}
         elif name == "keyframe_dist":
             out["backend"]["keyframe_distance"] = v
+        elif name == "odom_sigma_scale":
+            for key in _ODOM_SIGMAS:
+                out["backend"][key] = getattr(base.backend, key) * v
+                out["rgbd"].setdefault("backend", {})[key] = getattr(base.rgbd.backend, key) * v
         elif name in ("orb_nfeatures", "orb_fast_threshold"):
             key = "nfeatures" if name == "orb_nfeatures" else "fast_threshold"
             out["rgbd"].setdefault("vo", {})[key] = int(round(v))
@@ -223,6 +231,7 @@ def _base_values(base: FlockmapConfig) -> dict:
         "ekf_q_scale": base.ekf.q_scale,
         "ekf_r_scale": 1.0,
         "keyframe_dist": base.backend.keyframe_distance,
+        "odom_sigma_scale": 1.0,
         "orb_nfeatures": float(base.rgbd.vo.nfeatures),
         "orb_fast_threshold": float(base.rgbd.vo.fast_threshold),
     }
