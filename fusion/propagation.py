@@ -98,9 +98,9 @@ def covariance_step(P: np.ndarray, R0: np.ndarray, w_mean: np.ndarray, a_mean: n
     force ``a_mean``; the ``*_var`` are the noise densities squared (per second). Error state
     ``[dp, dv, dtheta, dba, dbg]``, orientation errors on the right (:mod:`flockmap.fusion.ekf`).
 
-    One compiled pass: built in numpy, F and Q were some forty small calls an interval (0.4 ms a
-    LiDAR frame on the motion-distorted 150 m world), each waiting for the GIL while the back
-    end's thread held it."""
+    One compiled pass: built in numpy, F and Q were some forty small calls an interval, each
+    waiting for the GIL while the back end's thread held it (an interval took 254 us in a run of
+    the motion-distorted 100 m world, median, and takes 91 us now, integration included)."""
     return _covariance_step(np.ascontiguousarray(P, dtype=np.float64), np.ascontiguousarray(R0, dtype=np.float64),
                             np.asarray(w_mean, dtype=np.float64), np.asarray(a_mean, dtype=np.float64), float(T),
                             float(accel_var), float(gyro_var), float(accel_bias_var), float(gyro_bias_var))

@@ -59,8 +59,9 @@ def _voxel_keys(points, inv_voxel, R, t):
 class VoxelSet:
     """The set of occupied voxels, in a compiled hash set (:class:`~flockmap.registration.int_hash.KeySet`):
     membership and insertion in O(n), whatever the map's size. It was a sorted key array, which
-    every insertion copied whole: on the motion-distorted 150 m world a keyframe's integration
-    into the exported map grew to 6 ms (28k points against a million voxels), 3.4 s of a run."""
+    every insertion copied whole: on the motion-distorted 150 m world (back end inline) a
+    keyframe's integration into the exported map took 6.2 ms on average (28k points, a map that
+    grows to a million voxels), 3.4 s of a run; 2.4 ms now."""
 
     def __init__(self, voxel_size: float):
         self.voxel_size = voxel_size

@@ -471,7 +471,8 @@ class LidarMapper(FrameLog):
                 # taken before the first probe's verdict: the view is used only if a probe at some
                 # time sees movers (:meth:`_remove_seen_through`), so its image waits until asked (a
                 # static scene's first keyframes never are: KITTI's 125k-point scans, 9 ms each on
-                # the back end's busy thread)
+                # the back end's busy thread). Only these wait: they are few (the first probe comes
+                # within probe_s), and a 125k-point scan's points are 3 MB against its image's 89 KB
                 self._views.append((view[0], (points_sensor, sweep)))
             else:
                 self._views.append((view[0], RangeImage.from_points(points_sensor, self._visibility, sweep)))
