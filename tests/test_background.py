@@ -12,7 +12,7 @@ import pytest
 
 import flockmap
 from flockmap.datasets.registry import open_dataset
-from flockmap.mapping.background import InOrder
+from flockmap.mapping.background import InOrder, Worker
 from flockmap.pipeline import run_dataset
 from flockmap.simulator import simulate
 
@@ -51,6 +51,39 @@ def test_an_error_reaches_the_caller_and_the_later_tasks_do_not_run():
     with pytest.raises(ZeroDivisionError):
         work.close()
     assert done == [1]
+
+
+@pytest.mark.parametrize("threaded", [True, False], ids=["thread", "inline"])
+def test_a_worker_asks_after_every_earlier_call_and_hands_its_object_back(threaded):
+    class Log:
+        def __init__(self):
+            self.items = []
+
+        def add(self, i):
+            time.sleep(0.01 if i == 0 else 0.0)
+            self.items.append(i)
+
+        def count(self):
+            return len(self.items)
+
+        def fail(self):
+            raise ValueError("bad keyframe")
+
+    work = Worker(Log(), threaded=threaded, max_pending=2)
+    for i in range(5):
+        work.call("add", i)
+    assert work.ask("count") == 5  # waited for the slow first call and the rest
+    if not threaded:  # inline, the call itself raises
+        with pytest.raises(ValueError, match="bad keyframe"):
+            work.call("fail")
+        return
+    work.call("fail")
+    work.call("add", 5)  # after the failure: skipped
+    with pytest.raises(ValueError, match="bad keyframe"):
+        work.ask("count")
+    with pytest.raises(ValueError):
+        work.close()
+    assert work.obj.items == [0, 1, 2, 3, 4]
 
 
 @pytest.fixture(scope="module")

@@ -206,10 +206,10 @@ def test_without_loops_the_map_as_built_is_the_rebuilt_one(sim_dir):
     (to the last bits of the poses' floats)."""
     mapper, _ = _fed_mapper(sim_dir, flockmap.load_config())
     mapper.finish()
-    backend = mapper._backend
+    backend = mapper._kmap.backend
     assert backend.stats.loops_accepted == 0 and len(backend.keyframes) > 3 and backend.map_is_current
     built = mapper.map_points().copy()
-    mapper._rebuild_map()
+    mapper._kmap._rebuild(mapper._gate)
     rebuilt = mapper.map_points()
 
     def rows(p):

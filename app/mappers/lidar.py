@@ -26,7 +26,6 @@ the map from the optimised poses.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import logging
 import time
 from dataclasses import dataclass, field
@@ -44,11 +43,12 @@ from flockmap.mappers.common import (
     make_filter, params_from, start_filter,
 )
 from flockmap.mapping.backend import BackendParams, LoopClosingBackend
-from flockmap.mapping.background import InOrder
+from flockmap.mapping.background import Worker
 from flockmap.mapping.ground_map import GroundHeightMap
+from flockmap.mapping.keyframe_map import KeyframeMap
 from flockmap.mapping.keyframes import KeyframeSelector
-from flockmap.mapping.moving_points import DelayedScans, KeyframeJudge, MoverGate, RecentViews
-from flockmap.mapping.visibility import RangeImage, VisibilityParams, seen_through_mask
+from flockmap.mapping.moving_points import DelayedScans, MoverGate, RecentViews
+from flockmap.mapping.visibility import VisibilityParams, seen_through_mask
 from flockmap.mapping.voxel_map import VoxelMap
 from flockmap.registration.deskew import Sweep, constant_velocity_knots, deskew_with_poses
 from flockmap.registration.ground import GroundParams, ground_alignment, ground_returns
@@ -130,29 +130,27 @@ class LidarMapper(FrameLog):
         self._scan_clock = ScanClock(cfg.dataset.scan_clock_window)
         self._sensor_stamps: list[float] = []  # the scans' times on the fitted clock (the filter's times)
         self._odom = LidarOdometry(odometry_params(cfg))
-        self._vmap = VoxelMap(cfg.map.voxel_size)
-        self._backend = LoopClosingBackend(backend_params(cfg)) if cfg.backend.enabled else None
-        self._map_keyframes = KeyframeSelector(cfg.map.keyframe_distance, cfg.map.keyframe_angle_deg)
         self._rot_floor = np.radians(cfg.ekf.r_rot_floor_deg)
         self._visibility = params_from(VisibilityParams, cfg.map.visibility)
         self._ground = params_from(GroundParams, cfg.ground)
         self._ground_map = GroundHeightMap(self._ground.cell_size, self._ground.max_observations,
                                            self._ground.map_radius)
-        # (time, view) per map keyframe (backend keyframe), with visibility removal; a view taken before the
-        # first probe holds its scan (points, sweep) instead, imaged only if the final removal asks it
-        self._views: list[tuple[float, RangeImage | tuple] | None] = []
         v = self._visibility
         self._odometry_horizon_s = 1.5 * max(v.lags_s) + v.odometry_map_delay_s  # what the odometry's tests ask
         self._recent = RecentViews(v.lags_s, v, max(self._odometry_horizon_s, 2.0 * v.scan_window_s))  # recent scans' views
         self._delayed = DelayedScans(v.odometry_map_delay_s)  # scans waiting to join the odometry's local map
-        self._judge = KeyframeJudge(v, cfg.map.voxel_size)  # map keyframes' points against the scans around them
         self._awaiting = DelayedScans(v.scan_window_s)  # map keyframes waiting for the scans after them
         self._gate = MoverGate(v.movers_probe_s, v.movers_threshold, v.movers_hold_s)  # are movers about?
+        # which scans are map keyframes is settled here; what they build (the back end, the voxel map,
+        # the views: KeyframeMap) runs on a worker, in order (config map.background)
+        bp = backend_params(cfg) if cfg.backend.enabled else None
+        self._keyframes = (KeyframeSelector(bp.keyframe_distance, bp.keyframe_angle_deg, bp.keyframe_min_overlap,
+                                            bp.keyframe_overlap_voxel) if bp is not None
+                           else KeyframeSelector(cfg.map.keyframe_distance, cfg.map.keyframe_angle_deg))
+        self._has_backend = bp is not None
         self._keyframes_submitted = 0
-        self._view_poses: list[np.ndarray] = []  # without a back end: the poses they entered the map at
-        self._map_stale = False  # a loop closure moved keyframes: rebuild the voxel map before reading it
-        # the map's keyframes (back end, voxel map, views) on a second thread, in order (config map.background)
-        self._background = InOrder(cfg.map.background)
+        self._worker = Worker(KeyframeMap(cfg.map.voxel_size, v, bp, self._odom.threads), cfg.map.background)
+        self._kmap: KeyframeMap | None = None  # the worker's object, once finish() took it back
         self.stats = FrameStats()
         self._ekf = None
         self.use_imu = False
@@ -345,23 +343,22 @@ class LidarMapper(FrameLog):
 
     def _map(self, scan, T_world_sensor: np.ndarray, T_local: np.ndarray, t: float) -> None:
         """Whether the scan is a keyframe is settled here; what a keyframe does (the back end's
-        loop search, the voxel map, its view) runs on the background thread, in order
-        (:mod:`flockmap.mapping.background`): nothing in it feeds the front end back. With
-        ``map.visibility.scan_window_s``, a keyframe's points join the voxel map once the scans
-        that long after it are in (:class:`~flockmap.mapping.moving_points.KeyframeJudge`), judged in
-        the frame of the recent views (``T_local``, the pose its scan entered the local map at)."""
+        loop search, the voxel map, its view: :class:`~flockmap.mapping.keyframe_map.KeyframeMap`)
+        runs on the worker, in order (:mod:`flockmap.mapping.background`): nothing in it feeds the
+        front end back. With ``map.visibility.scan_window_s``, a keyframe's points join the voxel map
+        once the scans that long after it are in (:class:`~flockmap.mapping.moving_points.KeyframeJudge`),
+        judged in the frame of the recent views (``T_local``, the pose its scan entered the local map at)."""
         T = np.array(T_world_sensor, dtype=np.float64)
         # a keyframe's view only while movers are about (map.visibility.movers_gate); before the first
         # probe's verdict (decided here, on the front end's thread) its image waits until asked
         view = (t, self._visibility.movers_gate and self._gate.probes == 0) if self._movers(t) else None
-        if self._backend is None:
-            if self._map_keyframes.is_keyframe(T):
-                self._background.submit(functools.partial(self._add_map_scan, scan.points, T, scan.sweep, view))
+        if not self._has_backend:
+            if self._keyframes.is_keyframe(T):
+                self._worker.call("add_scan", scan.points, T, scan.sweep, view)
                 if self._judging():
                     self._awaiting.push(t, (scan.points, T), T_local)
-        elif self._backend.is_keyframe(T, scan.source_points):
-            self._background.submit(functools.partial(self._add_keyframe, len(self._poses), scan.points, T,
-                                                      scan.sweep, view))
+        elif self._keyframes.is_keyframe(T, scan.source_points):
+            self._worker.call("add_keyframe", len(self._poses), scan.points, T, scan.sweep, view)
             if self._judging():
                 self._awaiting.push(t, self._keyframes_submitted, T_local)
             self._keyframes_submitted += 1
@@ -379,57 +376,7 @@ class LidarMapper(FrameLog):
         for t_k, payload, T_local in self._awaiting.due(t_now):
             # no movers seen since the window began: nothing to judge
             views = self._recent.around(t_k, window) if self._movers(t_k - window) else []
-            self._background.submit(functools.partial(self._admit, payload, T_local, views))
-
-    def _admit(self, payload, T_local: np.ndarray, views) -> None:
-        """A keyframe (its key; without a back end, its points and map pose) into the voxel map,
-        without the points that one of ``views`` saw through."""
-        if self._backend is None:
-            points_sensor, T = payload
-            keep = self._judge.admit(se3.transform_points(T_local, points_sensor), views)
-            self.stats.scan_window_removed += int(len(keep) - keep.sum())
-            self._vmap.integrate(se3.transform_points(T, points_sensor[keep]))
-            return
-        kf = self._backend.keyframes[payload]
-        keep = self._judge.admit(se3.transform_points(T_local, kf.points.astype(np.float64)), views)
-        if not keep.all():
-            kf.seen_through = np.flatnonzero(~keep).astype(np.int32)
-            self.stats.scan_window_removed += len(kf.seen_through)
-        self._map_keyframe(payload, keep)
-
-    def _map_keyframe(self, key: int, keep: np.ndarray | None = None) -> None:
-        """Back-end keyframe ``key`` (its points where ``keep``; None: all) into the voxel map at its
-        graph pose, unless the map is stale (then the rebuild takes it)."""
-        backend = self._backend
-        backend.keyframes[key].admitted = True
-        if not self._map_stale:
-            points = backend.keyframe_points_world(key)
-            self._vmap.integrate(points if keep is None else points[keep])
-        backend.mark_keyframe_mapped(key)
-
-    def _add_map_scan(self, points_sensor: np.ndarray, T_world_sensor: np.ndarray, sweep: Sweep | None,
-                      view: tuple[float, bool] | None) -> None:
-        """Without a back end: the scan's view (``view``: see :meth:`_add_view`), and the scan into the voxel map at its pose
-        (at once, or after the scans around it: :meth:`_admit`)."""
-        if not self._judging():
-            self._vmap.integrate(se3.transform_points(T_world_sensor, points_sensor))
-        self._add_view(points_sensor, sweep, view, T_world_sensor)
-
-    def _add_keyframe(self, frame_index: int, points_sensor: np.ndarray, T_world_sensor: np.ndarray,
-                      sweep: Sweep | None, view: tuple[float, bool] | None) -> None:
-        backend = self._backend
-        closed = backend.add_keyframe(frame_index, T_world_sensor, points_sensor)
-        key = len(backend.keyframes) - 1
-        self._add_view(points_sensor, sweep, view)
-        if not self._judging():
-            self._map_keyframe(key)
-        if closed and backend.map_needs_rebuild:
-            # The voxel map is stale: rebuilt from the graph when next read (map_points) or at the
-            # end, not now (nothing in the run reads it, and every rebuild is the whole map's
-            # visibility removal); the staleness bookkeeping goes on as if it were rebuilt now.
-            self._map_stale = True
-            backend.mark_map_rebuilt()
-            self.stats.map_rebuilds += 1
+            self._worker.call("admit", payload, T_local, views)
 
     def _deskew(self, pts: np.ndarray, point_times, t: float, samples) -> tuple[np.ndarray, Sweep | None]:
         """``config.preprocess.deskew``: with the IMU, the filter's nominal state propagated through
@@ -459,84 +406,24 @@ class LidarMapper(FrameLog):
         knot_times, T_now_knot = constant_velocity_knots(se3.relative(self._poses[-2], self._poses[-1]), dt)
         return deskew_with_poses(pts, s, knot_times, T_now_knot), Sweep.of(s, knot_times, T_now_knot)
 
-    def _add_view(self, points_sensor: np.ndarray, sweep: Sweep | None, view: tuple[float, bool] | None,
-                  T_world_sensor: np.ndarray | None = None) -> None:
-        """The map keyframe's view for the final seen-through removal. ``view``: (its time, whether
-        no probe had given a verdict yet), or None (no view: the keyframe came while no movers
-        were about)."""
-        if self._visibility.enabled:
-            if view is None:
-                self._views.append(None)
-            elif view[1]:
-                # taken before the first probe's verdict: the view is used only if a probe at some
-                # time sees movers (:meth:`_remove_seen_through`), so its image waits until asked (a
-                # static scene's first keyframes never are: KITTI's 125k-point scans, 9 ms each on
-                # the back end's busy thread). Only these wait: they are few (the first probe comes
-                # within probe_s), and a 125k-point scan's points are 3 MB against its image's 89 KB
-                self._views.append((view[0], (points_sensor, sweep)))
-            else:
-                self._views.append((view[0], RangeImage.from_points(points_sensor, self._visibility, sweep)))
-            if T_world_sensor is not None:
-                self._view_poses.append(T_world_sensor.copy())
-
-    def _remove_seen_through(self) -> None:
-        """Drop the map points some keyframe's scan saw through (:mod:`flockmap.mapping.visibility`):
-        the views of the keyframes taken while the gate was open at some time since (a view made
-        before the first probe, which then saw no movers, nor any later one, goes unused)."""
-        if not self._visibility.enabled:
-            return
-        used = []
-        for i, v in enumerate(self._views):
-            if v is None or not self._movers(v[0]):
-                continue
-            if not isinstance(v[1], RangeImage):  # taken before the first probe: imaged now
-                v = self._views[i] = (v[0], RangeImage.from_points(v[1][0], self._visibility, v[1][1]))
-            used.append((i, v[1]))
-        if not used:
-            return
-        if self._backend is not None:
-            views = [(self._backend.graph.pose(self._backend.keyframes[i].key), image) for i, image in used]
-        else:
-            views = [(self._view_poses[i], image) for i, image in used]
-        removed = seen_through_mask(self._vmap.points, views, self._visibility, num_threads=self._odom.threads)
-        self.stats.seen_through_removed = int(removed.sum())
-        self._vmap = self._vmap.subset(~removed)
-
-    def _rebuild_map(self) -> None:
-        """The voxel map from every keyframe at the graph's current poses, without what was seen through."""
-        self._vmap = VoxelMap(self.config.map.voxel_size)
-        for chunk in self._backend.map_chunks(admitted=True):  # a few keyframes at a time: the peak stays the map's
-            self._vmap.integrate(chunk)
-        self._remove_seen_through()
-        self._backend.mark_map_rebuilt()
-        self._map_stale = False
-
     # --------------------------------------------------------------------------------- the end
     def _close(self, traj: Trajectory) -> RunResult:
         t_start = time.perf_counter()
         self._admit_due(np.inf)  # the last keyframes, judged by the scans there are after them
-        self._background.close()  # the keyframes still queued (their time counts as the run's)
+        # the keyframes still queued, the final optimisation and the map (their time counts as the run's)
+        poses = self._worker.ask("finish", traj.poses, self._gate)
+        kmap = self._kmap = self._worker.close()
         self._busy += time.perf_counter() - t_start
+        for name, value in dataclasses.asdict(kmap.counts).items():
+            setattr(self.stats, name, value)
         odometry = None
-        if self._backend is not None:
-            t_start = time.perf_counter()
-            self._backend.finish()
-            odometry, traj = traj, Trajectory(self._backend.reanchor(traj.poses), traj.timestamps)
-            if self._map_stale or not self._backend.map_is_current:
-                self._rebuild_map()  # the keyframes at their optimised poses
-            else:
-                self._remove_seen_through()  # no loop moved them: the map as built is the rebuilt one
-            self._busy += time.perf_counter() - t_start
-        else:
-            t_start = time.perf_counter()
-            self._remove_seen_through()
-            self._busy += time.perf_counter() - t_start
-        return RunResult(traj, None, self._busy, self._vmap, self.stats, odometry, self._backend)
+        if poses is not None:
+            odometry, traj = traj, Trajectory(poses, traj.timestamps)
+        return RunResult(traj, None, self._busy, kmap.vmap, self.stats, odometry, kmap.backend)
 
     def map_points(self) -> np.ndarray:
         """(N, 3) world points of the voxel map as it stands (optimised after ``finish()``; rebuilt
         at the graph's current poses first when a loop closure made it stale)."""
-        self._background.drain()
-        if self._map_stale:
-            self._rebuild_map()
-        return self._vmap.points
+        if self._kmap is not None:
+            return self._kmap.points(self._gate)
+        return self._worker.ask("points", self._gate)
