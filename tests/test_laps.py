@@ -63,5 +63,8 @@ def test_bench_lidar_runs_both_systems_on_the_same_frames(tmp_path, capsys):
     fl, kiss = result["systems"]["flockmap"], result["systems"]["kiss-icp"]
     assert result["frames"] == 40 and len(fl["fps"]) == len(kiss["fps"]) == 2
     assert np.isclose(result["fps_ratio_flockmap_over_kiss"], fl["fps_median"] / kiss["fps_median"])
+    pairs = [a / b for a, b in zip(fl["fps"], kiss["fps"])]  # each repeat's interleaved pair
+    assert np.allclose(result["fps_ratio_pairs"], pairs, rtol=1e-2)
+    assert np.isclose(result["fps_ratio_pairs_median"], np.median(result["fps_ratio_pairs"]), rtol=1e-2)
     assert fl["ate_rmse_m"] < 0.05 and kiss["ate_rmse_m"] is not None  # both against the simulator's truth
     assert "fps ratio flockmap/kiss-icp" in capsys.readouterr().out

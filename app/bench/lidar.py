@@ -2,11 +2,12 @@
 
 The frames are read into memory first (loading is never timed). Each system first runs a
 separate warm-up instance over the first ``warmup`` frames (thread pools, allocators, lazy
-imports), then, ``repeats`` times, a fresh instance over every frame; the busy time is the
+imports), then, ``repeats`` times, a fresh instance of each over every frame, the two interleaved
+(the order alternating from repeat to repeat, so a drifting machine slows both alike); the busy time is the
 per-frame work (flockmap: ``register_frame`` plus ``finish``, the back end's last optimisation
 and map rebuild included; kiss-icp: ``register_frame``). Frames/s are medians over the repeats,
-the ratio is of the medians, and ATE/RPE (evo's definitions, SE(3)-aligned) come from the last
-repeat. kiss-icp runs with its own defaults (``flockmap.baselines.kiss.kiss_config``) and
+the ratio is of the medians (``fps_ratio_pairs``: each repeat's pair, and their median), and
+ATE/RPE (evo's definitions, SE(3)-aligned) come from the last repeat. kiss-icp runs with its own defaults (``flockmap.baselines.kiss.kiss_config``) and
 flockmap with the given config, each on all cores.
 """
 
@@ -63,7 +64,8 @@ def _kiss(frames) -> tuple[Trajectory, float]:
 def bench_lidar(dataset: Dataset, cfg: FlockmapConfig, frames: int | None = None, repeats: int = 3,
                 warmup: int = 20, reference: Trajectory | None = None) -> dict:
     """``{"dataset", "frames", "repeats", "systems": {name: {"fps_median", "fps", "ate_rmse_m",
-    "rpe_trans_rmse_m", "rpe_rot_rmse_deg"}}, "fps_ratio_flockmap_over_kiss"}``."""
+    "rpe_trans_rmse_m", "rpe_rot_rmse_deg"}}, "fps_ratio_flockmap_over_kiss", "fps_ratio_pairs",
+    "fps_ratio_pairs_median"}``."""
     data = list(islice(dataset, frames))
     info = dataset.info
     gt = reference
@@ -72,18 +74,27 @@ def bench_lidar(dataset: Dataset, cfg: FlockmapConfig, frames: int | None = None
     runners = {"flockmap": lambda fr: _flockmap(fr, info, cfg), "kiss-icp": _kiss}
     out: dict = {"dataset": info.name, "frames": len(data),
                  "repeats": repeats, "warmup": warmup, "systems": {}}
-    for name, run in runners.items():
+    for run in runners.values():
         run(data[: max(2, min(warmup, len(data)))])
-        fps, traj = [], None
-        for _ in range(repeats):
-            traj, busy = run(data)
-            fps.append(len(data) / busy)
-        entry = {"fps_median": float(np.median(fps)), "fps": [round(x, 2) for x in fps],
+    # the repeats interleaved (flockmap, kiss-icp; then kiss-icp, flockmap; ...): a machine whose
+    # speed drifts over minutes (a shared VM) then slows both alike, and each pair gives a ratio
+    fps: dict[str, list[float]] = {name: [] for name in runners}
+    trajs: dict[str, Trajectory] = {}
+    for i in range(repeats):
+        for name in (list(runners) if i % 2 == 0 else list(runners)[::-1]):
+            trajs[name], busy = runners[name](data)
+            fps[name].append(len(data) / busy)
+    for name in runners:
+        entry = {"fps_median": float(np.median(fps[name])), "fps": [round(x, 2) for x in fps[name]],
                  "ate_rmse_m": None, "rpe_trans_rmse_m": None, "rpe_rot_rmse_deg": None}
+        traj = trajs[name]
         if gt is not None and len(gt) >= 3:
             ev = evaluate(Trajectory(gt.poses[: len(traj)], traj.timestamps), traj, align="se3")
             entry.update(ate_rmse_m=ev.ate.rmse, rpe_trans_rmse_m=ev.rpe_trans_rmse, rpe_rot_rmse_deg=ev.rpe_rot_rmse_deg)
         out["systems"][name] = entry
+    pairs = [a / b for a, b in zip(fps["flockmap"], fps["kiss-icp"])]
+    out["fps_ratio_pairs"] = [round(r, 3) for r in pairs]
+    out["fps_ratio_pairs_median"] = float(np.median(pairs))
     s = out["systems"]
     out["fps_ratio_flockmap_over_kiss"] = s["flockmap"]["fps_median"] / s["kiss-icp"]["fps_median"]
     return out
@@ -97,5 +108,7 @@ def bench_table(result: dict) -> str:
         rows.append(f"{name:10s} {e['fps_median']:12.1f} {f(e['ate_rmse_m'], '9.4f')} "
                     f"{f(e['rpe_trans_rmse_m'], '9.4f')} {f(e['rpe_rot_rmse_deg'], '9.3f')}")
     rows.append(f"fps ratio flockmap/kiss-icp: {result['fps_ratio_flockmap_over_kiss']:.2f} "
-                f"({result['frames']} frames, median of {result['repeats']}, both warmed up, one process)")
+                f"({result['frames']} frames, median of {result['repeats']}, both warmed up, one process); "
+                f"per interleaved pair: {', '.join(f'{r:.2f}' for r in result['fps_ratio_pairs'])} "
+                f"(median {result['fps_ratio_pairs_median']:.2f})")
     return "\n".join(rows)
