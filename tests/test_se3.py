@@ -69,6 +69,25 @@ def test_so3_log_matches_scipy_near_a_half_turn():
         assert se3.rotation_angle(R) == pytest.approx(Rotation.from_matrix(R).magnitude(), abs=1e-12)
 
 
+def test_so3_log_of_a_stack_is_the_single_matrix_form_row_by_row():
+    """The compiled stack path (the deskewing's knots) against the scalar closed form and scipy:
+    general angles, within the half-turn branch, tiny angles and the identity, in any leading shape."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(12)
+    axes = rng.normal(size=(600, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = np.concatenate([rng.uniform(0.0, np.pi, 300), np.pi - rng.uniform(0.0, 0.3, 200),
+                             10.0 ** rng.uniform(-13, -3, 99), [0.0]])
+    R = Rotation.from_rotvec(axes * angles[:, None]).as_matrix()
+    stack = se3.so3_log(R)
+    np.testing.assert_array_equal(stack, np.array([se3.so3_log(r) for r in R]))
+    np.testing.assert_allclose(Rotation.from_rotvec(stack).as_matrix(), R, atol=1e-12)
+    general = angles < 3.0
+    np.testing.assert_allclose(stack[general], Rotation.from_matrix(R[general]).as_rotvec(), atol=1e-12)
+    assert se3.so3_log(R[:12].reshape(2, 2, 3, 3, 3)).shape == (2, 2, 3, 3)
+
+
 def test_small_angles_are_accurate():
     for angle in (1e-12, 1e-9, 1e-6, 1e-3):
         rotvec = np.array([0.3, -0.4, 0.5]) / np.linalg.norm([0.3, -0.4, 0.5]) * angle

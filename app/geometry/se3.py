@@ -97,8 +97,8 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     within ~8 degrees of a half turn, where that part vanishes and the axis is read off the
     symmetric part ``(R + R^T)/2 - cos I = (1 - cos) a a^T`` instead."""
     R = np.asarray(R, dtype=np.float64)
-    if R.ndim != 2:  # a stack (N, 3, 3): one vectorised scipy call
-        return Rotation.from_matrix(R).as_rotvec()
+    if R.ndim != 2:
+        return _so3_log_stack(R)
     w, s, c = _angle_parts(R)
     theta = float(np.arctan2(s, c))
     if c > -0.99:
@@ -111,6 +111,49 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     if axis @ w < 0.0:
         axis = -axis
     return theta * axis
+
+
+def _so3_log_stack(R: np.ndarray) -> np.ndarray:
+    """:func:`so3_log` of a stack (N, 3, 3), compiled (scipy's ``from_matrix`` took 0.2-0.4 ms a
+    call for a sweep's ten knots: quaternions through an orthogonalising decomposition)."""
+    shape = R.shape[:-2]
+    return _so3_log_rows(np.ascontiguousarray(R.reshape(-1, 3, 3))).reshape(shape + (3,))
+
+
+@njit(cache=True, nogil=True)
+def _so3_log_rows(R):
+    """:func:`so3_log`'s closed form, row by row."""
+    n = R.shape[0]
+    out = np.empty((n, 3))
+    for k in range(n):
+        wx, wy, wz = R[k, 2, 1] - R[k, 1, 2], R[k, 0, 2] - R[k, 2, 0], R[k, 1, 0] - R[k, 0, 1]
+        s = 0.5 * math.sqrt(wx * wx + wy * wy + wz * wz)
+        c = min(1.0, max(-1.0, 0.5 * (R[k, 0, 0] + R[k, 1, 1] + R[k, 2, 2] - 1.0)))
+        theta = math.atan2(s, c)
+        if c > -0.99:
+            f = 0.5 if s < 1e-12 else theta / (2.0 * s)
+            out[k, 0], out[k, 1], out[k, 2] = wx * f, wy * f, wz * f
+            continue
+        # near a half turn: the axis from the symmetric part (R + R^T)/2 - cos I = (1 - cos) a a^T
+        i = 0
+        for d in range(1, 3):
+            if R[k, d, d] > R[k, i, i]:
+                i = d
+        a0 = 0.5 * (R[k, 0, i] + R[k, i, 0])
+        a1 = 0.5 * (R[k, 1, i] + R[k, i, 1])
+        a2 = 0.5 * (R[k, 2, i] + R[k, i, 2])
+        if i == 0:
+            a0 -= c
+        elif i == 1:
+            a1 -= c
+        else:
+            a2 -= c
+        norm = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+        a0, a1, a2 = a0 / norm, a1 / norm, a2 / norm
+        if a0 * wx + a1 * wy + a2 * wz < 0.0:
+            a0, a1, a2 = -a0, -a1, -a2
+        out[k, 0], out[k, 1], out[k, 2] = theta * a0, theta * a1, theta * a2
+    return out
 
 
 def rotation_between(u_a: np.ndarray, u_b: np.ndarray) -> np.ndarray:
