@@ -88,6 +88,24 @@ def test_so3_log_of_a_stack_is_the_single_matrix_form_row_by_row():
     assert se3.so3_log(R[:12].reshape(2, 2, 3, 3, 3)).shape == (2, 2, 3, 3)
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_transform_points_is_the_column_form_bit_for_bit(dtype):
+    """The compiled pass adds in the numpy column form's order ((R0 x + R1 y) + R2 z + t), so the
+    same bits, float32 and float64 in, contiguous and strided; and the matrix product to rounding."""
+    rng = np.random.default_rng(13)
+    T = se3.from_rotvec_translation(rng.normal(size=3), rng.normal(size=3) * 50.0)
+    v = (rng.normal(size=(5000, 3)) * 40.0).astype(dtype)
+    for pts in (v, v[::3]):
+        x, y, z = (pts[:, i] for i in range(3))
+        cols = [(T[i, 0] * x + T[i, 1] * y) + T[i, 2] * z + T[i, 3] for i in range(3)]
+        out = se3.transform_points(T, pts)
+        assert out.dtype == np.float64
+        np.testing.assert_array_equal(out, np.stack(cols, axis=1))
+        np.testing.assert_allclose(out, pts.astype(np.float64) @ T[:3, :3].T + T[:3, 3], rtol=0, atol=1e-11)
+        rotated = [(T[i, 0] * x + T[i, 1] * y) + T[i, 2] * z for i in range(3)]
+        np.testing.assert_array_equal(se3.rotate_points(T[:3, :3], pts), np.stack(rotated, axis=1))
+
+
 def test_small_angles_are_accurate():
     for angle in (1e-12, 1e-9, 1e-6, 1e-3):
         rotvec = np.array([0.3, -0.4, 0.5]) / np.linalg.norm([0.3, -0.4, 0.5]) * angle

@@ -248,24 +248,40 @@ def transform_points(T_a_b: np.ndarray, points_b: np.ndarray) -> np.ndarray:
 
 
 def rotate_points(R_a_b: np.ndarray, vectors_b: np.ndarray, t_a_b: np.ndarray | None = None) -> np.ndarray:
-    """``vectors_b @ R_a_b.T (+ t_a_b)`` for Nx3 vectors, as nine scalar-times-column products.
+    """``vectors_b @ R_a_b.T (+ t_a_b)`` for Nx3 vectors (float32 or float64 in, float64 out), in
+    one compiled pass that releases the GIL: per point ``(R[i,0] x + R[i,1] y) + R[i,2] z (+ t[i])``,
+    the order of the numpy column form it replaced, so the same bits.
 
     Not ``@``: numpy hands an (N, 3) x (3, 3) product to OpenBLAS, whose threads make it 3-20x
-    slower than this (measured on the 2-core machine: 63 ms against 2.8 ms for 200,000 points, and
-    7 ms with one BLAS thread), and point clouds go through here on every hot path."""
+    slower (measured on the 2-core machine: 63 ms against 2.8 ms for 200,000 points, and 7 ms with
+    one BLAS thread). The column form held the GIL between its nine products: on the 150 m world's
+    back-end thread it took 1.8 ms a call (1708 calls, 3.1 s of a run), the front end waiting."""
     v = np.asarray(vectors_b)
-    R = np.asarray(R_a_b, dtype=np.float64)
+    R = np.ascontiguousarray(R_a_b, dtype=np.float64)
     if v.ndim != 2 or v.shape[1] != 3 or len(v) < 32:
         out = v @ R.T
         return out if t_a_b is None else out + np.asarray(t_a_b, dtype=np.float64)
-    x, y, z = v[:, 0], v[:, 1], v[:, 2]
-    out = np.empty((len(v), 3), dtype=np.float64)
-    for i in range(3):
-        col = R[i, 0] * x + R[i, 1] * y
-        col += R[i, 2] * z
-        if t_a_b is not None:
-            col += t_a_b[i]
-        out[:, i] = col
+    if v.dtype != np.float32 and v.dtype != np.float64:
+        v = v.astype(np.float64)
+    t = _NO_T if t_a_b is None else np.ascontiguousarray(t_a_b, dtype=np.float64).reshape(3)
+    return _rotate_rows(v, R, t, t_a_b is not None)
+
+
+_NO_T = np.zeros(3)
+
+
+@njit(cache=True, nogil=True)
+def _rotate_rows(v, R, t, add_t):
+    n = v.shape[0]
+    out = np.empty((n, 3))
+    for m in range(n):
+        x, y, z = float(v[m, 0]), float(v[m, 1]), float(v[m, 2])
+        for i in range(3):
+            c = R[i, 0] * x + R[i, 1] * y
+            c += R[i, 2] * z
+            if add_t:
+                c += t[i]
+            out[m, i] = c
     return out
 
 
