@@ -206,7 +206,7 @@ class LoopClosingBackend(KeyframeGraph):
         T_w_c = self.graph.pose(center)
         lo = max(0, center - self.params.loop_submap_half)
         hi = min(len(self.keyframes) - self.params.loop_min_separation, center + self.params.loop_submap_half + 1)
-        parts = [se3.transform_points(se3.relative(T_w_c, self.graph.pose(k)), self.keyframes[k].points.astype(np.float64))
+        parts = [se3.transform_points(se3.relative(T_w_c, self.graph.pose(k)), self.keyframes[k].points)
                  for k in range(lo, max(hi, center + 1))]
         points = np.concatenate(parts)
         return points if dense else downsample(points, self.params.keyframe_voxel)

@@ -198,7 +198,7 @@ class KeyframeGraph:
     def keyframe_points_world(self, key: int, optimized: bool = True) -> np.ndarray:
         kf = self.keyframes[key]
         T = self.graph.pose(key) if optimized else kf.T_world_kf_odom
-        return se3.transform_points(T, kf.points.astype(np.float64))
+        return se3.transform_points(T, kf.points)  # float32 in, float64 out (exact)
 
     def map_chunks(self, optimized: bool = True, max_points: int = 500_000, admitted: bool = False):
         """The points of :meth:`map_points` a few keyframes at a time (each chunk at most about

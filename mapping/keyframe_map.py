@@ -86,7 +86,7 @@ class KeyframeMap:
             self.vmap.integrate(se3.transform_points(T, points_sensor[keep]))
             return
         kf = self.backend.keyframes[payload]
-        keep = self.judge.admit(se3.transform_points(T_local, kf.points.astype(np.float64)), views)
+        keep = self.judge.admit(se3.transform_points(T_local, kf.points), views)
         if not keep.all():
             kf.seen_through = np.flatnonzero(~keep).astype(np.int32)
             self.counts.scan_window_removed += len(kf.seen_through)
