@@ -84,6 +84,13 @@ class BackendParams:
     revisit_radius: NonNegative = 2.0  # m, a keyframe this near an older one holding its scan keeps only what adds to the map (0: every keyframe keeps its scan)
 
 
+def keyframe_selector(params: BackendParams) -> KeyframeSelector:
+    """The back end's keyframe rule (distance, angle, overlap) as a selector of its own: the LiDAR
+    mapper decides keyframes on its thread with one, and the back end's work runs elsewhere."""
+    return KeyframeSelector(params.keyframe_distance, params.keyframe_angle_deg,
+                            params.keyframe_min_overlap, params.keyframe_overlap_voxel)
+
+
 class LoopClosingBackend(KeyframeGraph):
     def __init__(self, params: BackendParams = BackendParams(), registration: RegistrationParams | None = None):
         super().__init__(params)
@@ -93,8 +100,7 @@ class LoopClosingBackend(KeyframeGraph):
             icp_voxel=1.0 / 100, icp_candidates=2, unsure_restarts=0, icp_accept_fitness=params.loop_min_fitness)
         self._fine = RegistrationParams(icp_voxel=1.0 / 400, icp_max_correspondence=1.5, icp_iterations=50)
         self.scan_db = ScanContextDatabase()
-        self._selector = KeyframeSelector(params.keyframe_distance, params.keyframe_angle_deg,
-                                          params.keyframe_min_overlap, params.keyframe_overlap_voxel)
+        self._selector = keyframe_selector(params)
         self.loop_criteria = LoopCriteria(
             verify_distance=params.loop_verify_distance, min_fitness=params.loop_min_fitness,
             max_rmse=params.loop_max_rmse, max_correction_m=params.loop_radius,

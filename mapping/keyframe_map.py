@@ -169,7 +169,7 @@ class KeyframeMap:
     def finish(self, poses_odom: np.ndarray, gate: MoverGate) -> np.ndarray | None:
         """The end of the run: the graph optimised once more and the map at its poses, without what
         was seen through. Returns every frame's optimised pose (``reanchor`` of the front end's
-        ``poses_odom``), or None without a back end. The views are dropped (their work is done)."""
+        ``poses_odom``), or None without a back end."""
         poses = None
         if self.backend is not None:
             self.backend.finish()
@@ -180,5 +180,4 @@ class KeyframeMap:
                 self._remove_seen_through(gate)  # no loop moved them: the map as built is the rebuilt one
         else:
             self._remove_seen_through(gate)
-        self.views, self.view_poses = [], []
         return poses

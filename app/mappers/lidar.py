@@ -42,7 +42,7 @@ from flockmap.mappers.common import (
     ALIGNMENT_WINDOW_S, FrameLog, ImuClock, MapperInputError, ScanClock, Throughput, check_points, imu_samples,
     make_filter, params_from, start_filter,
 )
-from flockmap.mapping.backend import BackendParams, LoopClosingBackend
+from flockmap.mapping.backend import BackendParams, LoopClosingBackend, keyframe_selector
 from flockmap.mapping.background import Worker
 from flockmap.mapping.ground_map import GroundHeightMap
 from flockmap.mapping.keyframe_map import KeyframeMap
@@ -144,8 +144,7 @@ class LidarMapper(FrameLog):
         # which scans are map keyframes is settled here; what they build (the back end, the voxel map,
         # the views: KeyframeMap) runs on a worker, in order (config map.background)
         bp = backend_params(cfg) if cfg.backend.enabled else None
-        self._keyframes = (KeyframeSelector(bp.keyframe_distance, bp.keyframe_angle_deg, bp.keyframe_min_overlap,
-                                            bp.keyframe_overlap_voxel) if bp is not None
+        self._keyframes = (keyframe_selector(bp) if bp is not None
                            else KeyframeSelector(cfg.map.keyframe_distance, cfg.map.keyframe_angle_deg))
         self._has_backend = bp is not None
         self._keyframes_submitted = 0
