@@ -66,6 +66,7 @@ class OdometryParams:
     min_range: NonNegative = 1.0  # m, drop returns closer than this (the vehicle itself)
     max_range: Positive = 80.0  # m
     voxel_size: Positive = 0.5  # m, downsampling of the scan that is registered and mapped
+    max_points: NonNegativeInt = 4000  # the first scan denser than this settles a coarser downsampling voxel (up to map_voxel_size) that keeps at most this many points; 0: voxel_size always
     map_voxel_size: Positive = 1.0  # m, one Gaussian per voxel in the local map (VGICP correspondences)
     coarse_voxel_size: Positive = 4.0  # m, voxels of the coarse map of the first pass when the prediction is uncertain
     map_horizon_scans: Count = 100  # a voxel no scan has added to in this many scans leaves the local map
@@ -118,6 +119,9 @@ class LidarOdometry:
             params.threshold_sigma_scale, params.max_range,
         )
         self._T_last: np.ndarray | None = None
+        # the scans' downsampling voxel: settled by the first scan with more than max_points returns
+        self.voxel_size = params.voxel_size
+        self._voxel_settled = not params.max_points
         self.coarse_passes = 0  # registrations that ran the coarse pass (the prediction was uncertain)
         self.coarse_chosen = 0  # ... and whose result came through it
         self.coarse_agreed = 0  # ... and whose coarse result agreed with the fine pass from the guess (no second fine pass)
@@ -128,7 +132,10 @@ class LidarOdometry:
         p = self.params
         cropped, kept = crop_range(np.asarray(points_sensor, dtype=np.float64), p.min_range, p.max_range,
                                    return_index=True)
-        source = voxel_centroids(cropped, p.voxel_size) if len(cropped) else np.zeros((0, 3))
+        if not self._voxel_settled and len(cropped) > p.max_points:
+            self.voxel_size = scan_voxel_size(cropped, p.voxel_size, p.map_voxel_size, p.max_points)
+            self._voxel_settled = True
+        source = voxel_centroids(cropped, self.voxel_size) if len(cropped) else np.zeros((0, 3))
         return PreparedScan(cropped, source, p.covariance_neighbours, self.threads,
                             None if sweep is None else sweep.subset(kept))
 
@@ -207,6 +214,29 @@ class LidarOdometry:
         result = self.register(scan, T_world_sensor_guess)
         self.update_map(scan, result.T_target_source if result.converged else T_world_sensor_guess)
         return result
+
+
+def scan_voxel_size(points: np.ndarray, voxel_size: float, largest: float, max_points: int) -> float:
+    """The downsampling voxel, from ``voxel_size`` up to ``largest``, that keeps at most
+    ``max_points`` of ``points`` (``largest`` when none does): registration and covariances cost
+    in proportion to the points, and beyond a few thousand well-spread ones the accuracy stops
+    growing, so a dense sensor registers about as many as a sparse one. Measured (2-core VM):
+    a KITTI scan keeps 10.0k points at 0.5 m and 3.9k at 1.0 m, and at 1.0 m flockmap ran 1.33x
+    kiss-icp's frames/s instead of 0.79x, its RPE 0.1078 instead of 0.1103 m; the simulated
+    worlds' 2.1-3.8k points at 0.5 m are left as they are. Bisection to 2% of the voxel (the
+    count falls with the voxel, though not strictly: the grid moves with the cloud's corner)."""
+    def count(v: float) -> int:
+        return len(voxel_centroids(points, v))
+
+    if count(voxel_size) <= max_points:
+        return float(voxel_size)
+    lo, hi = float(voxel_size), float(largest)  # count(lo) > max_points
+    if count(hi) > max_points:
+        return hi
+    while hi - lo > 0.02 * lo:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if count(mid) > max_points else (lo, mid)
+    return hi
 
 
 def available_threads() -> int:

@@ -274,6 +274,7 @@ def test_cli_run_on_a_dynamic_simulation_reports_ghost_fraction(dyn_dir, tmp_pat
     assert m["movers_frames"] == FRAMES  # the mover gate was open throughout
     odo = report["odometry"]
     assert odo["moving_points_dropped"] > 100 and odo["moving_points_unmapped"] > 100, odo
+    assert odo["scan_voxel_m"] == 0.5  # the simulated scans keep under odometry.max_points at voxel_size
 
 
 def test_ground_test_removes_a_low_trail_over_bare_ground_and_keeps_a_wall_foot():

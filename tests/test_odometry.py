@@ -254,3 +254,30 @@ def test_a_coarse_result_that_agrees_skips_the_second_fine_pass_and_one_that_doe
         trans, rot = se3.pose_error(T1, result.T_target_source)
         assert trans < 0.03 and rot < 0.2, (offset, trans, rot)
         assert (odom.coarse_passes, odom.coarse_agreed, odom.coarse_chosen) == (1, agreed, chosen), offset
+
+
+def test_a_dense_first_scan_settles_a_coarser_voxel_that_keeps_the_point_budget():
+    """odometry.max_points: the first scan with more returns than the budget settles the
+    downsampling voxel, from voxel_size up to map_voxel_size, that keeps at most that many
+    points, and nearly the smallest such (bisection to 2%); later scans keep it."""
+    from flockmap.registration.odometry import scan_voxel_size
+    from flockmap.registration.voxel import voxel_centroids
+
+    pts, _ = _planes(np.random.default_rng(3), closed=True)
+    count = {v: len(voxel_centroids(pts, v)) for v in (0.3, 1.0)}
+    budget = (count[0.3] + count[1.0]) // 2
+    v = scan_voxel_size(pts, 0.3, 1.0, budget)
+    assert 0.3 < v < 1.0
+    assert len(voxel_centroids(pts, v)) <= budget < len(voxel_centroids(pts, v / 1.03))
+    assert scan_voxel_size(pts, 0.3, 1.0, count[0.3]) == 0.3  # within the budget already
+    assert scan_voxel_size(pts, 0.3, 1.0, count[1.0] - 1) == 1.0  # no voxel up to the cap keeps it: the cap
+
+    odom = LidarOdometry(OdometryParams(num_threads=1, voxel_size=0.3, max_points=budget))
+    assert len(odom.prepare(pts[:budget]).source_points) == len(voxel_centroids(pts[:budget], 0.3))  # too few returns to settle
+    assert odom.voxel_size == 0.3
+    scan = odom.prepare(pts)
+    assert odom.voxel_size == v and len(scan.source_points) <= budget
+    odom.prepare(np.vstack([pts, pts + 0.05]))  # a denser scan later changes nothing
+    assert odom.voxel_size == v
+    fixed = LidarOdometry(OdometryParams(num_threads=1, voxel_size=0.3, max_points=0))
+    assert len(fixed.prepare(pts).source_points) == count[0.3] and fixed.voxel_size == 0.3

@@ -108,6 +108,7 @@ def write_lidar_run(out_dir: str | Path, result: RunResult, cfg: FlockmapConfig,
         # moving points (map.visibility): left out of registrations, kept out of the local map
         "moving_points_dropped": result.stats.moving_points_dropped,
         "moving_points_unmapped": result.stats.moving_points_unmapped,
+        "scan_voxel_m": result.stats.scan_voxel_m,  # odometry.voxel_size, or coarser by odometry.max_points
     }
     if result.backend is not None:  # what the keyframes keep (revisits: only the points they added)
         b = result.backend

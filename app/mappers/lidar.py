@@ -78,6 +78,7 @@ class FrameStats:
     seen_through_removed: int = 0  # map points the last map build removed as seen through (moving objects)
     scan_window_removed: int = 0  # keyframe points kept out of the map: a scan near them in time saw through them (map.visibility.scan_window_s)
     movers_frames: int = 0  # frames the moving-point tests ran for (map.visibility.movers_gate open, or no gate)
+    scan_voxel_m: float | None = None  # m, the scans' downsampling voxel (odometry.voxel_size, or coarser: odometry.max_points)
     nis: list[float] = field(default_factory=list)
 
 
@@ -415,6 +416,7 @@ class LidarMapper(FrameLog):
         self._busy += time.perf_counter() - t_start
         for name, value in dataclasses.asdict(kmap.counts).items():
             setattr(self.stats, name, value)
+        self.stats.scan_voxel_m = self._odom.voxel_size
         odometry = None
         if poses is not None:
             odometry, traj = traj, Trajectory(poses, traj.timestamps)
