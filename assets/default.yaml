@@ -85,6 +85,7 @@ map:  # The exported voxel map (LiDAR).
     movers_probe_s: 0.5  # (> 0) s, how often the probe tests the scan's registered points, against the scan this much older
     movers_threshold: 0.005  # (> 0, <= 1) the fraction of them that scan must have seen through to open the gate ...
     movers_hold_s: 10.0  # (> 0) s, ... which stays open this long after the probe (what waited while it was open is judged either way)
+    movers_lone_hold_s: 2.0  # (> 0) s, ... but only this long after a probe that followed a quiet one (a static world's rare spike; at most movers_hold_s)
     azimuth_res_deg: 0.5  # (> 0) deg, range image columns
     elevation_res_deg: 1.0  # (> 0) deg, range image rows
     window: 3  # (>= 1) pixels, the minimum filter's width (odd): the nearest return of the neighbourhood

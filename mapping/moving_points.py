@@ -187,12 +187,28 @@ class MoverGate:
     if it had been open all along; the caller may forget the unasked views the odometry's tests
     no longer need while it is shut (:meth:`RecentViews.forget_unasked`), and then the keyframes
     waiting are judged by the views there are.
+
+    ``lone_hold_s`` (``map.visibility.movers_lone_hold_s``, 2 s): a positive probe whose
+    predecessor was not positive holds the gate open only that long; the next positive one, in a
+    row, holds it ``hold_s``. A static world's false positives are lone spikes: on the motion-
+    distorted 150 m world (seed 1) one probe of 388 saw 0.69% (a vertical strip of 29 points
+    0-4.5 m high, 24 m from the view: a corner seen past), its neighbours 0.17, 0 and 0%, and it
+    held the gate open for 100 frames, which took 23-30 ms each against 12-14 ms before and after (the keyframes
+    judged after them too). The 100 m worlds' and the 50 m world's largest were 0.29% and 0.19%,
+    also alone. Movers mostly persist from one probe to the next, and where every probe is
+    positive (the 30% worlds) the gate is the one ``lone_hold_s = hold_s`` gives; but a car
+    driving away ahead hides its own trail from the probe after the one that saw it arrive
+    (``tests/test_moving_points.py``: 0.74%, then 0.29, 0.27, 0.38% against a 0.3% static floor),
+    so a lone probe still opens it, for a shorter spell.
     """
 
-    def __init__(self, probe_s: float, threshold: float, hold_s: float):
+    def __init__(self, probe_s: float, threshold: float, hold_s: float, lone_hold_s: float | None = None):
         self.probe_s, self.threshold, self.hold_s = float(probe_s), float(threshold), float(hold_s)
-        self._last_positive = -np.inf
+        self.lone_hold_s = self.hold_s if lone_hold_s is None else min(float(lone_hold_s), self.hold_s)
+        self._last_positive = -np.inf  # the last positive probe
+        self._last_confirmed = -np.inf  # the last positive probe right after a positive one
         self._last_probe = -np.inf
+        self._previous_positive = False
         self.probes = 0
         self.positive = 0
 
@@ -203,13 +219,19 @@ class MoverGate:
         """One probe at ``t``: the fraction of the scan's points a ``probe_s`` older scan saw through."""
         self._last_probe = t
         self.probes += 1
-        if flagged_fraction >= self.threshold:
+        positive = flagged_fraction >= self.threshold
+        if positive:
             self.positive += 1
             self._last_positive = t
+            if self._previous_positive:
+                self._last_confirmed = t
+        self._previous_positive = positive
 
     def open(self, t: float) -> bool:
         """Open at ``t`` (now, or a time since which something waited): before any probe, always
         (nothing is known); after, when a positive probe's ``hold_s`` reaches past ``t``, so the
         spell has been open at some time since ``t`` and what waited is judged whatever ``hold_s``
-        is. A first probe that saw nothing closes the time before it too."""
-        return self.probes == 0 or t <= self._last_positive + self.hold_s
+        is. A first probe that saw nothing closes the time before it too. A positive probe holds it
+        ``hold_s`` when the probe before it was positive too, else ``lone_hold_s``."""
+        return (self.probes == 0 or t <= self._last_confirmed + self.hold_s
+                or t <= self._last_positive + self.lone_hold_s)

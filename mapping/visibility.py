@@ -60,6 +60,7 @@ class VisibilityParams:
     movers_probe_s: Positive = 0.5  # s, how often the probe tests the scan's registered points, against the scan this much older
     movers_threshold: PositiveFraction = 0.005  # the fraction of them that scan must have seen through to open the gate ...
     movers_hold_s: Positive = 10.0  # s, ... which stays open this long after the probe (what waited while it was open is judged either way)
+    movers_lone_hold_s: Positive = 2.0  # s, ... but only this long after a probe that followed a quiet one (a static world's rare spike; at most movers_hold_s)
     azimuth_res_deg: Positive = 0.5  # deg, range image columns
     elevation_res_deg: Positive = 1.0  # deg, range image rows
     window: Count = 3  # pixels, the minimum filter's width (odd): the nearest return of the neighbourhood

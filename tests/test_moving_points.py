@@ -83,6 +83,29 @@ def test_the_mover_gate_is_open_until_a_first_probe_sees_nothing_and_holds_after
     assert not quiet.open(3.0) and quiet.open(2.5) and not quiet.open(2.9)
 
 
+def test_a_lone_positive_probe_holds_the_gate_open_only_lone_hold_s():
+    """map.visibility.movers_lone_hold_s: a positive probe after a quiet one (a static world's
+    spike, or a mover seen once) holds the gate open lone_hold_s, the time before it included;
+    the second positive in a row holds it hold_s, as every positive probe does without it."""
+    gate = MoverGate(probe_s=0.5, threshold=0.005, hold_s=10.0, lone_hold_s=2.0)
+    gate.observe(0.3, 0.0)
+    gate.observe(0.8, 0.007)  # lone: open until 2.8, and for what waited since before it
+    assert gate.open(1.0) and gate.open(0.0) and gate.open(2.8) and not gate.open(2.81)
+    gate.observe(1.3, 0.0)  # a quiet probe does not close it early
+    assert gate.open(2.5) and not gate.open(2.9)
+    gate.observe(5.0, 0.02)
+    gate.observe(5.5, 0.03)  # two in a row: held open hold_s past the second
+    assert gate.open(15.5) and not gate.open(15.51) and gate.open(0.0)
+    gate.observe(6.0, 0.0)
+    gate.observe(14.0, 0.01)  # a lone positive late in the spell extends it by lone_hold_s only
+    assert gate.open(16.0) and not gate.open(16.01)
+    assert (gate.probes, gate.positive) == (7, 4)
+    plain = MoverGate(probe_s=0.5, threshold=0.005, hold_s=10.0)  # lone_hold_s = hold_s
+    plain.observe(0.3, 0.0)
+    plain.observe(0.8, 0.007)
+    assert plain.open(10.8) and not plain.open(10.81)
+
+
 def test_delayed_scans_come_due_oldest_first_after_the_delay():
     q = DelayedScans(0.5)
     for k in range(6):

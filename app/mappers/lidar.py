@@ -141,7 +141,7 @@ class LidarMapper(FrameLog):
         self._recent = RecentViews(v.lags_s, v, max(self._odometry_horizon_s, 2.0 * v.scan_window_s))  # recent scans' views
         self._delayed = DelayedScans(v.odometry_map_delay_s)  # scans waiting to join the odometry's local map
         self._awaiting = DelayedScans(v.scan_window_s)  # map keyframes waiting for the scans after them
-        self._gate = MoverGate(v.movers_probe_s, v.movers_threshold, v.movers_hold_s)  # are movers about?
+        self._gate = MoverGate(v.movers_probe_s, v.movers_threshold, v.movers_hold_s, v.movers_lone_hold_s)  # are movers about?
         # which scans are map keyframes is settled here; what they build (the back end, the voxel map,
         # the views: KeyframeMap) runs on a worker, in order (config map.background)
         bp = backend_params(cfg) if cfg.backend.enabled else None
