@@ -24,7 +24,7 @@ preprocess:  # The range crop of every LiDAR scan (``OdometryParams.min_range``/
   deskew: imu  # scans with per-point times: imu (constant velocity without an IMU) | constant-velocity | none
 odometry:  # LiDAR scan-to-map VGICP odometry (registration/odometry.py ``OdometryParams``, less the range crop).
   voxel_size: 0.5  # (> 0) m, downsampling of the scan that is registered and mapped
-  max_points: 4000  # (>= 0) the first scan denser than this settles a coarser downsampling voxel (up to map_voxel_size) that keeps at most this many points; 0: voxel_size always
+  max_points: 3000  # (>= 0) the first scan denser than this settles a coarser downsampling voxel (up to map_voxel_size) that keeps at most this many points; 0: voxel_size always
   map_voxel_size: 1.0  # (> 0) m, one Gaussian per voxel in the local map (VGICP correspondences)
   coarse_voxel_size: 4.0  # (> 0) m, voxels of the coarse map of the first pass when the prediction is uncertain
   map_horizon_scans: 100  # (>= 1) a voxel no scan has added to in this many scans leaves the local map

@@ -66,7 +66,7 @@ class OdometryParams:
     min_range: NonNegative = 1.0  # m, drop returns closer than this (the vehicle itself)
     max_range: Positive = 80.0  # m
     voxel_size: Positive = 0.5  # m, downsampling of the scan that is registered and mapped
-    max_points: NonNegativeInt = 4000  # the first scan denser than this settles a coarser downsampling voxel (up to map_voxel_size) that keeps at most this many points; 0: voxel_size always
+    max_points: NonNegativeInt = 3000  # the first scan denser than this settles a coarser downsampling voxel (up to map_voxel_size) that keeps at most this many points; 0: voxel_size always
     map_voxel_size: Positive = 1.0  # m, one Gaussian per voxel in the local map (VGICP correspondences)
     coarse_voxel_size: Positive = 4.0  # m, voxels of the coarse map of the first pass when the prediction is uncertain
     map_horizon_scans: Count = 100  # a voxel no scan has added to in this many scans leaves the local map
@@ -218,13 +218,18 @@ class LidarOdometry:
 
 def scan_voxel_size(points: np.ndarray, voxel_size: float, largest: float, max_points: int) -> float:
     """The downsampling voxel, from ``voxel_size`` up to ``largest``, that keeps at most
-    ``max_points`` of ``points`` (``largest`` when none does): registration and covariances cost
-    in proportion to the points, and beyond a few thousand well-spread ones the accuracy stops
-    growing, so a dense sensor registers about as many as a sparse one. Measured (2-core VM):
-    a KITTI scan keeps 10.0k points at 0.5 m and 3.9k at 1.0 m, and at 1.0 m flockmap ran 1.33x
-    kiss-icp's frames/s instead of 0.79x, its RPE 0.1078 instead of 0.1103 m; the simulated
-    worlds' 2.1-3.8k points at 0.5 m are left as they are. Bisection to 2% of the voxel (the
-    count falls with the voxel, though not strictly: the grid moves with the cloud's corner)."""
+    ``max_points`` of ``points`` (``largest`` when none does): registration, covariances and the
+    local map's insertion cost in proportion to the points, and past a few thousand well-spread
+    ones the accuracy grows slowly, so a dense sensor registers about as many as a sparse one.
+    Measured (2-core VM, interleaved pairs against kiss-icp): a KITTI scan keeps 10.0k points at
+    0.5 m and 3.9k at 1.0 m, and at 1.0 m flockmap ran 1.30x kiss-icp's frames/s instead of
+    0.79x, its RPE 0.1078 instead of 0.1103 m. The budget, 3000 (kiss-icp registers about 2.3k
+    points of a KITTI scan), leaves the simulated 50 m worlds (2.1-2.6k points on their first
+    scans at 0.5 m) and the motion-distorted 100 m world (2.9k) as they are; the 100 and 150 m
+    worlds with more register slightly coarser: the motion-distorted 150 m world (3.8k) at 0.62 m,
+    1.63x instead of 1.46x, its ATE 0.0102 instead of 0.0090 m (docs/RESULTS.md). Bisection to
+    2% of the voxel (the count falls with the voxel, though not strictly: the grid moves with
+    the cloud's corner)."""
     def count(v: float) -> int:
         return len(voxel_centroids(points, v))
 
