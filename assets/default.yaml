@@ -80,6 +80,7 @@ map:  # The exported voxel map (LiDAR).
     odometry_filter: true  # register and map only the scan points in space that no scan lags_s earlier saw free (after an IMU prediction only)
     lags_s: [0.2, 0.5, 1.0, 2.0]  # (> 0) s, the ages of the earlier scans odometry_filter asks
     odometry_map_delay_s: 0.5  # (>= 0) s, the odometry's local map takes each scan this late, without what the scans lags_s before and up to this after it saw through; 0: at once
+    odometry_map_delay_min_scans: 2  # (>= 1) ... only when at least this many scans come within the delay (the first five intervals' median period); a 2 Hz sensor's scans go in at once
     scan_window_s: 5.0  # (>= 0) s, a keyframe's points join the map only once every scan this close to it in time (before and after) has judged them, without those one saw through; 0: at once, judged by the keyframes' views only
     movers_gate: true  # the per-scan tests above (and the keyframes' views) run only while a probe sees movers (mapping/moving_points.py MoverGate); false: always
     movers_probe_s: 0.5  # (> 0) s, how often the probe tests the scan's registered points, against the scan this much older

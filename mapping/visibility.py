@@ -55,6 +55,7 @@ class VisibilityParams:
     odometry_filter: bool = True  # register and map only the scan points in space that no scan lags_s earlier saw free (after an IMU prediction only)
     lags_s: Annotated[tuple[Positive, ...], MinLen(1)] = (0.2, 0.5, 1.0, 2.0)  # s, the ages of the earlier scans odometry_filter asks
     odometry_map_delay_s: NonNegative = 0.5  # s, the odometry's local map takes each scan this late, without what the scans lags_s before and up to this after it saw through; 0: at once
+    odometry_map_delay_min_scans: Count = 2  # ... only when at least this many scans come within the delay (the first five intervals' median period); a 2 Hz sensor's scans go in at once
     scan_window_s: NonNegative = 5.0  # s, a keyframe's points join the map only once every scan this close to it in time (before and after) has judged them, without those one saw through; 0: at once, judged by the keyframes' views only
     movers_gate: bool = True  # the per-scan tests above (and the keyframes' views) run only while a probe sees movers (mapping/moving_points.py MoverGate); false: always
     movers_probe_s: Positive = 0.5  # s, how often the probe tests the scan's registered points, against the scan this much older

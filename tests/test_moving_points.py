@@ -197,3 +197,20 @@ def test_the_delayed_local_map_keeps_most_of_a_passing_car_out():
     for mapper in (plain, filtered):
         trans, _ = se3.pose_error(se3.make_T(t=(2.9, 0.0, 0.0)), mapper._poses[-1])
         assert trans < 0.05, trans
+
+
+@pytest.mark.parametrize("rate_hz, min_scans, applies", [(10.0, 2, True), (2.0, 2, False), (2.0, 1, True)])
+def test_the_delayed_local_map_applies_only_when_enough_scans_come_within_the_delay(rate_hz, min_scans, applies):
+    """map.visibility.odometry_map_delay_min_scans: settled on the sixth scan from the scan
+    period; a 2 Hz sensor's scans then go into the local map at once, the ones still waiting first."""
+    rng = np.random.default_rng(5)
+    cfg = load_config(overrides={"backend": {"enabled": False}, "ekf": {"use_imu": False},
+                                 "odometry": {"num_threads": 1},
+                                 "map": {"visibility": {"odometry_map_delay_min_scans": min_scans}}})
+    mapper = LidarMapper(cfg)
+    for k in range(9):
+        mapper.register_frame(_corridor_scan(rng, 0.3 * k, None), k / rate_hz)
+        if k < 5:
+            assert mapper._delay_on is None  # not settled yet: the delay applies
+    assert mapper._delay_on is applies
+    assert (len(mapper._delayed) > 0) is applies  # held back, or every scan in

@@ -140,6 +140,7 @@ class LidarMapper(FrameLog):
         self._odometry_horizon_s = 1.5 * max(v.lags_s) + v.odometry_map_delay_s  # what the odometry's tests ask
         self._recent = RecentViews(v.lags_s, v, max(self._odometry_horizon_s, 2.0 * v.scan_window_s))  # recent scans' views
         self._delayed = DelayedScans(v.odometry_map_delay_s)  # scans waiting to join the odometry's local map
+        self._delay_on: bool | None = None  # whether the scan rate lets the delay apply (_delay_applies)
         self._awaiting = DelayedScans(v.scan_window_s)  # map keyframes waiting for the scans after them
         self._gate = MoverGate(v.movers_probe_s, v.movers_threshold, v.movers_hold_s, v.movers_lone_hold_s)  # are movers about?
         # which scans are map keyframes is settled here; what they build (the back end, the voxel map,
@@ -323,17 +324,40 @@ class LidarMapper(FrameLog):
                 # shut: keep only the scans the odometry's tests ask (and the probe), not the scan
                 # window's 2 x 5 s; the keyframes waiting when it opens are judged by those there are
                 self._recent.forget_unasked(t - self._odometry_horizon_s)
-        delayed = v.odometry_map_delay_s > 0 and self._odom.map.size() > 0
+        delayed = v.odometry_map_delay_s > 0 and self._odom.map.size() > 0 and self._delay_applies()
+        if not delayed and len(self._delayed):
+            self._insert_delayed(np.inf)  # the delay stopped applying: what waits goes in first
         self._odom.update_map(scan, T_world_sensor, insert=not delayed)
         if not delayed:
             return
         self._delayed.push(t, scan, T_world_sensor)
+        self._insert_delayed(t)
+
+    def _delay_applies(self) -> bool:
+        """``map.visibility.odometry_map_delay_s`` holds each scan for the scans after it; it applies
+        when at least ``odometry_map_delay_min_scans`` of them come within it, settled on the sixth
+        scan by the median of the first five intervals (until then it applies). At 2 Hz one scan
+        judges a scan held 0.5 s while the local map lags a scan: the 50 m worlds taken at every
+        fifth scan (IMU fused), at 30% movers, gave ATE 0.0259 / 0.0294 m with the delay against
+        0.0259 / 0.0217 m without (seeds 0 / 3), RPE 0.0141 / 0.0142 against 0.0100 / 0.0126 m, ghosts
+        5.55 / 6.40% against 5.67 / 6.48%, and nuScenes RPE 0.0542 against 0.0454 m; at 5 Hz (every
+        second scan) it was a draw (ATE 0.0126 / 0.0222 against 0.0184 / 0.0188 m)."""
+        if self._delay_on is None and len(self._sensor_stamps) >= 6:
+            v = self._visibility
+            period = float(np.median(np.diff(self._sensor_stamps[:6])))
+            self._delay_on = v.odometry_map_delay_s >= v.odometry_map_delay_min_scans * period - 1e-9
+        return self._delay_on is not False
+
+    def _insert_delayed(self, t_now: float) -> None:
+        """The delayed scans due at ``t_now`` into the odometry's local map, without the points that
+        the scans ``lags_s`` before them or up to the delay after them saw through."""
+        v = self._visibility
         delay = v.odometry_map_delay_s
         # the scans before it again, now at its registered pose: with odometry_filter they were
         # asked at the prediction, and leaving them out here raised the ATE at 30% moving returns
         # from 0.022 to 0.142 m (seed 0)
         offsets = [-s for s in v.lags_s] + sorted({s for s in v.lags_s if s < delay} | {delay})
-        for t_j, scan_j, T_j in self._delayed.due(t):
+        for t_j, scan_j, T_j in self._delayed.due(t_now):
             if v.enabled and not scan_j.empty and self._movers(t_j - max(v.lags_s)):
                 moving = self._recent.moving(se3.transform_points(T_j, scan_j.source_points), t_j, offsets)
                 if moving.any():  # the points kept get their covariances anew, from the kept ones
