@@ -209,3 +209,35 @@ def test_a_short_run_at_rest_finishes_and_says_why_there_is_no_ate(tmp_path, cap
     assert main(["compare", str(data), "--out", str(tmp_path / "cmp"), "--no-progress"]) == 0
     systems = json.loads((tmp_path / "cmp" / "compare.json").read_text())["systems"]
     assert systems["flockmap"]["ate_rmse_m"] is None and systems["kiss-icp"]["frames"] == 30
+
+
+def test_at_2_hz_with_the_imu_the_first_corner_holds(sim_dir):
+    """Every fifth scan (2 Hz, the skipped scans' IMU samples merged into the next): the
+    first corner turns up to 32 degrees a scan; the IMU's prediction carries it, every scan
+    registers and the trajectory stays within millimetres (measured 0.0021 m, against 0.0013 m
+    at 10 Hz; without the IMU the constant-velocity guess loses it: 7.4 m, see README). The
+    delayed local map does not apply at that rate (map.visibility.odometry_map_delay_min_scans)."""
+    import dataclasses
+
+    from flockmap.bench.lidar import _InMemory
+    from flockmap.evaluation.metrics import evaluate
+    from flockmap.fusion.imu import ImuSamples
+    from flockmap.mappers.lidar import LidarMapper
+
+    cfg = load_config()
+    ds = open_dataset(sim_dir, cfg.dataset)
+    frames = list(ds)
+    low = []
+    for k in range(0, len(frames), 5):
+        chunk = frames[max(0, k - 4): k + 1] if k else frames[:1]
+        imu = ImuSamples(*(np.concatenate([getattr(f.imu, a) for f in chunk]) for a in ("t", "gyro", "accel")))
+        low.append(dataclasses.replace(frames[k], imu=imu))
+    result = run_dataset(_InMemory(low, ds.info), cfg, progress=False)
+    assert result.frames == len(low) == FRAMES // 5
+    assert result.stats.registration_failures == 0
+    ev = evaluate(result.gt, result.trajectory)
+    assert ev.ate.rmse < 0.01, ev.to_json()
+    mapper = LidarMapper(cfg)
+    for f in low[:8]:
+        mapper.register_frame(f.points, f.timestamp, imu=f.imu)
+    assert mapper._delay_on is False
