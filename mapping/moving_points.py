@@ -193,8 +193,9 @@ class MoverGate:
     row, holds it ``hold_s``. A static world's false positives are lone spikes: on the motion-
     distorted 150 m world (seed 1) one probe of 388 saw 0.69% (a vertical strip of 29 points
     0-4.5 m high, 24 m from the view: a corner seen past), its neighbours 0.17, 0 and 0%, and it
-    held the gate open for 100 frames, which took 23-30 ms each against 12-14 ms before and after (the keyframes
-    judged after them too). The 100 m worlds' and the 50 m world's largest were 0.29% and 0.19%,
+    held the gate open for 100 frames, which took 23-30 ms each against 12-14 ms before it (and
+    15-17 ms in the 34 s after, the keyframes judged then). The largest probes of the motion-
+    distorted 100 m world, the plain 150 m world and the 50 m world were 0.29, 0.22 and 0.19%,
     also alone. Movers mostly persist from one probe to the next, and where every probe is
     positive (the 30% worlds) the gate is the one ``lone_hold_s = hold_s`` gives; but a car
     driving away ahead hides its own trail from the probe after the one that saw it arrive
