@@ -435,3 +435,26 @@ def test_the_registration_filter_runs_only_after_an_imu_prediction(dyn_dir, use_
         assert st.moving_points_dropped == 0, st
     ate = evaluate(res.gt, res.trajectory).ate.rmse
     assert ate < 0.01, ate  # measured 2.3 mm (IMU), 3.3 mm (LiDAR-only) over 40 scans
+
+
+def test_experiment_dynamic_end_to_end_with_the_oracle(tmp_path, capsys):
+    """`flockmap experiment dynamic --oracle` on the first 100 scans (the first corner): one row per
+    system and fraction, the oracle only where there are movers, the ATE split into parts whose
+    squares add up, and the oracle (the labelled movers deleted) no worse than flockmap on the
+    same scans."""
+    out = tmp_path / "dyn"
+    assert main(["-q", "experiment", "dynamic", "--fractions", "0,0.3", "--frames", "100", "--oracle",
+                 "--out", str(out)]) == 0
+    assert "flockmap-oracle" in capsys.readouterr().out
+    s = json.loads((out / "dynamic.json").read_text())
+    assert (out / "dynamic.png").stat().st_size > 0 and (out / "config.yaml").exists()
+    rows = {(r["system"], r["fraction_target"]): r for r in s["rows"]}
+    assert set(rows) == {("flockmap", 0.0), ("kiss-icp", 0.0), ("flockmap", 0.3), ("kiss-icp", 0.3),
+                         ("flockmap-oracle", 0.3)}
+    for r in s["rows"]:
+        assert r["ate_horizontal_rmse_m"] ** 2 + r["ate_vertical_rmse_m"] ** 2 == pytest.approx(r["ate_rmse_m"] ** 2)
+    static, moving, oracle = rows["flockmap", 0.0], rows["flockmap", 0.3], rows["flockmap-oracle", 0.3]
+    assert static["ate_rmse_m"] < 0.01 and moving["ate_rmse_m"] < 0.05
+    assert oracle["ate_rmse_m"] <= moving["ate_rmse_m"]
+    assert oracle["ate_growth"] == pytest.approx(oracle["ate_rmse_m"] / static["ate_rmse_m"])
+    assert oracle.get("ghost_fraction") is None and moving["ghost_fraction"] is not None

@@ -325,6 +325,19 @@ def test_perfect_estimate_has_zero_error_and_recovers_the_offset():
     assert result.pairs == 50 and len(result.ate_errors) == 50 and len(result.rpe_trans_errors) == 49
 
 
+def test_ate_axes_split_a_known_error_into_horizontal_and_vertical():
+    """Without alignment, errors of +-3 cm in z and 4 cm in x on alternate poses: vertical RMSE
+    3 cm / sqrt(2), horizontal 4 cm / sqrt(2), and the split's squares sum to the ATE's."""
+    gt, _ = kitti_pair(33, n=40)
+    est = copy.deepcopy(gt)
+    est.poses[0::2, 2, 3] += 0.03
+    est.poses[1::2, 0, 3] -= 0.04
+    r = evaluate(gt, est, "none")
+    horizontal, vertical = r.ate_axes_rmse()
+    assert vertical == pytest.approx(0.03 / np.sqrt(2)) and horizontal == pytest.approx(0.04 / np.sqrt(2))
+    assert horizontal**2 + vertical**2 == pytest.approx(r.ate.rmse**2)
+
+
 def test_rpe_uses_consecutive_not_overlapping_pairs():
     gt, est = kitti_pair(32, n=23)
     assert len(evaluate(gt, est, "none", delta=5).rpe_trans_errors) == 4  # (0,5) (5,10) (10,15) (15,20)

@@ -73,6 +73,9 @@ def add_parser(subparsers) -> None:
     dy.add_argument("--seed", type=seed, default=0)
     dy.add_argument("--config", type=Path, help="YAML merged over the defaults")
     dy.add_argument("--frames", type=int_at_least(3), default=None, help="simulate only this many scans")
+    dy.add_argument("--oracle", action="store_true",
+                    help="also run flockmap on the scans with every labelled moving return deleted (row "
+                         "flockmap-oracle): the bound on what moving-point segmentation can give")
     dy.set_defaults(func=run_dynamic_command, results_folder=True)
 
     f8 = sub.add_parser("fig8", help="Fig. 8: ATE and RPE of flockmap against kiss-icp and the other baselines "
@@ -237,7 +240,7 @@ def run_dynamic_command(args: argparse.Namespace) -> int:
 
     cfg = load_config(args.config)
     s = run_dynamic(args.fractions, cfg, args.out, size=args.size, seed=args.seed, max_frames=args.frames,
-                    progress=not getattr(args, "quiet", False))
+                    progress=not getattr(args, "quiet", False), oracle=args.oracle)
 
     def m(v):
         return _fmt(v, ".4f", " m")
@@ -249,8 +252,9 @@ def run_dynamic_command(args: argparse.Namespace) -> int:
         return _fmt(None if v is None else 100 * v, ".1f", "%")
 
     for r in s["rows"]:
-        line = (f"F={r['fraction_target']:<4g} (measured {100 * r['fraction_measured']:.1f}%) {r['system']:<9} "
-                f"ATE {m(r['ate_rmse_m'])} ({x(r['ate_growth'])})  RPE {m(r['rpe_trans_rmse_m'])}")
+        line = (f"F={r['fraction_target']:<4g} (measured {100 * r['fraction_measured']:.1f}%) {r['system']:<15} "
+                f"ATE {m(r['ate_rmse_m'])} ({x(r['ate_growth'])}; vertical {m(r['ate_vertical_rmse_m'])})  "
+                f"RPE {m(r['rpe_trans_rmse_m'])}")
         if r["system"] == "flockmap":
             line += (f"  ghosts {pct(r.get('ghost_fraction'))}  precision {pct(r.get('map_precision'))} "
                      f"(no removal {pct(r.get('map_precision_no_removal'))})")

@@ -267,6 +267,13 @@ class EvalResult:
     rpe_rot_errors_deg: np.ndarray = field(repr=False)
     delta_unit: str = "f"  # "f": delta in frames; "m": in metres of path (evo's --delta_unit)
     drift: KittiDrift | None = None  # None: the reference is shorter than 100 m
+    ate_error_vectors: np.ndarray | None = field(default=None, repr=False)  # (N, 3) aligned estimate - reference positions, reference frame
+
+    def ate_axes_rmse(self) -> tuple[float, float]:
+        """(horizontal, vertical) RMSE of the ATE's position errors in the reference frame, whose
+        z is up: their squares sum to the ATE RMSE's square."""
+        v = self.ate_error_vectors
+        return _rmse(np.linalg.norm(v[:, :2], axis=1)), _rmse(np.abs(v[:, 2]))
 
     def to_json(self) -> dict:
         out = {
@@ -342,7 +349,8 @@ def evaluate(
     if align != "none":
         R, t, s = umeyama_alignment(P[:, :3, 3], Q[:, :3, 3], with_scale=align == "sim3")
         P = apply_alignment(P, R, t, s)
-    ate_errors = np.linalg.norm(P[:, :3, 3] - Q[:, :3, 3], axis=1)
+    ate_vectors = P[:, :3, 3] - Q[:, :3, 3]
+    ate_errors = np.linalg.norm(ate_vectors, axis=1)
     ids = None
     if delta_unit == "m":
         ids = pair_ids_by_path(P, float(delta))
@@ -365,4 +373,5 @@ def evaluate(
         rpe_rot_errors_deg=rpe_rot,
         delta_unit=delta_unit,
         drift=kitti_drift(Q, P),
+        ate_error_vectors=ate_vectors,
     )

@@ -8,11 +8,20 @@ over the same system's at F = 0; for flockmap also the ghost fraction
 (:mod:`flockmap.evaluation.ghosts`) and the map's precision against the static world: the share
 of the final map's points (SE(3)-aligned with the trajectory's ATE alignment) within
 ``PRECISION_VOXELS`` map voxels of the world mesh's surface, before and after the
-visibility-based removal. Writes ``dynamic.json``, ``dynamic.png`` and ``config.yaml``.
+visibility-based removal. Every row also splits the ATE into its horizontal and vertical parts
+(the world's z is up).
+
+``oracle=True`` (``--oracle``) adds a row per moving fraction, ``flockmap-oracle``: flockmap on the
+same scans with every labelled moving return deleted before it sees them. The labels are the
+simulator's ground truth, so this is no mode of the mapper but the bound on what any moving-point
+segmentation could give: what it leaves of the growth is the static structure the movers hide.
+Its growth is against flockmap's static run. Writes ``dynamic.json``, ``dynamic.png`` and
+``config.yaml``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import tempfile
 from pathlib import Path
 
@@ -49,16 +58,40 @@ def _precision(points: np.ndarray, T_ref_est: np.ndarray, world_ply: Path, tol_m
 
 
 def _row(fraction: float, measured: float, system: str, ev, extra: dict | None = None) -> dict:
+    horizontal, vertical = (None, None) if ev is None else (finite_or_none(v) for v in ev.ate_axes_rmse())
     row = {"fraction_target": fraction, "fraction_measured": measured, "system": system,
            "ate_rmse_m": None if ev is None else finite_or_none(ev.ate.rmse),
+           "ate_horizontal_rmse_m": horizontal, "ate_vertical_rmse_m": vertical,
            "rpe_trans_rmse_m": None if ev is None else finite_or_none(ev.rpe_trans_rmse)}
     row.update(extra or {})
     return row
 
 
+class _WithoutMovers:
+    """A labelled dataset's frames with every moving return deleted (the oracle's input)."""
+
+    def __init__(self, dataset):
+        self._dataset, self.info = dataset, dataset.info
+
+    def __len__(self) -> int:
+        return len(self._dataset)
+
+    def __iter__(self):
+        for f in self._dataset:
+            if f.dynamic is None:
+                yield f
+                continue
+            keep = ~np.asarray(f.dynamic, dtype=bool)
+            yield dataclasses.replace(
+                f, points=f.points[keep], dynamic=None,
+                intensity=None if f.intensity is None else f.intensity[keep],
+                point_times=None if f.point_times is None else f.point_times[keep])
+
+
 def run_dynamic(fractions: list[float], cfg: FlockmapConfig, out_dir: str | Path, size: int = 50, seed: int = 0,
-                max_frames: int | None = None, progress: bool = True) -> dict:
-    """Every fraction's flockmap and kiss-icp runs on the seeded ``size`` m world; returns the summary."""
+                max_frames: int | None = None, progress: bool = True, oracle: bool = False) -> dict:
+    """Every fraction's flockmap and kiss-icp runs (and with ``oracle`` flockmap's on the scans
+    without their labelled movers) on the seeded ``size`` m world; returns the summary."""
     if not fractions:
         raise ConfigError("--fractions: give at least one fraction")
     fractions = sorted(set(float(f) for f in fractions))
@@ -89,15 +122,19 @@ def run_dynamic(fractions: list[float], cfg: FlockmapConfig, out_dir: str | Path
                     before.integrate(res.backend.map_points())
                     extra["map_precision_no_removal"] = _precision(before.points, ev.T_ref_est, data / "world.ply", tol)
             rows.append(_row(f, measured, "flockmap", ev, extra))
+            if oracle and f > 0:
+                res_o = run_dataset(_WithoutMovers(ds), cfg, progress=progress, desc=f"flockmap-oracle F={f:g}")
+                rows.append(_row(f, measured, "flockmap-oracle", evaluate_against_gt(res_o.gt, res_o.trajectory, cfg)))
             traj, _ = run_kiss_icp(ds, progress=progress)
             rows.append(_row(f, measured, "kiss-icp", evaluate_against_gt(res.gt, traj, cfg)))
-    for system in ("flockmap", "kiss-icp"):
+    for system in ("flockmap", "kiss-icp", "flockmap-oracle"):
         mine = [r for r in rows if r["system"] == system]
-        base = next((r["ate_rmse_m"] for r in mine if r["fraction_target"] == 0.0), None)
+        static = "flockmap" if system == "flockmap-oracle" else system  # without movers the oracle is flockmap
+        base = next((r["ate_rmse_m"] for r in rows if r["system"] == static and r["fraction_target"] == 0.0), None)
         for r in mine:
             r["ate_growth"] = (finite_or_none(r["ate_rmse_m"] / base)
                                if base and r["ate_rmse_m"] is not None else None)
-    summary = {"size_m": size, "seed": seed, "frames": max_frames, "fractions": fractions, "rows": rows,
+    summary = {"size_m": size, "seed": seed, "frames": max_frames, "fractions": fractions, "oracle": oracle, "rows": rows,
                "precision_tolerance_m": PRECISION_VOXELS * voxel, "targets": TARGETS, "paper": PAPER}
     start_results_folder(out_dir, cfg)
     _plot(summary, out_dir / "dynamic.png")
@@ -112,8 +149,13 @@ def _plot(summary: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.8), dpi=120)
-    for system, colour in (("flockmap", "tab:blue"), ("kiss-icp", "tab:orange")):
+    for system, colour in (("flockmap", "tab:blue"), ("kiss-icp", "tab:orange"), ("flockmap-oracle", "tab:purple")):
         mine = [r for r in summary["rows"] if r["system"] == system and r["ate_rmse_m"] is not None]
+        if not mine:
+            continue
+        if system == "flockmap-oracle":  # from flockmap's static run, which it equals without movers
+            mine = [r for r in summary["rows"] if r["system"] == "flockmap" and r["fraction_target"] == 0.0
+                    and r["ate_rmse_m"] is not None] + mine
         x = [100 * r["fraction_target"] for r in mine]
         a.plot(x, [r["ate_rmse_m"] for r in mine], "o-", color=colour, label=f"{system} ATE")
         a.plot(x, [r["rpe_trans_rmse_m"] for r in mine], "s--", color=colour, alpha=0.6, label=f"{system} RPE")
@@ -121,7 +163,8 @@ def _plot(summary: dict, path: Path) -> None:
     a.set_xlabel("returns on moving objects (%)")
     a.set_ylabel("m")
     a.set_title("(a) trajectory error")
-    a.legend(fontsize=7)
+    if a.get_legend_handles_labels()[0]:  # none when no run had an ATE (too few frames to align)
+        a.legend(fontsize=7)
     fm = [r for r in summary["rows"] if r["system"] == "flockmap"]
     x = [100 * r["fraction_target"] for r in fm]
     b.plot(x, [100 * (r.get("ghost_fraction") or 0.0) for r in fm], "o-", color="tab:red", label="ghost fraction")
