@@ -96,7 +96,7 @@ bench: install
 	  $(VENV)/bin/flockmap compare $(ICL) --reference $(ICL)/estimated_open3d/test_scene/trajectory.log --out results/bench/icl; \
 	  $(VENV)/bin/flockmap bench rgbd --data $(ICL) --out results/bench/rgbd_odometry; \
 	else echo "skipping ICL-NUIM: $(ICL) not found"; fi
-	$(VENV)/bin/flockmap experiment dynamic --fractions 0,0.1,0.3 --out results/bench/dynamic
+	$(VENV)/bin/flockmap experiment dynamic --fractions 0,0.1,0.3 --oracle --out results/bench/dynamic
 	# LiDAR throughput (issue 11): flockmap vs kiss-icp, one process, warmed up, median of 3
 	$(VENV)/bin/flockmap simulate --size 100 --seed 7 --out results/bench/sim100_s7 --no-progress
 	$(VENV)/bin/flockmap bench lidar results/bench/sim100_s7 --out results/bench/lidar100
