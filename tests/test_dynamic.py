@@ -246,7 +246,7 @@ def test_the_mover_gate_opens_when_movers_arrive_in_a_static_scene(dyn_dir, stat
     that sees them, so the filter and the delayed insertion take moving points out from then on."""
     import dataclasses
 
-    from flockmap.bench.lidar import _InMemory
+    from flockmap.datasets.base import DerivedDataset
     from flockmap.datasets.registry import open_dataset
     from flockmap.pipeline import run_dataset
 
@@ -255,7 +255,7 @@ def test_the_mover_gate_opens_when_movers_arrive_in_a_static_scene(dyn_dir, stat
     dynamic = list(open_dataset(dyn_dir, cfg.dataset))
     assert [f.timestamp for f in static] == [f.timestamp for f in dynamic]
     frames = static[:20] + [dataclasses.replace(f, dynamic=None) for f in dynamic[20:]]
-    res = run_dataset(_InMemory(frames, open_dataset(static_dir, cfg.dataset).info), cfg, progress=False)
+    res = run_dataset(DerivedDataset.from_frames(open_dataset(static_dir, cfg.dataset).info, frames), cfg, progress=False)
     st = res.stats
     # open for the first 4 scans, shut, open again within a probe (0.5 s) of the movers' arrival
     assert 4 + 15 <= st.movers_frames <= 4 + 20, st.movers_frames

@@ -219,7 +219,7 @@ def test_at_2_hz_with_the_imu_the_first_corner_holds(sim_dir):
     delayed local map does not apply at that rate (map.visibility.odometry_map_delay_min_scans)."""
     import dataclasses
 
-    from flockmap.bench.lidar import _InMemory
+    from flockmap.datasets.base import DerivedDataset
     from flockmap.evaluation.metrics import evaluate
     from flockmap.fusion.imu import ImuSamples
     from flockmap.mappers.lidar import LidarMapper
@@ -232,7 +232,7 @@ def test_at_2_hz_with_the_imu_the_first_corner_holds(sim_dir):
         chunk = frames[max(0, k - 4): k + 1] if k else frames[:1]
         imu = ImuSamples(*(np.concatenate([getattr(f.imu, a) for f in chunk]) for a in ("t", "gyro", "accel")))
         low.append(dataclasses.replace(frames[k], imu=imu))
-    result = run_dataset(_InMemory(low, ds.info), cfg, progress=False)
+    result = run_dataset(DerivedDataset.from_frames(ds.info, low), cfg, progress=False)
     assert result.frames == len(low) == FRAMES // 5
     assert result.stats.registration_failures == 0
     ev = evaluate(result.gt, result.trajectory)

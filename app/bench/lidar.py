@@ -19,28 +19,15 @@ from itertools import islice
 import numpy as np
 
 from flockmap.config import FlockmapConfig
-from flockmap.datasets.base import Dataset
+from flockmap.datasets.base import Dataset, DerivedDataset
 from flockmap.evaluation.metrics import evaluate
 from flockmap.io.trajectory import Trajectory
-
-
-class _InMemory:
-    """Frames already read, with their dataset's info: what ``run_dataset`` iterates."""
-
-    def __init__(self, frames, info):
-        self.frames, self.info = frames, info
-
-    def __len__(self) -> int:
-        return len(self.frames)
-
-    def __iter__(self):
-        return iter(self.frames)
 
 
 def _flockmap(frames, info, cfg: FlockmapConfig) -> tuple[Trajectory, float]:
     from flockmap.pipeline import run_dataset
 
-    result = run_dataset(_InMemory(frames, info), cfg, progress=False)  # fed as `flockmap run` feeds it
+    result = run_dataset(DerivedDataset.from_frames(info, frames), cfg, progress=False)  # fed as `flockmap run` feeds it
     return result.trajectory, result.runtime_s
 
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator, Protocol
+from typing import Callable, Iterator, Protocol
 
 import numpy as np
 
@@ -74,3 +74,22 @@ class Dataset(Protocol):
     def __len__(self) -> int: ...
 
     def __iter__(self) -> Iterator[Frame]: ...
+
+
+class DerivedDataset:
+    """A dataset made from another's frames (a fault injected, movers deleted, frames already read):
+    the :class:`Dataset` protocol over ``frames()``, a fresh iterator of ``n`` frames per call."""
+
+    def __init__(self, info: DatasetInfo, frames: Callable[[], Iterator[Frame]], n: int):
+        self.info, self._frames, self._n = info, frames, n
+
+    @classmethod
+    def from_frames(cls, info: DatasetInfo, frames: list[Frame]) -> "DerivedDataset":
+        """Frames already read, with their dataset's info."""
+        return cls(info, lambda: iter(frames), len(frames))
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __iter__(self) -> Iterator[Frame]:
+        return self._frames()

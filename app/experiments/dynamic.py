@@ -29,6 +29,7 @@ import numpy as np
 
 from flockmap.baselines.kiss import run_kiss_icp
 from flockmap.config import FlockmapConfig, start_results_folder
+from flockmap.datasets.base import DerivedDataset
 from flockmap.datasets.registry import open_dataset
 from flockmap.errors import ConfigError
 from flockmap.export.results import evaluate_against_gt
@@ -67,17 +68,11 @@ def _row(fraction: float, measured: float, system: str, ev, extra: dict | None =
     return row
 
 
-class _WithoutMovers:
+def _without_movers(dataset) -> DerivedDataset:
     """A labelled dataset's frames with every moving return deleted (the oracle's input)."""
 
-    def __init__(self, dataset):
-        self._dataset, self.info = dataset, dataset.info
-
-    def __len__(self) -> int:
-        return len(self._dataset)
-
-    def __iter__(self):
-        for f in self._dataset:
+    def frames():
+        for f in dataset:
             if f.dynamic is None:
                 yield f
                 continue
@@ -86,6 +81,7 @@ class _WithoutMovers:
                 f, points=f.points[keep], dynamic=None,
                 intensity=None if f.intensity is None else f.intensity[keep],
                 point_times=None if f.point_times is None else f.point_times[keep])
+    return DerivedDataset(dataset.info, frames, len(dataset))
 
 
 def run_dynamic(fractions: list[float], cfg: FlockmapConfig, out_dir: str | Path, size: int = 50, seed: int = 0,
@@ -123,7 +119,7 @@ def run_dynamic(fractions: list[float], cfg: FlockmapConfig, out_dir: str | Path
                     extra["map_precision_no_removal"] = _precision(before.points, ev.T_ref_est, data / "world.ply", tol)
             rows.append(_row(f, measured, "flockmap", ev, extra))
             if oracle and f > 0:
-                res_o = run_dataset(_WithoutMovers(ds), cfg, progress=progress, desc=f"flockmap-oracle F={f:g}")
+                res_o = run_dataset(_without_movers(ds), cfg, progress=progress, desc=f"flockmap-oracle F={f:g}")
                 rows.append(_row(f, measured, "flockmap-oracle", evaluate_against_gt(res_o.gt, res_o.trajectory, cfg)))
             traj, _ = run_kiss_icp(ds, progress=progress)
             rows.append(_row(f, measured, "kiss-icp", evaluate_against_gt(res.gt, traj, cfg)))

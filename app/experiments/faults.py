@@ -10,12 +10,11 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Callable, Iterator
 
 import numpy as np
 
 from flockmap.config import FlockmapConfig, start_results_folder
-from flockmap.datasets.base import Dataset, DatasetInfo, Frame
+from flockmap.datasets.base import Dataset, DerivedDataset
 from flockmap.datasets.registry import open_dataset
 from flockmap.errors import ConfigError
 from flockmap.export.results import evaluate_against_gt
@@ -31,24 +30,11 @@ JITTER_S = 0.005  # +- on every frame's timestamp
 FAULTS = ("imu-bursts-30pct", "gyro-bias-step", "frames-dropped-10pct", "timestamp-jitter-5ms", "frozen-frame")
 
 
-class _Faulty:
-    """A dataset seen through a fault: the same protocol (``info``, ``len``, iteration)."""
-
-    def __init__(self, info: DatasetInfo, frames: Callable[[], Iterator[Frame]], n: int):
-        self.info, self._frames, self._n = info, frames, n
-
-    def __len__(self) -> int:
-        return self._n
-
-    def __iter__(self) -> Iterator[Frame]:
-        return self._frames()
-
-
 def _imu_where(imu: ImuSamples, keep: np.ndarray) -> ImuSamples:
     return ImuSamples(imu.t[keep], imu.gyro[keep], imu.accel[keep])
 
 
-def inject(dataset: Dataset, fault: str, rng: np.random.Generator) -> _Faulty:
+def inject(dataset: Dataset, fault: str, rng: np.random.Generator) -> DerivedDataset:
     """``dataset`` with ``fault`` applied (one of :data:`FAULTS`)."""
     info = dataset.info
     stamps = info.timestamps
@@ -74,7 +60,7 @@ def inject(dataset: Dataset, fault: str, rng: np.random.Generator) -> _Faulty:
             for f in dataset:  # each frame gets the faulty stream's samples since the previous frame
                 yield dataclasses.replace(f, imu=faulty.between(previous, f.timestamp))
                 previous = f.timestamp
-        return _Faulty(new_info, frames, n)
+        return DerivedDataset(new_info, frames, n)
     if fault == "frames-dropped-10pct":
         drop = set(rng.choice(np.arange(1, n), int(round(FRAME_DROP * n)), replace=False).tolist())
 
@@ -87,7 +73,7 @@ def inject(dataset: Dataset, fault: str, rng: np.random.Generator) -> _Faulty:
                     f = dataclasses.replace(f, imu=info.imu.between(kept, f.timestamp))
                 kept = f.timestamp
                 yield f
-        return _Faulty(info, frames, n - len(drop))
+        return DerivedDataset(info, frames, n - len(drop))
     if fault == "timestamp-jitter-5ms":
         jitter = rng.uniform(-JITTER_S, JITTER_S, n)
         jitter[0] = 0.0
@@ -95,7 +81,7 @@ def inject(dataset: Dataset, fault: str, rng: np.random.Generator) -> _Faulty:
         def frames():
             for k, f in enumerate(dataset):
                 yield dataclasses.replace(f, timestamp=f.timestamp + jitter[k])
-        return _Faulty(info, frames, n)
+        return DerivedDataset(info, frames, n)
     if fault == "frozen-frame":
         frozen = n // 2
 
@@ -106,7 +92,7 @@ def inject(dataset: Dataset, fault: str, rng: np.random.Generator) -> _Faulty:
                     f = dataclasses.replace(f, points=last.points, intensity=last.intensity)  # the same scan twice
                 last = f
                 yield f
-        return _Faulty(info, frames, n)
+        return DerivedDataset(info, frames, n)
     raise ConfigError(f"unknown fault {fault!r} (choose {', '.join(FAULTS)})")
 
 
